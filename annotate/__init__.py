@@ -1,0 +1,1 @@
+"""annotate stage: not implemented yet (see the open issues)."""

@@ -1,0 +1,1 @@
+"""Contracts every stage shares: formats, versions, validation, pose conventions."""

@@ -1,0 +1,46 @@
+"""Schema versions of every artifact, and the one check that readers apply.
+
+Versions are ``"MAJOR.MINOR"`` strings stored as ``schema_version`` in the artifact itself. A reader
+accepts any minor version of the major it knows (minor bumps only add optional fields) and refuses
+another major version with a message naming the file and both versions.
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+
+# One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
+SESSION = "1.0"  # raw session directory (session.json and its CSV files)
+EPISODE_MCAP = "1.0"  # one episode as MCAP
+LABELS = "1.0"  # per-episode labels sidecar
+SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
+
+
+class SchemaVersionError(ValueError):
+    """An artifact's ``schema_version`` is missing, malformed or of an unsupported major version."""
+
+
+def parse_version(version: str) -> tuple[int, int]:
+    """``"1.2"`` -> ``(1, 2)``; raises ``ValueError`` on anything else."""
+    major, _, minor = str(version).partition(".")
+    if not (major.isdigit() and minor.isdigit()):
+        raise ValueError(f"schema_version must look like 'MAJOR.MINOR', got {version!r}")
+    return int(major), int(minor)
+
+
+def check_version(found: object, supported: str, path: str | PathLike, kind: str) -> None:
+    """Refuse ``found`` unless its major version equals ``supported``'s.
+
+    ``kind`` names the artifact ("session.json", "labels", ...) for the message.
+    """
+    if found is None:
+        raise SchemaVersionError(f"{path}: {kind} has no schema_version (this reader supports {supported})")
+    try:
+        found_major, _ = parse_version(str(found))
+    except ValueError as exc:
+        raise SchemaVersionError(f"{path}: {kind} {exc}") from None
+    if found_major != parse_version(supported)[0]:
+        raise SchemaVersionError(
+            f"{path}: {kind} has schema_version {found}, but this reader supports {supported} "
+            f"(major version {parse_version(supported)[0]} only); upgrade umi-pipeline or convert the file"
+        )

@@ -1,0 +1,1 @@
+"""shard stage: not implemented yet (see the open issues)."""

@@ -1,0 +1,1 @@
+"""tokenizer stage: not implemented yet (see the open issues)."""

@@ -1,0 +1,1 @@
+"""umi_ingest stage: not implemented yet (see the open issues)."""
