@@ -19,7 +19,9 @@ class Problem:
     message: str
 
     def __str__(self) -> str:
-        loc = ", ".join(part for part in (self.where, f"field '{self.field}'" if self.field else "") if part)
+        loc = ", ".join(
+            part for part in (self.where, f"field '{self.field}'" if self.field else "") if part
+        )
         return f"{self.file}: {loc}: {self.message}" if loc else f"{self.file}: {self.message}"
 
 

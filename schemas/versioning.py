@@ -34,7 +34,9 @@ def check_version(found: object, supported: str, path: str | PathLike, kind: str
     ``kind`` names the artifact ("session.json", "labels", ...) for the message.
     """
     if found is None:
-        raise SchemaVersionError(f"{path}: {kind} has no schema_version (this reader supports {supported})")
+        raise SchemaVersionError(
+            f"{path}: {kind} has no schema_version (this reader supports {supported})"
+        )
     try:
         found_major, _ = parse_version(str(found))
     except ValueError as exc:

@@ -1,0 +1,581 @@
+"""``umi simulate``: write one raw session in format v1, plus ground truth that no stage may read.
+
+Randomness is split per component (scene, rig, task, each camera, each tracker) from one seed, so
+the same seed gives the same bytes, and injecting a fault changes only what the fault touches.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from schemas import versioning
+from schemas.poses import invert_T, make_T
+from schemas.raw_logs import (
+    TrackingResult,
+    write_events_csv,
+    write_timestamps_csv,
+    write_tracker_log,
+)
+from schemas.session import calibration_hash
+from umi_sim.camera import CameraClock, FrameTimes, H264Writer, frame_times
+from umi_sim.faults import check_faults
+from umi_sim.render import FingerGeometry, Scene, default_intrinsics, render_frame
+from umi_sim.rig import Rig, make_rig
+from umi_sim.task import BRIEFS, WIDTH_RANGE_M, Script, make_script
+from umi_sim.trackers import FAULT, TrackerLog, TrackerNoise, poll_times, simulate_log
+
+FPS = 30
+TAG_IDS = {"right": (0, 1), "left": (6, 7)}
+TAG_SIZE_M = 0.016
+SIM_VERSION = "1.0"
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    minutes: float = 2.0
+    resolution: tuple[int, int] = (480, 360)
+    faults: tuple[str, ...] = ()
+    offset_ms: float | None = None  # camera-to-tracker latency; random 20-60 ms when None
+    task_id: str | None = None
+
+
+@dataclass(frozen=True)
+class SimResult:
+    session_dir: Path
+    n_frames: dict[str, int]
+    n_dropped: dict[str, int]
+    n_tracker_rows: dict[str, int]
+    n_episodes: int
+    duration_s: float
+
+
+def simulate(out_dir: Path, config: SimConfig, progress: Progress | None = None) -> SimResult:
+    """Write a session into ``out_dir`` (created; must not exist or be empty), atomically."""
+    check_faults(config.faults)
+    out_dir = Path(out_dir)
+    if out_dir.exists() and any(out_dir.iterdir()):
+        raise FileExistsError(f"{out_dir}: not empty; choose a new folder or remove it first")
+    tmp = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        result = _simulate_into(tmp, config, progress or (lambda *_: None))
+        if out_dir.exists():
+            out_dir.rmdir()
+        tmp.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return SimResult(**{**result.__dict__, "session_dir": out_dir})
+
+
+def _rngs(seed: int, names: list[str]) -> dict[str, np.random.Generator]:
+    children = np.random.SeedSequence(seed).spawn(len(names))
+    return {name: np.random.default_rng(child) for name, child in zip(names, children, strict=True)}
+
+
+def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
+    rng = _rngs(
+        cfg.seed, ["scene", "rig", "task", "right", "left", "trk_r", "trk_l", "trk_ref", "meta"]
+    )
+    task_ids = sorted(BRIEFS)
+    brief = BRIEFS[cfg.task_id or task_ids[cfg.seed % len(task_ids)]]
+    scene = Scene.generate(cfg.seed, list(brief.objects))
+    rig = make_rig(rng["rig"])
+    duration_s = cfg.minutes * 60.0
+    script = make_script(brief, scene.object_positions, duration_s, rng["task"])
+    if "stuck_gripper" in cfg.faults:
+        script.right.width_m = [script.right.width_m[0]] * len(script.right.width_m)
+    host_epoch_ns = (1_765_000_000 + 86_400 * (cfg.seed % 3650)) * 1_000_000_000
+    width, height = cfg.resolution
+    intrinsics = default_intrinsics(width, height)
+    truth: dict = {"faults": [], "clock": {}, "roles": {}}
+
+    frames: dict[str, FrameTimes] = {}
+    for side in ("right", "left"):
+        r = rng[side]
+        latency_ms = cfg.offset_ms if cfg.offset_ms is not None else rng["meta"].uniform(20, 60)
+        clock = CameraClock(
+            latency_ns=int(
+                round((latency_ms + (0.0 if side == "right" else r.uniform(-3, 3))) * 1e6)
+            ),
+            device_epoch_ns=int(r.integers(10**12, 10**15)),
+            drift_ppm=float(r.uniform(-40, 40)),
+            jitter_ns=800_000.0,
+            drop_probability=0.003,
+        )
+        ft = frame_times(duration_s, FPS, clock, host_epoch_ns, int(r.integers(0, 10**6)), r)
+        frames[side] = ft
+        truth["clock"][f"{side}_camera"] = {
+            "offset_ns": clock.latency_ns,
+            "offset_ms": clock.latency_ns / 1e6,
+            "device_epoch_ns": clock.device_epoch_ns,
+            "drift_ppm": clock.drift_ppm,
+            "meaning": "t_exposure_host_ns = host_time_ns - offset_ns (mean; transfer jitter on top)",
+        }
+        _write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, r, progress)
+
+    tracker_logs = _write_trackers(root, script, rig, duration_s, host_epoch_ns, cfg, truth, rng)
+    events = [(host_epoch_ns + int(t * 1e9), name) for t, name in script.events]
+    write_events_csv(root / "events.csv", [e[0] for e in events], [e[1] for e in events])
+
+    doc = _session_json(cfg, brief, rig, intrinsics, host_epoch_ns)
+    _write_json(root / "session.json", doc)
+    _damage_files(root, cfg, doc, rig, truth, rng["meta"])
+    _write_truth(
+        root / "ground_truth", cfg, script, frames, rig, host_epoch_ns, truth, tracker_logs
+    )
+    return SimResult(
+        session_dir=root,
+        n_frames={s: len(f.frame_counter) for s, f in frames.items()},
+        n_dropped={s: len(f.dropped_counters) for s, f in frames.items()},
+        n_tracker_rows={k: len(v.host_time_ns) for k, v in tracker_logs.items()},
+        n_episodes=sum(1 for _, e in script.events if e == "STOP"),
+        duration_s=duration_s,
+    )
+
+
+def _fault_span(cfg: SimConfig, name: str, t_mid_s: float, length_s: float, truth: dict, **info):
+    """The (start, end) seconds of an injected fault, recorded in the truth; None when not injected."""
+    if name not in cfg.faults:
+        return None
+    span = (t_mid_s - length_s / 2, t_mid_s + length_s / 2)
+    truth["faults"].append({"name": name, "t_start_s": span[0], "t_end_s": span[1], **info})
+    return span
+
+
+def _write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, rng, progress):
+    traj = script.right if side == "right" else script.left
+    T_table_tcp, width_m = traj.sample(ft.exposure_s)
+    T_world_tcp = rig.T_world_table @ T_table_tcp
+    T_world_camera = T_world_tcp @ rig.T_tcp_camera[side]
+    T_table_camera = invert_T(rig.T_world_table) @ T_world_camera
+    spans = {}
+    if side == "right":
+        # Each at its own time, so that one session can carry all of them.
+        for name, at, length in (
+            ("frozen_frames", 0.3, 1.5),
+            ("motion_blur", 0.42, 2.0),
+            ("overexposure", 0.54, 2.0),
+            ("underexposure", 0.66, 2.0),
+            ("tag_occlusion", 0.78, 2.0),
+        ):
+            span = _fault_span(
+                cfg, name, at * script.duration_s, length, truth, camera="right_camera"
+            )
+            if span:
+                idx = np.flatnonzero((ft.exposure_s >= span[0]) & (ft.exposure_s < span[1]))
+                truth["faults"][-1]["frames"] = [int(idx[0]), int(idx[-1]) + 1]
+                spans[name] = (int(idx[0]), int(idx[-1]) + 1)
+    tags_visible = np.ones(len(ft.exposure_s), dtype=bool)
+
+    def inside(name, i):
+        return name in spans and spans[name][0] <= i < spans[name][1]
+
+    n = len(ft.exposure_s)
+    frozen = None
+    with H264Writer(root / f"{side}_camera.mp4", intrinsics.width, intrinsics.height, FPS) as video:
+        for i in range(n):
+            gain = 2.6 if inside("overexposure", i) else 0.25 if inside("underexposure", i) else 1.0
+            blur = 25.0 if inside("motion_blur", i) else float(rng.uniform(0.0, 1.5))
+            tags = TAG_IDS[side]
+            if inside("tag_occlusion", i):
+                tags = (tags[0], None)  # a thumb or a cloth over one finger
+                tags_visible[i] = False
+            image = render_frame(
+                scene,
+                intrinsics,
+                T_table_camera[i],
+                float(width_m[i]),
+                tags,
+                gain=gain,
+                blur_px=blur,
+                rng=rng,
+            )
+            if inside("frozen_frames", i):
+                frozen = image if frozen is None else frozen
+                image = frozen
+            if inside("motion_blur", i):
+                tags_visible[i] = False  # in view, but smeared past what a detector can read
+            video.write(image)
+            if i % 30 == 0 or i == n - 1:
+                progress(f"{side} camera", i + 1, n)
+    write_timestamps_csv(
+        root / f"{side}_camera_timestamps.csv", ft.frame_counter, ft.device_time_ns, ft.host_time_ns
+    )
+    truth[f"_frames_{side}"] = {
+        "T_world_tcp": T_world_tcp,
+        "T_world_camera": T_world_camera,
+        "width_m": width_m,
+        "tags_visible": tags_visible,
+    }
+
+
+def _write_trackers(root, script: Script, rig: Rig, duration_s, host_epoch_ns, cfg, truth, rng):
+    (root / "trackers").mkdir()
+    noise = TrackerNoise()
+    logs: dict[str, TrackerLog] = {}
+    shift_span = _fault_span(cfg, "universe_shift", script.duration_s * 0.5, 0.0, truth)
+    T_shift = make_T(Rotation.from_rotvec([0, 0.05, 0]).as_matrix(), [0.12, 0.0, -0.08])
+    for role, key in (
+        ("right_gripper", "trk_r"),
+        ("left_gripper", "trk_l"),
+        ("static_reference", "trk_ref"),
+    ):
+        r = rng[key]
+        t = poll_times(duration_s, noise, r)
+        if role == "static_reference":
+            true_T = np.broadcast_to(rig.T_universe_world, (len(t), 4, 4)).copy()
+        else:
+            side = role.split("_")[0]
+            T_table_tcp, _ = (script.right if side == "right" else script.left).sample(t)
+            true_T = (
+                rig.T_universe_world @ rig.T_world_table @ T_table_tcp @ rig.T_tcp_tracker[side]
+            )
+        log = simulate_log(t, true_T, host_epoch_ns, noise, r)
+        if shift_span:
+            after = log.true_time_s >= shift_span[0]
+            log.T_universe_tracker[after] = T_shift @ log.T_universe_tracker[after]
+            log.true_T_universe_tracker[after] = T_shift @ log.true_T_universe_tracker[after]
+        _tracker_faults(role, log, script.duration_s, cfg, truth)
+        serial = rig.tracker_serials[role]
+        fmt = ("pos_quat", "wxyz") if role == "static_reference" else ("openvr_3x4", "xyzw")
+        write_tracker_log(
+            root / "trackers" / f"{serial}.csv",
+            log.host_time_ns,
+            log.T_universe_tracker,
+            log.pose_valid,
+            log.connected,
+            log.tracking_result,
+            pose_format=fmt[0],
+            quat_order=fmt[1],
+        )
+        truth["roles"][serial] = role
+        logs[serial] = log
+    return logs
+
+
+def _tracker_faults(
+    role: str, log: TrackerLog, duration_s: float, cfg: SimConfig, truth: dict
+) -> None:
+    t = log.true_time_s
+    if role == "right_gripper":
+        span = _fault_span(cfg, "long_tracking_loss", duration_s * 0.4, 3.0, truth, tracker=role)
+        if span:
+            lost = (t >= span[0]) & (t < span[1])
+            log.tracking_result[lost] = TrackingResult.Calibrating_OutOfRange
+            log.pose_valid[lost] = False
+            log.kind[lost] = FAULT
+        if "tracker_unplugged" in cfg.faults:
+            t0 = duration_s * 0.6
+            truth["faults"].append(
+                {
+                    "name": "tracker_unplugged",
+                    "t_start_s": t0,
+                    "t_end_s": duration_s,
+                    "tracker": role,
+                }
+            )
+            gone = t >= t0
+            log.connected[gone] = False
+            log.pose_valid[gone] = False
+            log.tracking_result[gone] = TrackingResult.Uninitialized
+            log.kind[gone] = FAULT
+            # OpenVR reports a disconnected device for a moment, then the poller stops listing it.
+            keep = t < t0 + 0.5
+            for name in (
+                "host_time_ns",
+                "T_universe_tracker",
+                "pose_valid",
+                "connected",
+                "tracking_result",
+                "true_T_universe_tracker",
+                "true_time_s",
+                "kind",
+            ):
+                setattr(log, name, getattr(log, name)[keep])
+    if role == "left_gripper" and "tracker_never_valid" in cfg.faults:
+        truth["faults"].append(
+            {
+                "name": "tracker_never_valid",
+                "t_start_s": 0.0,
+                "t_end_s": duration_s,
+                "tracker": role,
+            }
+        )
+        log.pose_valid[:] = False
+        log.tracking_result[:] = TrackingResult.Uninitialized
+        log.kind[:] = FAULT
+
+
+def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, host_epoch_ns: int) -> dict:
+    cameras, trackers, grippers = [], [], []
+    for side in ("right", "left"):
+        cameras.append(
+            {
+                "name": f"{side}_camera",
+                "serial": rig.camera_serials[side],
+                "side": side,
+                "model": "Hikrobot MV-CS016-10UC (simulated)",
+                "fps_nominal": float(FPS),
+                "exposure_s": 0.02,
+                "intrinsics": {
+                    "width": intrinsics.width,
+                    "height": intrinsics.height,
+                    "fx": intrinsics.fx,
+                    "fy": intrinsics.fy,
+                    "cx": intrinsics.cx,
+                    "cy": intrinsics.cy,
+                    "distortion_model": "none",
+                    "distortion": [],
+                },
+                "video_file": f"{side}_camera.mp4",
+                "timestamps_file": f"{side}_camera_timestamps.csv",
+            }
+        )
+        T_tracker_tcp = rig.T_tracker_tcp(side)
+        T_tracker_camera = rig.T_tracker_camera(side)
+        role = f"{side}_gripper"
+        trackers.append(
+            {
+                "serial": rig.tracker_serials[role],
+                "role": role,
+                "pose_log": f"trackers/{rig.tracker_serials[role]}.csv",
+                "pose_format": "openvr_3x4",
+                "extrinsics": {
+                    "T_tracker_tcp": _as_list(T_tracker_tcp),
+                    "T_tracker_camera": _as_list(T_tracker_camera),
+                    "calibration_hash": calibration_hash(T_tracker_tcp, T_tracker_camera),
+                    "residual_mm": 0.8,
+                    "residual_deg": 0.3,
+                },
+            }
+        )
+        offset = 2 * _finger_offset_m()
+        grippers.append(
+            {
+                "side": side,
+                "width_source": "finger_tags",
+                "tag_ids": list(TAG_IDS[side]),
+                "tag_size_m": TAG_SIZE_M,
+                "width_range_m": list(WIDTH_RANGE_M),
+                "width_calibration": {
+                    "tag_distance_at_min_m": WIDTH_RANGE_M[0] + offset,
+                    "tag_distance_at_max_m": WIDTH_RANGE_M[1] + offset,
+                    "width_min_m": WIDTH_RANGE_M[0],
+                    "width_max_m": WIDTH_RANGE_M[1],
+                },
+            }
+        )
+    ref = rig.tracker_serials["static_reference"]
+    trackers.append(
+        {
+            "serial": ref,
+            "role": "static_reference",
+            "pose_log": f"trackers/{ref}.csv",
+            "pose_format": "pos_quat",
+        }
+    )
+    import datetime as _dt
+
+    recorded = _dt.datetime.fromtimestamp(host_epoch_ns // 10**9, tz=_dt.UTC)
+    return {
+        "schema_version": versioning.SESSION,
+        "session_id": f"sim-{cfg.seed:06d}",
+        "site": f"sim-home-{cfg.seed % 97:04d}",
+        "collector_id": f"collector-{(cfg.seed * 7919) % 10007:05d}",
+        "recorded_at_utc": recorded.strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "task": {
+            "task_id": brief.task_id,
+            "brief": brief.brief,
+            "family": brief.family,
+            "objects": list(brief.objects),
+        },
+        "cameras": cameras,
+        "trackers": trackers,
+        "grippers": grippers,
+        "events_file": "events.csv",
+    }
+
+
+def _finger_offset_m() -> float:
+    """Half the tag-centre distance at zero width, from the renderer's finger geometry."""
+    centres = FingerGeometry().tag_centres_camera(0.0)
+    return float(np.linalg.norm(centres[1] - centres[0]) / 2)
+
+
+def _as_list(T: np.ndarray) -> list[list[float]]:
+    return [[round(float(v), 12) for v in row] for row in T]
+
+
+def _write_json(path: Path, doc) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
+    tmp.replace(path)
+
+
+def _damage_files(root: Path, cfg: SimConfig, doc: dict, rig: Rig, truth: dict, rng) -> None:
+    """File-level faults: what a broken recorder or a bad copy leaves on disk."""
+    f = set(cfg.faults)
+
+    def record(name: str, **info) -> None:
+        truth["faults"].append({"name": name, **info})
+
+    if "swapped_trackers" in f:
+        a, b = doc["trackers"][0], doc["trackers"][1]
+        a["role"], b["role"] = b["role"], a["role"]
+        a["extrinsics"], b["extrinsics"] = b["extrinsics"], a["extrinsics"]
+        _write_json(root / "session.json", doc)
+        record("swapped_trackers", serials=[a["serial"], b["serial"]])
+    video = root / "right_camera.mp4"
+    if "truncated_video" in f:
+        data = video.read_bytes()
+        video.write_bytes(data[: int(len(data) * 0.6)])
+        record("truncated_video", file=video.name, kept_bytes=int(len(data) * 0.6))
+    if "missing_video" in f:
+        video.unlink()
+        record("missing_video", file=video.name)
+    ts = root / "right_camera_timestamps.csv"
+    lines = ts.read_text().splitlines(keepends=True)
+    if "missing_timestamp_lines" in f:
+        keep = len(lines) - max(1, int(0.05 * (len(lines) - 1)))
+        ts.write_text("".join(lines[:keep]))
+        record("missing_timestamp_lines", file=ts.name, first_missing_line=keep + 1)
+    if "extra_timestamp_lines" in f:
+        counter, dev, host = (int(v) for v in lines[-1].strip().split(","))
+        extra = [
+            f"{counter + k},{dev + k * 33_333_333},{host + k * 33_333_333}\n" for k in range(1, 16)
+        ]
+        ts.write_text("".join(lines + extra))
+        record("extra_timestamp_lines", file=ts.name, n_extra=15)
+    if "non_monotonic_timestamps" in f:
+        i = len(lines) // 2
+        lines[i], lines[i + 1] = lines[i + 1], lines[i]
+        lines[i + 40], lines[i + 41] = lines[i + 41], lines[i + 40]
+        ts.write_text("".join(lines))
+        record("non_monotonic_timestamps", file=ts.name, lines=[i + 1, i + 2, i + 41, i + 42])
+    if "corrupt_tracker_rows" in f:
+        path = root / "trackers" / f"{rig.tracker_serials['right_gripper']}.csv"
+        rows = path.read_text().splitlines(keepends=True)
+        picks = sorted(rng.choice(np.arange(20, len(rows) - 20), 12, replace=False).tolist())
+        bad = []
+        for k, i in enumerate(picks):
+            fields = rows[i].rstrip("\n").split(",")
+            if k % 4 == 0:
+                fields[4] = "nan"
+            elif k % 4 == 1:
+                fields = fields[:7]
+            elif k % 4 == 2:
+                fields[0] = "12x9"
+            else:
+                fields[-1] = ""
+            rows[i] = ",".join(fields) + "\n"
+            bad.append(i + 1)
+        path.write_text("".join(rows))
+        record("corrupt_tracker_rows", file=f"trackers/{path.name}", lines=bad)
+    if "unknown_tracker_serial" in f:
+        src = root / "trackers" / f"{rig.tracker_serials['static_reference']}.csv"
+        shutil.copyfile(src, root / "trackers" / "LHR-0BADCAFE.csv")
+        record("unknown_tracker_serial", file="trackers/LHR-0BADCAFE.csv")
+    if "corrupt_session_json" in f:
+        text = (root / "session.json").read_text()
+        (root / "session.json").write_text(text[: int(len(text) * 0.7)])
+        record("corrupt_session_json", file="session.json")
+
+
+def _write_truth(
+    gt: Path, cfg, script: Script, frames, rig: Rig, host_epoch_ns, truth, logs
+) -> None:
+    gt.mkdir()
+    (gt / "trackers").mkdir()
+    (gt / "README.md").write_text(
+        "# Ground truth of a simulated session\n\nWritten by `umi simulate` for tests and benchmarks. "
+        "No pipeline stage may read this folder: a real recording has none.\n\n"
+        "- `truth.json`: clock offsets, frames, true tracker roles, faults, task clips and steps.\n"
+        "- `<side>_camera.npz`: per video frame (in video order): `frame_counter`, "
+        "`t_exposure_host_ns`, `T_world_tcp`, `T_world_camera` (N,4,4), `width_m`, "
+        "`tags_visible`; and `dropped_counters`.\n"
+        "- `trackers/<serial>.npz`: per log row (in file order): `host_time_ns`, `true_time_ns`, "
+        "`T_universe_tracker_true` (N,4,4), `kind` (0 normal, 1 outlier, 2 dropout, 3 duplicate, "
+        "4 out of order, 5 injected fault).\n"
+    )
+    for side, ft in frames.items():
+        extra = truth.pop(f"_frames_{side}")
+        np.savez(
+            gt / f"{side}_camera.npz",
+            frame_counter=ft.frame_counter,
+            t_exposure_host_ns=host_epoch_ns + np.round(ft.exposure_s * 1e9).astype(np.int64),
+            dropped_counters=ft.dropped_counters,
+            **extra,
+        )
+    for serial, log in logs.items():
+        np.savez(
+            gt / "trackers" / f"{serial}.npz",
+            host_time_ns=log.host_time_ns,
+            true_time_ns=host_epoch_ns + np.round(log.true_time_s * 1e9).astype(np.int64),
+            T_universe_tracker_true=log.true_T_universe_tracker,
+            kind=log.kind,
+        )
+
+    def frame_range(side: str, t0: float, t1: float) -> list[int]:
+        e = frames[side].exposure_s
+        return [int(np.searchsorted(e, t0)), int(np.searchsorted(e, t1))]
+
+    def ns(t: float) -> int:
+        return host_epoch_ns + int(round(t * 1e9))
+
+    truth.update(
+        {
+            "simulator_version": SIM_VERSION,
+            "seed": cfg.seed,
+            "config": {
+                **cfg.__dict__,
+                "faults": list(cfg.faults),
+                "resolution": list(cfg.resolution),
+            },
+            "host_epoch_ns": host_epoch_ns,
+            "T_universe_world": _as_list(rig.T_universe_world),
+            "T_world_table": _as_list(rig.T_world_table),
+            "frame_ranges": "[start, end) indices into the video (= timestamps file rows)",
+            "clips": [
+                {
+                    "task_id": c.task_id,
+                    "instruction": c.instruction,
+                    "t_start_ns": ns(c.t_start_s),
+                    "t_end_ns": ns(c.t_end_s),
+                    "frames": {
+                        f"{s}_camera": frame_range(s, c.t_start_s, c.t_end_s) for s in frames
+                    },
+                }
+                for c in script.clips
+            ],
+            "steps": [
+                {
+                    "clip": s.clip_index,
+                    "primitive": s.primitive,
+                    "hand": s.hand,
+                    "object": s.object,
+                    "t_start_ns": ns(s.t_start_s),
+                    "t_end_ns": ns(s.t_end_s),
+                    "frames": {
+                        f"{side}_camera": frame_range(side, s.t_start_s, s.t_end_s)
+                        for side in frames
+                    },
+                }
+                for s in script.steps
+            ],
+            "events": [{"host_time_ns": ns(t), "event": e} for t, e in script.events],
+        }
+    )
+    _write_json(gt / "truth.json", truth)
