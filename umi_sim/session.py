@@ -95,12 +95,15 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
     rig = make_rig(rng["rig"])
     duration_s = cfg.minutes * 60.0
     script = make_script(brief, scene.object_positions, duration_s, rng["task"])
+    truth: dict = {"faults": [], "clock": {}, "roles": {}}
     if "stuck_gripper" in cfg.faults:
         script.right.width_m = [script.right.width_m[0]] * len(script.right.width_m)
+        truth["faults"].append(
+            {"name": "stuck_gripper", "t_start_s": 0.0, "t_end_s": duration_s, "gripper": "right"}
+        )
     host_epoch_ns = (1_765_000_000 + 86_400 * (cfg.seed % 3650)) * 1_000_000_000
     width, height = cfg.resolution
     intrinsics = default_intrinsics(width, height)
-    truth: dict = {"faults": [], "clock": {}, "roles": {}}
 
     frames: dict[str, FrameTimes] = {}
     for side in ("right", "left"):

@@ -1,0 +1,85 @@
+"""The ``umi`` command as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from umi.cli import app
+
+# Wide, plain output so that what a user reads is what the assertions read.
+runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
+STAGES = ("simulate", "validate", "ingest", "annotate", "shard", "tokenizer", "view", "demo")
+
+
+def test_help_lists_every_stage():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0
+    for stage in STAGES:
+        assert stage in result.output
+
+
+@pytest.mark.parametrize("stage", ["ingest", "annotate", "shard", "tokenizer", "view"])
+def test_stages_not_built_yet_say_so_and_fail(stage):
+    result = runner.invoke(app, [stage, "anything"])
+    assert result.exit_code != 0
+    assert "not implemented yet" in result.output
+    assert "not implemented yet" in runner.invoke(app, [stage, "--help"]).output
+
+
+def test_console_script_is_installed():
+    exe = shutil.which("umi") or str((sys.executable.rsplit("/", 1)[0]) + "/umi")
+    done = subprocess.run([exe, "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and "simulate" in done.stdout
+
+
+def test_simulate_then_validate(tmp_path):
+    out = tmp_path / "s"
+    result = runner.invoke(app, ["simulate", str(out), "--minutes", "0.1", "--seed", "2"])
+    assert result.exit_code == 0, result.output
+    assert "right_camera frames" in result.output
+    assert (out / "session.json").exists() and (out / "ground_truth" / "truth.json").exists()
+    ok = runner.invoke(app, ["validate", str(out)])
+    assert ok.exit_code == 0 and "valid raw session v1" in ok.output
+
+    doc = json.loads((out / "session.json").read_text())
+    doc["trackers"][0]["role"] = "third_hand"
+    del doc["task"]["family"]
+    (out / "session.json").write_text(json.dumps(doc))
+    bad = runner.invoke(app, ["validate", str(out)])
+    assert bad.exit_code == 1
+    assert "$.trackers[0].role" in bad.output and "family" in bad.output
+
+
+def test_simulate_refuses_bad_arguments(tmp_path):
+    r = runner.invoke(app, ["simulate", str(tmp_path / "a"), "--fault", "melted_lens"])
+    assert r.exit_code == 2 and "melted_lens" in r.output and "--list-faults" in r.output
+    r = runner.invoke(app, ["simulate", str(tmp_path / "b"), "--resolution", "big"])
+    assert r.exit_code == 2 and "WIDTHxHEIGHT" in r.output
+    r = runner.invoke(app, ["simulate", str(tmp_path / "c"), "--task", "Z999"])
+    assert r.exit_code == 2 and "Z999" in r.output
+    (tmp_path / "d").mkdir()
+    (tmp_path / "d" / "x").write_text("")
+    r = runner.invoke(app, ["simulate", str(tmp_path / "d"), "--minutes", "0.1"])
+    assert r.exit_code == 2 and "not empty" in r.output
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_list_faults():
+    r = runner.invoke(app, ["simulate", "unused", "--list-faults"])
+    assert r.exit_code == 0 and "truncated_video" in r.output and "swapped_trackers" in r.output
+
+
+def test_demo_writes_and_reports(tmp_path):
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
+    assert r.exit_code == 0, r.output
+    assert "raw session v1 (validated)" in r.output
+    assert (tmp_path / "d" / "session" / "session.json").exists()
+    # A re-run replaces its own output instead of failing or duplicating.
+    again = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
+    assert again.exit_code == 0, again.output
