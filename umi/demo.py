@@ -31,6 +31,10 @@ def run_demo(out_dir: Path, *, seed: int, minutes: float, console: Console, out:
 
     out.print("\n[bold]Wrote:[/]")
     out.print(f"  {session_dir}/  raw session v1 (validated)")
+    out.print(
+        f"    {result.duration_s:.0f} s of task {result.task_id}, "
+        f"{result.n_episodes} operator episodes (START..STOP)"
+    )
     for side, n in result.n_frames.items():
         out.print(
             f"    {side}_camera.mp4 + {side}_camera_timestamps.csv: {n} frames "

@@ -58,6 +58,7 @@ class SimResult:
     n_tracker_rows: dict[str, int]
     n_episodes: int
     duration_s: float
+    task_id: str
 
 
 def simulate(out_dir: Path, config: SimConfig, progress: Progress | None = None) -> SimResult:
@@ -146,6 +147,7 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
         n_tracker_rows={k: len(v.host_time_ns) for k, v in tracker_logs.items()},
         n_episodes=sum(1 for _, e in script.events if e == "STOP"),
         duration_s=duration_s,
+        task_id=brief.task_id,
     )
 
 
