@@ -6,7 +6,6 @@ the same seed gives the same bytes, and injecting a fault changes only what the 
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from collections.abc import Callable
@@ -26,16 +25,18 @@ from schemas.raw_logs import (
 )
 from schemas.session import calibration_hash
 from umi_sim.camera import CameraClock, FrameTimes, H264Writer, frame_times
+from umi_sim.damage import damage_files
 from umi_sim.faults import check_faults
+from umi_sim.files import as_list, write_json
 from umi_sim.render import FingerGeometry, Scene, default_intrinsics, render_frame
 from umi_sim.rig import Rig, make_rig
 from umi_sim.task import BRIEFS, WIDTH_RANGE_M, Script, make_script
 from umi_sim.trackers import FAULT, TrackerLog, TrackerNoise, poll_times, simulate_log
+from umi_sim.truth import write_truth
 
 FPS = 30
 TAG_IDS = {"right": (0, 1), "left": (6, 7)}
 TAG_SIZE_M = 0.016
-SIM_VERSION = "1.0"
 
 Progress = Callable[[str, int, int], None]
 
@@ -135,11 +136,9 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
     write_events_csv(root / "events.csv", [e[0] for e in events], [e[1] for e in events])
 
     doc = _session_json(cfg, brief, rig, intrinsics, host_epoch_ns)
-    _write_json(root / "session.json", doc)
-    _damage_files(root, cfg, doc, rig, truth, rng["meta"])
-    _write_truth(
-        root / "ground_truth", cfg, script, frames, rig, host_epoch_ns, truth, tracker_logs
-    )
+    write_json(root / "session.json", doc)
+    damage_files(root, cfg, doc, rig, truth, rng["meta"])
+    write_truth(root / "ground_truth", cfg, script, frames, rig, host_epoch_ns, truth, tracker_logs)
     return SimResult(
         session_dir=root,
         n_frames={s: len(f.frame_counter) for s, f in frames.items()},
@@ -359,8 +358,8 @@ def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, host_epoch_ns: in
                 "pose_log": f"trackers/{rig.tracker_serials[role]}.csv",
                 "pose_format": "openvr_3x4",
                 "extrinsics": {
-                    "T_tracker_tcp": _as_list(T_tracker_tcp),
-                    "T_tracker_camera": _as_list(T_tracker_camera),
+                    "T_tracker_tcp": as_list(T_tracker_tcp),
+                    "T_tracker_camera": as_list(T_tracker_camera),
                     "calibration_hash": calibration_hash(T_tracker_tcp, T_tracker_camera),
                     "residual_mm": 0.8,
                     "residual_deg": 0.3,
@@ -418,169 +417,3 @@ def _finger_offset_m() -> float:
     """Half the tag-centre distance at zero width, from the renderer's finger geometry."""
     centres = FingerGeometry().tag_centres_camera(0.0)
     return float(np.linalg.norm(centres[1] - centres[0]) / 2)
-
-
-def _as_list(T: np.ndarray) -> list[list[float]]:
-    return [[round(float(v), 12) for v in row] for row in T]
-
-
-def _write_json(path: Path, doc) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
-    tmp.replace(path)
-
-
-def _damage_files(root: Path, cfg: SimConfig, doc: dict, rig: Rig, truth: dict, rng) -> None:
-    """File-level faults: what a broken recorder or a bad copy leaves on disk."""
-    f = set(cfg.faults)
-
-    def record(name: str, **info) -> None:
-        truth["faults"].append({"name": name, **info})
-
-    if "swapped_trackers" in f:
-        a, b = doc["trackers"][0], doc["trackers"][1]
-        a["role"], b["role"] = b["role"], a["role"]
-        a["extrinsics"], b["extrinsics"] = b["extrinsics"], a["extrinsics"]
-        _write_json(root / "session.json", doc)
-        record("swapped_trackers", serials=[a["serial"], b["serial"]])
-    video = root / "right_camera.mp4"
-    if "truncated_video" in f:
-        data = video.read_bytes()
-        video.write_bytes(data[: int(len(data) * 0.6)])
-        record("truncated_video", file=video.name, kept_bytes=int(len(data) * 0.6))
-    if "missing_video" in f:
-        video.unlink()
-        record("missing_video", file=video.name)
-    ts = root / "right_camera_timestamps.csv"
-    lines = ts.read_text().splitlines(keepends=True)
-    if "missing_timestamp_lines" in f:
-        keep = len(lines) - max(1, int(0.05 * (len(lines) - 1)))
-        ts.write_text("".join(lines[:keep]))
-        record("missing_timestamp_lines", file=ts.name, first_missing_line=keep + 1)
-    if "extra_timestamp_lines" in f:
-        counter, dev, host = (int(v) for v in lines[-1].strip().split(","))
-        extra = [
-            f"{counter + k},{dev + k * 33_333_333},{host + k * 33_333_333}\n" for k in range(1, 16)
-        ]
-        ts.write_text("".join(lines + extra))
-        record("extra_timestamp_lines", file=ts.name, n_extra=15)
-    if "non_monotonic_timestamps" in f:
-        i = len(lines) // 2
-        lines[i], lines[i + 1] = lines[i + 1], lines[i]
-        lines[i + 40], lines[i + 41] = lines[i + 41], lines[i + 40]
-        ts.write_text("".join(lines))
-        record("non_monotonic_timestamps", file=ts.name, lines=[i + 1, i + 2, i + 41, i + 42])
-    if "corrupt_tracker_rows" in f:
-        path = root / "trackers" / f"{rig.tracker_serials['right_gripper']}.csv"
-        rows = path.read_text().splitlines(keepends=True)
-        picks = sorted(rng.choice(np.arange(20, len(rows) - 20), 12, replace=False).tolist())
-        bad = []
-        for k, i in enumerate(picks):
-            fields = rows[i].rstrip("\n").split(",")
-            if k % 4 == 0:
-                fields[4] = "nan"
-            elif k % 4 == 1:
-                fields = fields[:7]
-            elif k % 4 == 2:
-                fields[0] = "12x9"
-            else:
-                fields[-1] = ""
-            rows[i] = ",".join(fields) + "\n"
-            bad.append(i + 1)
-        path.write_text("".join(rows))
-        record("corrupt_tracker_rows", file=f"trackers/{path.name}", lines=bad)
-    if "unknown_tracker_serial" in f:
-        src = root / "trackers" / f"{rig.tracker_serials['static_reference']}.csv"
-        shutil.copyfile(src, root / "trackers" / "LHR-0BADCAFE.csv")
-        record("unknown_tracker_serial", file="trackers/LHR-0BADCAFE.csv")
-    if "corrupt_session_json" in f:
-        text = (root / "session.json").read_text()
-        (root / "session.json").write_text(text[: int(len(text) * 0.7)])
-        record("corrupt_session_json", file="session.json")
-
-
-def _write_truth(
-    gt: Path, cfg, script: Script, frames, rig: Rig, host_epoch_ns, truth, logs
-) -> None:
-    gt.mkdir()
-    (gt / "trackers").mkdir()
-    (gt / "README.md").write_text(
-        "# Ground truth of a simulated session\n\nWritten by `umi simulate` for tests and benchmarks. "
-        "No pipeline stage may read this folder: a real recording has none.\n\n"
-        "- `truth.json`: clock offsets, frames, true tracker roles, faults, task clips and steps.\n"
-        "- `<side>_camera.npz`: per video frame (in video order): `frame_counter`, "
-        "`t_exposure_host_ns`, `T_world_tcp`, `T_world_camera` (N,4,4), `width_m`, "
-        "`tags_visible`; and `dropped_counters`.\n"
-        "- `trackers/<serial>.npz`: per log row (in file order): `host_time_ns`, `true_time_ns`, "
-        "`T_universe_tracker_true` (N,4,4), `kind` (0 normal, 1 outlier, 2 dropout, 3 duplicate, "
-        "4 out of order, 5 injected fault).\n"
-    )
-    for side, ft in frames.items():
-        extra = truth.pop(f"_frames_{side}")
-        np.savez(
-            gt / f"{side}_camera.npz",
-            frame_counter=ft.frame_counter,
-            t_exposure_host_ns=host_epoch_ns + np.round(ft.exposure_s * 1e9).astype(np.int64),
-            dropped_counters=ft.dropped_counters,
-            **extra,
-        )
-    for serial, log in logs.items():
-        np.savez(
-            gt / "trackers" / f"{serial}.npz",
-            host_time_ns=log.host_time_ns,
-            true_time_ns=host_epoch_ns + np.round(log.true_time_s * 1e9).astype(np.int64),
-            T_universe_tracker_true=log.true_T_universe_tracker,
-            kind=log.kind,
-        )
-
-    def frame_range(side: str, t0: float, t1: float) -> list[int]:
-        e = frames[side].exposure_s
-        return [int(np.searchsorted(e, t0)), int(np.searchsorted(e, t1))]
-
-    def ns(t: float) -> int:
-        return host_epoch_ns + int(round(t * 1e9))
-
-    truth.update(
-        {
-            "simulator_version": SIM_VERSION,
-            "seed": cfg.seed,
-            "config": {
-                **cfg.__dict__,
-                "faults": list(cfg.faults),
-                "resolution": list(cfg.resolution),
-            },
-            "host_epoch_ns": host_epoch_ns,
-            "T_universe_world": _as_list(rig.T_universe_world),
-            "T_world_table": _as_list(rig.T_world_table),
-            "frame_ranges": "[start, end) indices into the video (= timestamps file rows)",
-            "clips": [
-                {
-                    "task_id": c.task_id,
-                    "instruction": c.instruction,
-                    "t_start_ns": ns(c.t_start_s),
-                    "t_end_ns": ns(c.t_end_s),
-                    "frames": {
-                        f"{s}_camera": frame_range(s, c.t_start_s, c.t_end_s) for s in frames
-                    },
-                }
-                for c in script.clips
-            ],
-            "steps": [
-                {
-                    "clip": s.clip_index,
-                    "primitive": s.primitive,
-                    "hand": s.hand,
-                    "object": s.object,
-                    "t_start_ns": ns(s.t_start_s),
-                    "t_end_ns": ns(s.t_end_s),
-                    "frames": {
-                        f"{side}_camera": frame_range(side, s.t_start_s, s.t_end_s)
-                        for side in frames
-                    },
-                }
-                for s in script.steps
-            ],
-            "events": [{"host_time_ns": ns(t), "event": e} for t, e in script.events],
-        }
-    )
-    _write_json(gt / "truth.json", truth)
