@@ -337,7 +337,9 @@ class _Semantic:
                 else:
                     first_role[role] = i
             ext = tr.get("extrinsics")
-            if role in _GRIPPER_ROLE_SIDE and "extrinsics" not in tr:
+            # A calibration recording is what the extrinsics are computed from.
+            calibrating = self.doc.get("purpose") == "calibration"
+            if role in _GRIPPER_ROLE_SIDE and "extrinsics" not in tr and not calibrating:
                 self.add(
                     ["trackers", i, "extrinsics"],
                     f"a tracker with role {role!r} needs extrinsics "

@@ -626,3 +626,41 @@ def test_random_damage_never_raises(edits):
             node[path[-1]] = value
     problems = validate_session_json(doc, "session.json", None)
     assert all(isinstance(p, Problem) for p in problems)
+
+
+# --------------------------------------------------------------------------------------------
+# Purpose: a calibration recording has no extrinsics yet
+
+
+def test_calibration_recording_needs_no_extrinsics(valid_session_dir, valid_session_doc):
+    doc = valid_session_doc
+    doc["purpose"] = "calibration"
+    for tr in doc["trackers"]:
+        tr.pop("extrinsics", None)
+    assert check(doc) == []
+    write_doc(valid_session_dir, doc)
+    assert validate_session_dir(valid_session_dir) == []
+    assert load_session(valid_session_dir)["purpose"] == "calibration"
+
+
+@pytest.mark.parametrize("purpose", [None, "demonstration"])
+def test_demonstration_still_needs_extrinsics(valid_session_doc, purpose):
+    doc = valid_session_doc
+    if purpose is not None:
+        doc["purpose"] = purpose
+    assert check(doc) == []
+    del doc["trackers"][0]["extrinsics"]
+    find(check(doc), "$.trackers[0].extrinsics", "extrinsics", "role 'right_gripper' needs")
+
+
+def test_calibration_recording_extrinsics_are_still_checked(valid_session_doc):
+    doc = valid_session_doc
+    doc["purpose"] = "calibration"
+    doc["trackers"][0]["extrinsics"]["calibration_hash"] = "sha256:" + "0" * 64
+    find(check(doc), "$.trackers[0].extrinsics.calibration_hash", "calibration_hash", "match")
+
+
+def test_unknown_purpose(valid_session_doc):
+    valid_session_doc["purpose"] = "practice"
+    p = find(check(valid_session_doc), "$.purpose", "purpose", '"practice" is not one of')
+    assert '"calibration"' in p.message

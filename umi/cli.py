@@ -157,12 +157,56 @@ def _not_implemented(stage: str, issue: str):
     return command
 
 
+@app.command()
+def ingest(
+    sessions: Annotated[
+        list[Path], typer.Argument(help="Raw session folders, or folders of sessions.")
+    ],
+    out_dir: Annotated[Path, typer.Option("-o", "--out", help="Output folder for episodes.")],
+    jobs: Annotated[int, typer.Option(min=1, help="Sessions processed in parallel.")] = 1,
+    image_codec: Annotated[
+        str,
+        typer.Option(help="video: H.264 passed through as CompressedVideo; jpeg: CompressedImage."),
+    ] = "video",
+    offset_ms: Annotated[
+        float | None,
+        typer.Option(help="Camera-to-tracker clock offset; overrides estimate and session.json."),
+    ] = None,
+) -> None:
+    """Fuse the wrist-camera frames and VIVE tracker poses of sessions into MCAP episodes.
+
+    Writes OUT/<session>_epNNNN.mcap (format v1), OUT/episodes.parquet (one QC row per episode),
+    OUT/sessions.parquet (the frame account of each session) and OUT/quarantine/<session>.json for
+    sessions that could not be used. Unchanged sessions are skipped on a re-run. Exits 1 when any
+    session was quarantined, 2 when the output cannot be written.
+    """
+    from umi.ingest_report import print_outcome, print_summary
+    from umi_ingest.run import OutputError, find_sessions, ingest_many
+    from umi_ingest.session_ingest import IngestOptions
+
+    if image_codec not in ("video", "jpeg"):
+        _fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
+    sources = find_sessions(sessions)
+    options = IngestOptions(image_codec=image_codec, offset_ms=offset_ms)
+    try:
+        with progress_bar(console) as bar:
+            outcomes = ingest_many(
+                sources,
+                out_dir,
+                options,
+                jobs=jobs,
+                progress=lambda src, name, done, total: bar(
+                    f"{Path(src).name} {name}", done, total
+                ),
+                on_done=lambda o: print_outcome(console, o),
+            )
+    except OutputError as exc:
+        _fail(str(exc))
+    print_summary(out_console=out, outcomes=outcomes, out_dir=out_dir)
+    raise typer.Exit(1 if any(o.status == "quarantined" for o in outcomes) else 0)
+
+
 for _stage, _summary, _issue in (
-    (
-        "ingest",
-        "Fuse camera frames and VIVE tracker poses of sessions into MCAP episodes.",
-        "issue 3",
-    ),
     ("annotate", "Task clips, steps and language augmentation for episodes.", "issue 4"),
     ("shard", "Write RDT2-layout WebDataset shards with statistics and a manifest.", "issue 5"),
     ("tokenizer", "Train, evaluate, encode and export the RVQ action tokenizer.", "issue 6"),

@@ -34,6 +34,9 @@ __all__ = [
     "SOURCE_ENCODER",
     "DEFAULT_ROI",
     "DEFAULT_MAX_DETECT_WIDTH_PX",
+    "DEFAULT_MIN_TAG_PX",
+    "REFINE_METHODS",
+    "refine_corners_by_edges",
     "MIN_DETECTION_RATE",
     "TagWidthMeter",
     "GripperWidths",
@@ -49,10 +52,16 @@ SOURCE_ENCODER = int(GripperState.SOURCE_ENCODER)
 # camera's view. Half the image leaves room for other mounts and lenses; a miss falls back to
 # the full frame.
 DEFAULT_ROI = (0.0, 0.5, 1.0, 1.0)
-# Detection runs on the ROI downscaled to at most this width; corners are then refined on the
-# full-resolution image, which keeps sub-millimetre widths (tests/test_width.py measures it).
+# Until the tags have been seen, detection runs on the ROI halved down to about this width.
 DEFAULT_MAX_DETECT_WIDTH_PX = 720
+# Once seen, detection runs as small as keeps the tags at least this wide: well above what ArUco
+# needs to read a 4x4 code; tests/test_width.py checks the widths against full resolution.
+DEFAULT_MIN_TAG_PX = 32
 MIN_DETECTION_RATE = 0.9  # UMI warns below this
+REFINE_METHODS = ("edges", "subpix", "none")
+# Below this many pixels per marker cell the edge search window (0.4 cells) is too narrow to be
+# trusted, and corners are refined by cornerSubPix instead.
+MIN_EDGE_CELL_PX = 4.0
 # A tag distance this far outside the calibrated range is a misdetection, not a width.
 DEFAULT_GATE_M = 0.01
 
@@ -62,13 +71,21 @@ class TagWidthMeter:
 
     ``intrinsics``: the camera's ``session.json`` intrinsics (``fx fy cx cy``, ``distortion_model``
     ``none`` / ``plumb_bob`` / ``fisheye``, ``distortion``). ``tag_ids``: the two finger tag ids.
-    ``width_calibration``: the gripper's, when known; it only gates implausible distances here
+    ``width_calibration``: the gripper's, when known; here it only gates implausible distances
     (more than ``gate_m`` outside its range), the width itself comes from
     :func:`widths_from_distances`. ``dictionary``: a ``cv2.aruco.DICT_*`` id or a
-    ``cv2.aruco.Dictionary``. ``roi``: fractions ``(x0, y0, x1, y1)`` of the image searched first, or
-    None for the full frame; ``full_frame_fallback`` searches the whole image when the ROI does not
-    hold both tags. ``max_detect_width_px``: the ROI is downscaled to at most this width for
-    detection (None: never); corners are refined on the full-resolution image either way.
+    ``cv2.aruco.Dictionary``.
+
+    Speed: detection runs on ``roi`` (fractions ``(x0, y0, x1, y1)`` of the image, None for the
+    whole frame), and on the whole frame only when the ROI lacks one of the tags
+    (``full_frame_fallback``). It also runs on the image halved ``k`` times: until both tags have
+    been seen, to at most about ``max_detect_width_px`` wide; then as often as keeps the smaller
+    tag at least ``min_tag_px`` pixels wide (finger tags are rigid in the camera, so their size
+    hardly changes; at 1440x1080 the simulator's 154 px tags are found at a quarter of the
+    resolution). Accuracy does not depend on that scale: corners are always refined on the
+    full-resolution image (``refine``: ``"edges"``, see :func:`refine_corners_by_edges`;
+    ``"subpix"``, ``cv2.cornerSubPix``; ``"none"``). The detector is stateful only through that
+    scale (``tag_side_px``).
     """
 
     def __init__(
@@ -82,9 +99,14 @@ class TagWidthMeter:
         roi: tuple[float, float, float, float] | None = DEFAULT_ROI,
         full_frame_fallback: bool = True,
         max_detect_width_px: int | None = DEFAULT_MAX_DETECT_WIDTH_PX,
+        min_tag_px: float | None = DEFAULT_MIN_TAG_PX,
         gate_m: float = DEFAULT_GATE_M,
+        refine: str = "edges",
         detector_parameters: cv2.aruco.DetectorParameters | None = None,
     ):
+        if refine not in REFINE_METHODS:
+            raise ValueError(f"refine must be one of {REFINE_METHODS}, got {refine!r}")
+        self.refine = refine
         if len(tag_ids) != 2 or tag_ids[0] == tag_ids[1]:
             raise ValueError(f"tag_ids must be two different ids, got {list(tag_ids)}")
         self.tag_ids = (int(tag_ids[0]), int(tag_ids[1]))
@@ -113,10 +135,15 @@ class TagWidthMeter:
         self.roi = roi
         self.full_frame_fallback = full_frame_fallback
         self.max_detect_width_px = max_detect_width_px
+        self.min_tag_px = min_tag_px
+        self.tag_side_px: float | None = None  # smaller tag's side, full resolution, last seen
         self.gate = None
         if width_calibration is not None:
             lo, hi = sorted(
-                (width_calibration["tag_distance_at_min_m"], width_calibration["tag_distance_at_max_m"])
+                (
+                    width_calibration["tag_distance_at_min_m"],
+                    width_calibration["tag_distance_at_max_m"],
+                )
             )
             self.gate = (lo - gate_m, hi + gate_m)
         if isinstance(dictionary, int):
@@ -126,6 +153,7 @@ class TagWidthMeter:
             # Sub-pixel corners on the detection image; full-resolution refinement follows.
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        self._cells = int(dictionary.markerSize) + 2 * int(params.markerBorderBits)
         h = 0.5 * self.tag_size_m
         # IPPE_SQUARE's required order, which is ArUco's corner order (TL, TR, BR, BL).
         self._object_points = np.array(
@@ -135,75 +163,94 @@ class TagWidthMeter:
     # --- detection ------------------------------------------------------------------------
 
     def detect(self, gray: np.ndarray) -> dict[int, np.ndarray]:
-        """All markers found, as ``{id: (4, 2) float corners}`` in full-image pixels.
+        """All markers found, as ``{id: (4, 2) float corners}`` in full-image pixels, refined.
 
         Searches the ROI first and, when it lacks one of this gripper's tags, the full frame.
         """
         if gray.ndim != 2 or gray.dtype != np.uint8:
-            raise ValueError(f"expected an 8-bit grayscale (H, W) image, got {gray.dtype} {gray.shape}")
+            raise ValueError(
+                f"expected an 8-bit grayscale (H, W) image, got {gray.dtype} {gray.shape}"
+            )
+        if gray.shape != (self.height, self.width):
+            # Intrinsics only hold at the resolution they were calibrated at.
+            raise ValueError(
+                f"image is {gray.shape[1]}x{gray.shape[0]}, the intrinsics are for "
+                f"{self.width}x{self.height}"
+            )
         found = self._detect_in(gray, self._roi_box(gray.shape))
         if self.full_frame_fallback and self.roi is not None:
             if not all(t in found for t in self.tag_ids):
-                full = self._detect_in(gray, (0, 0, gray.shape[1], gray.shape[0]))
-                found = {**found, **full}
-        return found
+                found = {**found, **self._detect_in(gray, (0, 0, gray.shape[1], gray.shape[0]))}
+        return {i: self._refine(gray, c) for i, c in found.items()}
 
-    def _roi_box(self, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-        h, w = shape
+    def _roi_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
+        h, w = shape[:2]
         if self.roi is None:
             return 0, 0, w, h
         x0, y0, x1, y1 = self.roi
         return int(x0 * w), int(y0 * h), int(np.ceil(x1 * w)), int(np.ceil(y1 * h))
 
+    def detection_scale(self, width_px: int) -> float:
+        """The scale detection runs at on an image (or ROI) ``width_px`` wide, now."""
+        return 0.5 ** self._halvings(width_px)
+
+    def _halvings(self, crop_width: int) -> int:
+        """How many times to halve the crop for detection (see the class docstring)."""
+        if self.min_tag_px and self.tag_side_px:
+            if self.tag_side_px < 2 * self.min_tag_px:
+                return 0
+            return int(np.floor(np.log2(self.tag_side_px / self.min_tag_px)))
+        if self.max_detect_width_px and crop_width > self.max_detect_width_px:
+            return int(np.ceil(np.log2(crop_width / self.max_detect_width_px)))
+        return 0
+
     def _detect_in(self, gray: np.ndarray, box: tuple[int, int, int, int]) -> dict[int, np.ndarray]:
+        """Unrefined corners (full-image pixels) from a possibly downscaled crop."""
         x0, y0, x1, y1 = box
+        k = self._halvings(x1 - x0)
+        # Powers of two only: 2x2 box averaging is exact, cheap, and keeps pixel centres aligned.
+        step = 1 << k
+        x1, y1 = x0 + (x1 - x0) // step * step, y0 + (y1 - y0) // step * step
         crop = gray[y0:y1, x0:x1]
-        scale = 1.0
-        if self.max_detect_width_px and crop.shape[1] > self.max_detect_width_px:
-            scale = self.max_detect_width_px / crop.shape[1]
-            small = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        else:
-            small = crop
-        corners, ids, _ = self._detector.detectMarkers(small)
+        for _ in range(k):
+            crop = cv2.resize(
+                crop, (crop.shape[1] // 2, crop.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
+        corners, ids, _ = self._detector.detectMarkers(crop)
         if ids is None:
             return {}
         out = {}
         for c, i in zip(corners, ids.ravel(), strict=True):
-            c = c.reshape(4, 2).astype(np.float64)
-            if scale != 1.0:
-                # INTER_AREA maps full-res u to (u + 0.5) * scale - 0.5.
-                c = (c + 0.5) / scale - 0.5
+            # Downscaled pixel u covers full-resolution pixels step * u .. step * u + step - 1.
+            c = (c.reshape(4, 2).astype(np.float64) + 0.5) * step - 0.5
             out[int(i)] = c + (x0, y0)
-        if scale != 1.0:
-            out = self._refine_full_res(gray, out, scale)
         return out
 
-    def _refine_full_res(
-        self, gray: np.ndarray, corners: dict[int, np.ndarray], scale: float
-    ) -> dict[int, np.ndarray]:
-        """Corners found at low resolution, refined on the full image (only our tags: cheap)."""
-        ours = [i for i in self.tag_ids if i in corners]
-        if not ours:
-            return corners
-        pts = np.concatenate([corners[i] for i in ours]).astype(np.float32).reshape(-1, 1, 2)
-        side = min(float(np.linalg.norm(np.diff(corners[i], axis=0, append=corners[i][:1]), axis=1).min()) for i in ours)
-        # A window well inside one marker cell (a 4x4 marker is 6 cells across) and bigger than
-        # the low-resolution error.
-        win = int(np.clip(side / 12.0, 2.0 / scale, 12))
-        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
-        cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), criteria)
-        refined = pts.reshape(-1, 4, 2).astype(np.float64)
-        return {**corners, **{i: refined[k] for k, i in enumerate(ours)}}
+    def _refine(self, gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        cell_px = _min_side(corners) / self._cells
+        if self.refine == "edges" and cell_px >= MIN_EDGE_CELL_PX:
+            return refine_corners_by_edges(gray, corners, self._cells)
+        if self.refine in ("edges", "subpix"):
+            pts = corners.astype(np.float32).reshape(-1, 1, 2)
+            # Well inside the marker's border cell, so the window sees one corner only.
+            win = int(np.clip(_min_side(corners) / (2.0 * self._cells), 2, 12))
+            criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+            cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), criteria)
+            return pts.reshape(4, 2).astype(np.float64)
+        return corners
 
     # --- geometry -------------------------------------------------------------------------
 
     def tag_centre(self, corners: np.ndarray) -> np.ndarray | None:
         """(3,) centre of a tag in the camera frame (metres) from its (4, 2) pixel corners."""
         img = np.asarray(corners, dtype=np.float64).reshape(4, 1, 2)
-        K, D = self.K, self.D
+        # Undistort first (to ideal pinhole pixels) and solve without distortion: the same path
+        # for both models, and tighter than solvePnP's own few undistortion iterations.
         if self.distortion_model == "fisheye":
-            img = cv2.fisheye.undistortPoints(img, K, D, P=K)
-            D = np.zeros(5)
+            img = cv2.fisheye.undistortPoints(img, self.K, self.D, P=self.K)
+        elif self.distortion_model == "plumb_bob":
+            img = _undistort_plumb_bob(img, self.K, self.D)
+        K, D = self.K, np.zeros(5)
         ok, _, tvec = cv2.solvePnP(self._object_points, img, K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
         if not ok or not np.isfinite(tvec).all() or tvec[2, 0] <= 0:
             return None
@@ -219,6 +266,7 @@ class TagWidthMeter:
         ids = tuple(sorted(found))
         if not all(t in found for t in self.tag_ids):
             return float("nan"), ids
+        self.tag_side_px = min(_min_side(found[t]) for t in self.tag_ids)
         a, b = (self.tag_centre(found[t]) for t in self.tag_ids)
         if a is None or b is None:
             return float("nan"), ids
@@ -226,6 +274,15 @@ class TagWidthMeter:
         if self.gate is not None and not self.gate[0] <= distance <= self.gate[1]:
             return float("nan"), ids
         return distance, ids
+
+
+def _undistort_plumb_bob(points: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Ideal pinhole pixels of distorted ones, iterated to convergence (OpenCV's default stops
+    after 5 iterations, microns off at 8 cm towards a wide lens's corners)."""
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
+        return cv2.undistortPointsIter(points, K, D, None, K, criteria)
+    return cv2.undistortPoints(points, K, D, None, None, K, criteria=criteria)
 
 
 # --- widths over time ---------------------------------------------------------------------------
@@ -253,8 +310,8 @@ class GripperWidths:
     """Per-frame widths; unpacks as ``(width_m, valid, gap_ms, source)``.
 
     ``source`` is ``umi.GripperState.Source`` (finger tags 1, encoder 2), one value for all
-    frames. ``detection_rate``: the fraction of frames measured (tags) or with an encoder sample
-    within a frame period (encoder). ``warnings``: human-readable notes for the ingest log.
+    frames. ``detection_rate``: the fraction of frames measured (tags), or whose encoder samples
+    on both sides are within a frame period (encoder). ``warnings``: notes for the ingest log.
     """
 
     width_m: np.ndarray  # float64 (N,), NaN where not valid
@@ -328,7 +385,9 @@ def widths_from_distances(
         )
     if cal is None or cal.distance_at_max_m == cal.distance_at_min_m:
         nan = np.full(n, np.nan)
-        return GripperWidths(nan, np.zeros(n, bool), nan.copy(), SOURCE_FINGER_TAGS, rate, cal, warnings)
+        return GripperWidths(
+            nan, np.zeros(n, bool), nan.copy(), SOURCE_FINGER_TAGS, rate, cal, warnings
+        )
     width = np.clip(cal(d[measured]), lo, hi)
     w, valid, gap = _bridge(t[measured], width, t, _ns(max_bridge_s))
     return GripperWidths(w, valid, gap, SOURCE_FINGER_TAGS, rate, cal, warnings)
@@ -349,7 +408,9 @@ def widths_from_encoder(
     keep = np.isfinite(ws)
     ts, ws = ts[keep], ws[keep]
     ts, inverse = np.unique(ts, return_inverse=True)
-    ws = np.bincount(inverse, weights=ws, minlength=len(ts)) / np.bincount(inverse, minlength=len(ts))
+    ws = np.bincount(inverse, weights=ws, minlength=len(ts)) / np.bincount(
+        inverse, minlength=len(ts)
+    )
     if width_range_m is not None:
         ws = np.clip(ws, float(width_range_m[0]), float(width_range_m[1]))
     t = _times(query_t_ns)
@@ -404,3 +465,104 @@ def _bridge(
     gap[any_side] = np.maximum(dt_prev, dt_next)[any_side] / 1e6
     gap[exact] = 0.0
     return value, exact | bridged, gap
+
+
+# --- corner refinement ----------------------------------------------------------------------
+
+
+def _min_side(corners: np.ndarray) -> float:
+    return float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+
+
+def refine_corners_by_edges(
+    gray: np.ndarray, corners: np.ndarray, cells: int, passes: int = 2
+) -> np.ndarray:
+    """(4, 2) marker corners as the intersections of its four outer edges, fitted on ``gray``.
+
+    Why not ``cornerSubPix``: at an L-shaped corner (a dark square on a light margin) it drifts
+    with blur, which scales the whole marker and so its estimated depth (0.4 mm of width on the
+    simulator's 480x360 frames); an edge located by the centroid of the intensity gradient across
+    it does not move with a symmetric blur. Edge points are sampled along the middle 60 % of each
+    side, within 0.4 cells of the current edge (so the marker's inner bits stay out of view), and
+    fitted by total least squares twice, the second time without the points far off the first
+    line. A second pass, from the first's corners, runs when the first moved them by more than a
+    quarter of the window (small markers, or a start found at low resolution). Returns
+    ``corners`` unchanged when an edge cannot be found or the result moves too far to be a
+    refinement (``cells``: marker side in cells, border included).
+    """
+    start = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    c, limit = start, 2.0
+    for _ in range(passes):
+        refined, reach = _edge_pass(gray, c, cells)
+        if refined is None:
+            break
+        limit = max(limit, reach)
+        moved = float(np.abs(refined - c).max())
+        c = refined
+        if moved < 0.25 * reach:  # the window was centred closely enough on the edge
+            break
+    if np.abs(c - start).max() > limit:
+        return start
+    return c
+
+
+def _edge_pass(gray: np.ndarray, c: np.ndarray, cells: int) -> tuple[np.ndarray | None, float]:
+    """One refinement pass: the new corners (None when an edge is not found) and the reach."""
+    sides = c[[1, 2, 3, 0]] - c
+    length = np.hypot(sides[:, 0], sides[:, 1])
+    shortest = float(length.min())
+    if shortest < 4:
+        return None, 0.0
+    reach = min(max(0.4 * shortest / cells, 1.0), 6.0)
+    m = int(min(max(shortest / 4, 6), 24))
+    along = np.linspace(0.2, 0.8, m)
+    across = np.arange(-reach, reach + 1e-9, 0.5)
+    normal = sides[:, ::-1] * (-1.0, 1.0) / length[:, None]
+    base = (c[:, None, :] + along[:, None] * sides[:, None, :]).reshape(-1, 2)  # (4m, 2)
+    normals = np.repeat(normal, m, axis=0)
+    xy = (base[:, None, :] + across[:, None] * normals[:, None, :]).astype(np.float32)
+    profile = cv2.remap(
+        gray, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+    )
+    grad = np.diff(profile.astype(np.float64), axis=1)
+    grad *= np.sign(grad.sum(axis=1, keepdims=True))  # either polarity (inverted markers)
+    # Dropping weak gradients keeps noise from pulling the centroid to the window's middle.
+    weight = grad * (grad > 0.25 * grad.max(axis=1, keepdims=True))
+    total = weight.sum(axis=1)
+    ok = total > 0
+    offset = (weight @ (across[1:] - 0.25)) / np.where(ok, total, 1.0)
+    points = (base + offset[:, None] * normals).reshape(4, m, 2)
+    ok = ok.reshape(4, m)
+    if (ok.sum(axis=1) < m // 2).any():
+        return None, reach
+    lines = _fit_lines(points, ok)
+    r = np.abs(np.einsum("sk,smk->sm", lines[:, :2], points) + lines[:, 2:])
+    rms = np.sqrt((r**2 * ok).sum(axis=1, keepdims=True) / ok.sum(axis=1, keepdims=True))
+    keep = ok & (r <= np.maximum(2.5 * rms, 0.3))
+    if (keep.sum(axis=1) < m // 2).any():
+        return None, reach
+    lines = _fit_lines(points, keep)
+    # Corner k is where side k - 1 meets side k: the cross product of the two lines.
+    a, b = lines[[3, 0, 1, 2]], lines
+    w = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    if (np.abs(w) < 1e-9).any():
+        return None, reach
+    out = np.stack(
+        [a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]], 1
+    )
+    out /= w[:, None]
+    if not np.isfinite(out).all():
+        return None, reach
+    return out, reach
+
+
+def _fit_lines(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(S, 3) total-least-squares lines ``a x + b y + c = 0`` (unit normal) through masked points."""
+    w = mask.astype(np.float64)
+    mean = np.einsum("sm,smk->sk", w, points) / w.sum(axis=1, keepdims=True)
+    d = points - mean[:, None, :]
+    dx, dy = d[..., 0], d[..., 1]
+    sxx, syy, sxy = (w * dx * dx).sum(1), (w * dy * dy).sum(1), (w * dx * dy).sum(1)
+    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
+    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
+    return np.concatenate([normal, -(normal * mean).sum(axis=1, keepdims=True)], axis=1)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from schemas.charuco import CharucoSpec
+
 __all__ = ["COLOURS", "SceneObject", "Scene"]
 
 # RGB. Saturated enough to stay distinguishable under the renderer's gain and shading.
@@ -110,6 +112,10 @@ class Scene:
     # Mip levels of ``texture`` (level 0 is ``texture``): the renderer samples the level whose
     # texels are about one image pixel, so distant views neither alias nor shimmer in optical flow.
     texture_levels: list[np.ndarray] = field(repr=False, default_factory=list)
+    # A calibration board printed on paper and lying on the table, when generated with one; its
+    # pose ``T_world_board`` follows the board frame of :mod:`schemas.charuco`.
+    board: CharucoSpec | None = None
+    T_world_board: np.ndarray | None = None
 
     @classmethod
     def generate(
@@ -119,6 +125,8 @@ class Scene:
         *,
         table_size_m: tuple[float, float] = (1.2, 0.8),
         texel_m: float = 0.0005,
+        board: CharucoSpec | None = None,
+        board_centre_m: tuple[float, float] = (0.0, 0.08),
     ) -> Scene:
         """A deterministic scene: same ``seed`` and ``objects`` give the same bytes.
 
@@ -126,6 +134,11 @@ class Scene:
         a kind word the shape (discs for cups, bowls, cans...; rectangles for boxes, cloths,
         sponges... and anything unknown). Duplicate names get ``"#2"``, ``"#3"``... in
         ``object_positions``.
+
+        ``board``: also print this ChArUco board, axis-aligned, centred at ``board_centre_m``
+        (x, y on the table top) on top of the objects; its square size must be a whole number of
+        texels so that its corners lie exactly where ``T_world_board`` says. Without a board the
+        scene is the same, byte for byte, as before boards existed.
         """
         rng = np.random.default_rng(seed)
         cols = round(table_size_m[0] / texel_m)
@@ -134,6 +147,9 @@ class Scene:
         placed = _place_objects(rng, objects, table_size_m)
         for obj in placed:
             _draw_object(texture, obj, rng, table_size_m, texel_m)
+        T_world_board = None
+        if board is not None:  # draws without the rng: the rest of the scene stays as it was
+            T_world_board = _draw_board(texture, board, board_centre_m, table_size_m, texel_m)
         # Shading noise over everything, objects included, so that no region is perfectly flat.
         _modulate(texture, rng, texel_m)
         _draw_rim(texture, texel_m)
@@ -150,6 +166,8 @@ class Scene:
             objects=placed,
             object_positions=positions,
             texture_levels=levels,
+            board=board,
+            T_world_board=T_world_board,
         )
 
     def H_world_texel(self, level: int = 0) -> np.ndarray:
@@ -340,6 +358,43 @@ def _draw_rim(img: np.ndarray, texel_m: float) -> None:
     cv2.rectangle(img, (0, 0), (cols - 1, rows - 1), (70, 45, 28), 2 * band)
     bevel = max(1, int(0.002 / texel_m))
     cv2.rectangle(img, (band, band), (cols - 1 - band, rows - 1 - band), (215, 185, 150), bevel)
+
+
+# --- calibration board -------------------------------------------------------------------------
+
+_BOARD_MARGIN_M = 0.010  # white paper around the squares, so the outer black squares have an edge
+_INK, _PAPER = 28, 232  # printed black and white, as the finger tags
+
+
+def _draw_board(
+    img: np.ndarray,
+    spec: CharucoSpec,
+    centre_m: tuple[float, float],
+    table_size_m: tuple[float, float],
+    texel_m: float,
+) -> np.ndarray:
+    """Print ``spec`` into the texture at one texel per board pixel; return ``T_world_board``."""
+    px = spec.square_m / texel_m
+    if abs(px - round(px)) > 1e-6:
+        raise ValueError(
+            f"board square {spec.square_m} m is not a whole number of {texel_m} m texels"
+        )
+    px, margin = int(round(px)), int(round(_BOARD_MARGIN_M / texel_m))
+    paper = np.where(spec.image(px, margin) > 127, _PAPER, _INK).astype(np.uint8)
+    rows, cols = img.shape[:2]
+    # Texel (col, row) has its centre at x = (col + 0.5) * t - sx / 2: the squared area's corner
+    # goes on a texel edge, so the board frame's origin is exactly at c0 * t - sx / 2.
+    c0 = int(round((centre_m[0] + 0.5 * table_size_m[0]) / texel_m - 0.5 * spec.squares_x * px))
+    r0 = int(round((0.5 * table_size_m[1] - centre_m[1]) / texel_m - 0.5 * spec.squares_y * px))
+    top, left = r0 - margin, c0 - margin
+    if top < 0 or left < 0 or top + paper.shape[0] > rows or left + paper.shape[1] > cols:
+        raise ValueError(f"board centred at {centre_m} does not fit on the table")
+    img[top : top + paper.shape[0], left : left + paper.shape[1]] = paper[..., None]
+    # Board x runs with texture columns (world +x), board y with rows (world -y), so z = -z.
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[0, 3] = c0 * texel_m - 0.5 * table_size_m[0]
+    T[1, 3] = 0.5 * table_size_m[1] - r0 * texel_m
+    return T
 
 
 # --- objects ------------------------------------------------------------------------------------

@@ -11,6 +11,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -39,6 +40,7 @@ TAG_IDS = {"right": (0, 1), "left": (6, 7)}
 TAG_SIZE_M = 0.016
 
 Progress = Callable[[str, int, int], None]
+_Result = TypeVar("_Result")
 
 
 @dataclass(frozen=True)
@@ -66,31 +68,51 @@ def simulate(out_dir: Path, config: SimConfig, progress: Progress | None = None)
     """Write a session into ``out_dir`` (created; must not exist or be empty), atomically."""
     check_faults(config.faults)
     out_dir = Path(out_dir)
+    result = build_atomically(
+        out_dir, lambda tmp: _simulate_into(tmp, config, progress or (lambda *_: None))
+    )
+    return SimResult(**{**result.__dict__, "session_dir": out_dir})
+
+
+def build_atomically(out_dir: Path, build: Callable[[Path], _Result]) -> _Result:
+    """Run ``build`` on a temporary sibling folder, then rename it to ``out_dir`` (which must not
+    exist or be empty): a crash leaves no half-written session behind."""
     if out_dir.exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir}: not empty; choose a new folder or remove it first")
     tmp = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        result = _simulate_into(tmp, config, progress or (lambda *_: None))
+        result = build(tmp)
         if out_dir.exists():
             out_dir.rmdir()
         tmp.rename(out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return SimResult(**{**result.__dict__, "session_dir": out_dir})
+    return result
 
 
-def _rngs(seed: int, names: list[str]) -> dict[str, np.random.Generator]:
-    children = np.random.SeedSequence(seed).spawn(len(names))
-    return {name: np.random.default_rng(child) for name, child in zip(names, children, strict=True)}
+RNG_NAMES = ("scene", "rig", "task", "right", "left", "trk_r", "trk_l", "trk_ref", "meta")
+
+
+def session_rngs(seed: int) -> dict[str, np.random.Generator]:
+    """One generator per component (``RNG_NAMES``), split from ``seed``.
+
+    Any recording simulated with the same seed gets the same ``make_rig(rngs["rig"])``: the same
+    serials and mounts, so a calibration recording and a session share one rig.
+    """
+    children = np.random.SeedSequence(seed).spawn(len(RNG_NAMES))
+    return {n: np.random.default_rng(c) for n, c in zip(RNG_NAMES, children, strict=True)}
+
+
+def session_epoch_ns(seed: int) -> int:
+    """Host clock at the start of the session simulated with ``seed``."""
+    return (1_765_000_000 + 86_400 * (seed % 3650)) * 1_000_000_000
 
 
 def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
-    rng = _rngs(
-        cfg.seed, ["scene", "rig", "task", "right", "left", "trk_r", "trk_l", "trk_ref", "meta"]
-    )
+    rng = session_rngs(cfg.seed)
     task_ids = sorted(BRIEFS)
     brief = BRIEFS[cfg.task_id or task_ids[cfg.seed % len(task_ids)]]
     scene = Scene.generate(cfg.seed, list(brief.objects))
@@ -103,42 +125,25 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
         truth["faults"].append(
             {"name": "stuck_gripper", "t_start_s": 0.0, "t_end_s": duration_s, "gripper": "right"}
         )
-    host_epoch_ns = (1_765_000_000 + 86_400 * (cfg.seed % 3650)) * 1_000_000_000
+    epoch_ns = session_epoch_ns(cfg.seed)
     width, height = cfg.resolution
     intrinsics = default_intrinsics(width, height)
 
     frames: dict[str, FrameTimes] = {}
     for side in ("right", "left"):
         r = rng[side]
-        latency_ms = cfg.offset_ms if cfg.offset_ms is not None else rng["meta"].uniform(20, 60)
-        clock = CameraClock(
-            latency_ns=int(
-                round((latency_ms + (0.0 if side == "right" else r.uniform(-3, 3))) * 1e6)
-            ),
-            device_epoch_ns=int(r.integers(10**12, 10**15)),
-            drift_ppm=float(r.uniform(-40, 40)),
-            jitter_ns=800_000.0,
-            drop_probability=0.003,
-        )
-        ft = frame_times(duration_s, FPS, clock, host_epoch_ns, int(r.integers(0, 10**6)), r)
+        ft = camera_frame_times(side, duration_s, epoch_ns, cfg, r, rng["meta"], truth)
         frames[side] = ft
-        truth["clock"][f"{side}_camera"] = {
-            "offset_ns": clock.latency_ns,
-            "offset_ms": clock.latency_ns / 1e6,
-            "device_epoch_ns": clock.device_epoch_ns,
-            "drift_ppm": clock.drift_ppm,
-            "meaning": "t_exposure_host_ns = host_time_ns - offset_ns (mean; transfer jitter on top)",
-        }
-        _write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, r, progress)
+        write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, r, progress)
 
-    tracker_logs = _write_trackers(root, script, rig, duration_s, host_epoch_ns, cfg, truth, rng)
-    events = [(host_epoch_ns + int(t * 1e9), name) for t, name in script.events]
+    tracker_logs = write_trackers(root, script, rig, duration_s, epoch_ns, cfg, truth, rng)
+    events = [(epoch_ns + int(t * 1e9), name) for t, name in script.events]
     write_events_csv(root / "events.csv", [e[0] for e in events], [e[1] for e in events])
 
-    doc = _session_json(cfg, brief, rig, intrinsics, host_epoch_ns)
+    doc = _session_json(cfg, brief, rig, intrinsics, epoch_ns)
     write_json(root / "session.json", doc)
     damage_files(root, cfg, doc, rig, truth, rng["meta"])
-    write_truth(root / "ground_truth", cfg, script, frames, rig, host_epoch_ns, truth, tracker_logs)
+    write_truth(root / "ground_truth", cfg, script, frames, rig, epoch_ns, truth, tracker_logs)
     return SimResult(
         session_dir=root,
         n_frames={s: len(f.frame_counter) for s, f in frames.items()},
@@ -150,6 +155,38 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
     )
 
 
+def camera_frame_times(
+    side: str,
+    duration_s: float,
+    epoch_ns: int,
+    cfg: SimConfig,
+    rng: np.random.Generator,
+    meta_rng: np.random.Generator,
+    truth: dict,
+) -> FrameTimes:
+    """One camera's clock and frame times (recorded in ``truth["clock"]``); 20-60 ms latency
+    drawn from ``meta_rng`` unless ``cfg.offset_ms``; the left camera's differs by up to 3 ms."""
+    latency_ms = cfg.offset_ms if cfg.offset_ms is not None else meta_rng.uniform(20, 60)
+    clock = CameraClock(
+        latency_ns=int(
+            round((latency_ms + (0.0 if side == "right" else rng.uniform(-3, 3))) * 1e6)
+        ),
+        device_epoch_ns=int(rng.integers(10**12, 10**15)),
+        drift_ppm=float(rng.uniform(-40, 40)),
+        jitter_ns=800_000.0,
+        drop_probability=0.003,
+    )
+    ft = frame_times(duration_s, FPS, clock, epoch_ns, int(rng.integers(0, 10**6)), rng)
+    truth["clock"][f"{side}_camera"] = {
+        "offset_ns": clock.latency_ns,
+        "offset_ms": clock.latency_ns / 1e6,
+        "device_epoch_ns": clock.device_epoch_ns,
+        "drift_ppm": clock.drift_ppm,
+        "meaning": "t_exposure_host_ns = host_time_ns - offset_ns (mean; transfer jitter on top)",
+    }
+    return ft
+
+
 def _fault_span(cfg: SimConfig, name: str, t_mid_s: float, length_s: float, truth: dict, **info):
     """The (start, end) seconds of an injected fault, recorded in the truth; None when not injected."""
     if name not in cfg.faults:
@@ -159,7 +196,8 @@ def _fault_span(cfg: SimConfig, name: str, t_mid_s: float, length_s: float, trut
     return span
 
 
-def _write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, rng, progress):
+def write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, rng, progress):
+    """Render and encode one camera's video and write its timestamps; poses from ``script``."""
     traj = script.right if side == "right" else script.left
     T_table_tcp, width_m = traj.sample(ft.exposure_s)
     T_world_tcp = rig.T_world_table @ T_table_tcp
@@ -226,7 +264,8 @@ def _write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, rn
     }
 
 
-def _write_trackers(root, script: Script, rig: Rig, duration_s, host_epoch_ns, cfg, truth, rng):
+def write_trackers(root, script: Script, rig: Rig, duration_s, host_epoch_ns, cfg, truth, rng):
+    """Write the three tracker logs (grippers from ``script``, the static reference); return them."""
     (root / "trackers").mkdir()
     noise = TrackerNoise()
     logs: dict[str, TrackerLog] = {}
@@ -323,65 +362,56 @@ def _tracker_faults(
         log.kind[:] = FAULT
 
 
-def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, host_epoch_ns: int) -> dict:
-    cameras, trackers, grippers = [], [], []
+def camera_entry(side: str, rig: Rig, intrinsics) -> dict:
+    """The session.json ``cameras[]`` entry of one simulated wrist camera."""
+    return {
+        "name": f"{side}_camera",
+        "serial": rig.camera_serials[side],
+        "side": side,
+        "model": "Hikrobot MV-CS016-10UC (simulated)",
+        "fps_nominal": float(FPS),
+        "exposure_s": 0.02,
+        "intrinsics": {
+            "width": intrinsics.width,
+            "height": intrinsics.height,
+            "fx": intrinsics.fx,
+            "fy": intrinsics.fy,
+            "cx": intrinsics.cx,
+            "cy": intrinsics.cy,
+            "distortion_model": "none",
+            "distortion": [],
+        },
+        "video_file": f"{side}_camera.mp4",
+        "timestamps_file": f"{side}_camera_timestamps.csv",
+    }
+
+
+def tracker_entries(rig: Rig, with_extrinsics: bool = True) -> list[dict]:
+    """The session.json ``trackers[]``: right and left gripper, then the static reference.
+
+    ``with_extrinsics`` gives the gripper trackers their true extrinsics (what a calibration
+    found); a calibration recording has none yet.
+    """
+    trackers = []
     for side in ("right", "left"):
-        cameras.append(
-            {
-                "name": f"{side}_camera",
-                "serial": rig.camera_serials[side],
-                "side": side,
-                "model": "Hikrobot MV-CS016-10UC (simulated)",
-                "fps_nominal": float(FPS),
-                "exposure_s": 0.02,
-                "intrinsics": {
-                    "width": intrinsics.width,
-                    "height": intrinsics.height,
-                    "fx": intrinsics.fx,
-                    "fy": intrinsics.fy,
-                    "cx": intrinsics.cx,
-                    "cy": intrinsics.cy,
-                    "distortion_model": "none",
-                    "distortion": [],
-                },
-                "video_file": f"{side}_camera.mp4",
-                "timestamps_file": f"{side}_camera_timestamps.csv",
-            }
-        )
-        T_tracker_tcp = rig.T_tracker_tcp(side)
-        T_tracker_camera = rig.T_tracker_camera(side)
         role = f"{side}_gripper"
-        trackers.append(
-            {
-                "serial": rig.tracker_serials[role],
-                "role": role,
-                "pose_log": f"trackers/{rig.tracker_serials[role]}.csv",
-                "pose_format": "openvr_3x4",
-                "extrinsics": {
-                    "T_tracker_tcp": as_list(T_tracker_tcp),
-                    "T_tracker_camera": as_list(T_tracker_camera),
-                    "calibration_hash": calibration_hash(T_tracker_tcp, T_tracker_camera),
-                    "residual_mm": 0.8,
-                    "residual_deg": 0.3,
-                },
+        entry = {
+            "serial": rig.tracker_serials[role],
+            "role": role,
+            "pose_log": f"trackers/{rig.tracker_serials[role]}.csv",
+            "pose_format": "openvr_3x4",
+        }
+        if with_extrinsics:
+            T_tracker_tcp = rig.T_tracker_tcp(side)
+            T_tracker_camera = rig.T_tracker_camera(side)
+            entry["extrinsics"] = {
+                "T_tracker_tcp": as_list(T_tracker_tcp),
+                "T_tracker_camera": as_list(T_tracker_camera),
+                "calibration_hash": calibration_hash(T_tracker_tcp, T_tracker_camera),
+                "residual_mm": 0.8,
+                "residual_deg": 0.3,
             }
-        )
-        offset = 2 * _finger_offset_m()
-        grippers.append(
-            {
-                "side": side,
-                "width_source": "finger_tags",
-                "tag_ids": list(TAG_IDS[side]),
-                "tag_size_m": TAG_SIZE_M,
-                "width_range_m": list(WIDTH_RANGE_M),
-                "width_calibration": {
-                    "tag_distance_at_min_m": WIDTH_RANGE_M[0] + offset,
-                    "tag_distance_at_max_m": WIDTH_RANGE_M[1] + offset,
-                    "width_min_m": WIDTH_RANGE_M[0],
-                    "width_max_m": WIDTH_RANGE_M[1],
-                },
-            }
-        )
+        trackers.append(entry)
     ref = rig.tracker_serials["static_reference"]
     trackers.append(
         {
@@ -391,24 +421,53 @@ def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, host_epoch_ns: in
             "pose_format": "pos_quat",
         }
     )
+    return trackers
+
+
+def gripper_entry(side: str) -> dict:
+    """The session.json ``grippers[]`` entry of one simulated gripper (finger tags)."""
+    offset = 2 * _finger_offset_m()
+    return {
+        "side": side,
+        "width_source": "finger_tags",
+        "tag_ids": list(TAG_IDS[side]),
+        "tag_size_m": TAG_SIZE_M,
+        "width_range_m": list(WIDTH_RANGE_M),
+        "width_calibration": {
+            "tag_distance_at_min_m": WIDTH_RANGE_M[0] + offset,
+            "tag_distance_at_max_m": WIDTH_RANGE_M[1] + offset,
+            "width_min_m": WIDTH_RANGE_M[0],
+            "width_max_m": WIDTH_RANGE_M[1],
+        },
+    }
+
+
+def identity_fields(seed: int, epoch_ns: int) -> dict:
+    """``schema_version``, ``session_id``, ``site``, ``collector_id``, ``recorded_at_utc``."""
     import datetime as _dt
 
-    recorded = _dt.datetime.fromtimestamp(host_epoch_ns // 10**9, tz=_dt.UTC)
+    recorded = _dt.datetime.fromtimestamp(epoch_ns // 10**9, tz=_dt.UTC)
     return {
         "schema_version": versioning.SESSION,
-        "session_id": f"sim-{cfg.seed:06d}",
-        "site": f"sim-home-{cfg.seed % 97:04d}",
-        "collector_id": f"collector-{(cfg.seed * 7919) % 10007:05d}",
+        "session_id": f"sim-{seed:06d}",
+        "site": f"sim-home-{seed % 97:04d}",
+        "collector_id": f"collector-{(seed * 7919) % 10007:05d}",
         "recorded_at_utc": recorded.strftime("%Y-%m-%dT%H:%M:%SZ"),
+    }
+
+
+def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, epoch_ns: int) -> dict:
+    return {
+        **identity_fields(cfg.seed, epoch_ns),
         "task": {
             "task_id": brief.task_id,
             "brief": brief.brief,
             "family": brief.family,
             "objects": list(brief.objects),
         },
-        "cameras": cameras,
-        "trackers": trackers,
-        "grippers": grippers,
+        "cameras": [camera_entry(side, rig, intrinsics) for side in ("right", "left")],
+        "trackers": tracker_entries(rig),
+        "grippers": [gripper_entry(side) for side in ("right", "left")],
         "events_file": "events.csv",
     }
 

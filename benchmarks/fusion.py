@@ -1,0 +1,263 @@
+"""Pose fusion benchmark: interpolation vs a forward Kalman filter vs ours, at camera frame times.
+
+    python benchmarks/fusion.py [--json PATH] [--seed 7] [--minutes 2]
+
+1. Simulates a session (``umi_sim``, the default glitches: outlier bursts, dropouts, duplicated
+   and out-of-order rows) and fuses both gripper trackers three ways, each from the same cleaned
+   samples: ``interp`` (linear + SLERP between trusted samples), ``kf_forward`` (a causal filterpy
+   Kalman filter with the same models and gate), ``ours`` (:func:`umi_ingest.fusion.fuse_tracker`).
+   TCP poses (world frame from the static reference, extrinsics from session.json) are compared
+   with ground truth at the true exposure times, on the frames all three call valid, so the
+   clock-offset estimate is not part of this benchmark.
+2. Runs the fusion on the real libsurvive recordings in ``../shared/fixtures/vive_libsurvive``
+   and counts what it rejected, by reason (skipped with a note when the folder is absent).
+
+Figures: ``pos_rmse_mm`` and ``rot_err_deg`` (RMS geodesic angle) per method; targets: ours <=
+0.5 x interp and <= 0.8 x kf_forward in position RMSE.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from schemas.poses import invert_T  # noqa: E402
+from schemas.raw_logs import read_tracker_log  # noqa: E402
+from umi_ingest.fusion import (  # noqa: E402
+    FusionConfig,
+    Reject,
+    clean_samples,
+    fuse_tracker,
+    world_from_reference,
+)
+from umi_ingest.fusion_baselines import interpolate_poses, kf_forward  # noqa: E402
+from umi_ingest.libsurvive import read_libsurvive  # noqa: E402
+from umi_sim.session import SimConfig, simulate  # noqa: E402
+from umi_sim.trackers import NORMAL, OUTLIER  # noqa: E402
+
+FIXTURES = ROOT.parent / "shared" / "fixtures" / "vive_libsurvive"
+# The handheld tracker with glitches; a still one (noise floor); and an Index controller swung far
+# faster than a gripper moves (~6 m/s, ~2500 deg/s), outside the hand model on purpose.
+REAL = (
+    ("nan_crash_windows.rec.gz", "T20"),
+    ("haagh-tracking.rec.gz", "replay_T20"),
+    ("haagh-tracking.rec.gz", "replay_KN1"),
+)
+METHODS = ("interp", "kf_forward", "ours")
+TARGETS = {"interp": 0.5, "kf_forward": 0.8}
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> np.ndarray:
+    return np.degrees((Rotation.from_matrix(Ra).inv() * Rotation.from_matrix(Rb)).magnitude())
+
+
+def _stats(x: np.ndarray) -> dict:
+    return {
+        "rms": float(np.sqrt(np.mean(x**2))),
+        "median": float(np.median(x)),
+        "p95": float(np.percentile(x, 95)),
+        "max": float(x.max()),
+    }
+
+
+def bench_sim(seed: int, minutes: float, config: FusionConfig) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        session = simulate(
+            Path(tmp) / "s", SimConfig(seed=seed, minutes=minutes, resolution=(96, 72))
+        ).session_dir
+        doc = json.loads((session / "session.json").read_text())
+        trackers = {t["role"]: t for t in doc["trackers"]}
+
+        def log(role: str):
+            tr = trackers[role]
+            return read_tracker_log(session / tr["pose_log"], tr["pose_format"])
+
+        world, ref_report = world_from_reference(log("static_reference"))
+        T_world_universe = invert_T(world.T_universe_world)
+        truth_uw = json.loads((session / "ground_truth" / "truth.json").read_text())
+        d = invert_T(np.asarray(truth_uw["T_universe_world"])) @ world.T_universe_world
+        out: dict = {
+            "reference": {
+                "error_mm": float(np.linalg.norm(d[:3, 3]) * 1e3),
+                "error_deg": float(np.degrees(Rotation.from_matrix(d[:3, :3]).magnitude())),
+                "n_outliers": ref_report.n_outliers,
+                "shifts": ref_report.shifts,
+            },
+            "trackers": {},
+        }
+        pooled = {m: ([], []) for m in METHODS}
+        for side in ("right", "left"):
+            tr = trackers[f"{side}_gripper"]
+            with np.load(session / "ground_truth" / f"{side}_camera.npz") as z:
+                q, truth_tcp = z["t_exposure_host_ns"], z["T_world_tcp"]
+            with np.load(session / "ground_truth" / "trackers" / f"{tr['serial']}.npz") as z:
+                kind_rows = z["kind"]
+            T_tracker_tcp = np.asarray(tr["extrinsics"]["T_tracker_tcp"])
+            t, T, trusted, clean = clean_samples(log(f"{side}_gripper"))
+            kind = kind_rows[clean.source_row]
+
+            results, seconds = {}, {}
+            start = time.perf_counter()
+            results["interp"] = interpolate_poses(t, T, trusted, q)
+            seconds["interp"] = time.perf_counter() - start
+            start = time.perf_counter()
+            results["kf_forward"] = kf_forward(t, T, trusted, q, config=config)
+            seconds["kf_forward"] = time.perf_counter() - start
+            start = time.perf_counter()
+            fused = fuse_tracker(t, T, trusted, q, config=config)
+            seconds["ours"] = time.perf_counter() - start
+            results["ours"] = (fused.T, fused.valid)
+
+            common = np.logical_and.reduce([v for _, v in results.values()])
+            row: dict = {
+                "n_samples": len(t),
+                "n_frames": len(q),
+                "n_frames_compared": int(common.sum()),
+                "clean": clean.as_dict(),
+                "outlier_recall": float(fused.rejected[kind == OUTLIER].mean()),
+                "n_outliers": int((kind == OUTLIER).sum()),
+                "normal_rejected_fraction": float(fused.rejected[kind == NORMAL].mean()),
+                "fusion": fused.report.as_dict() | {"tracks": len(fused.report.tracks)},
+                "methods": {},
+            }
+            for m, (Tq, valid) in results.items():
+                tcp = T_world_universe @ Tq[common] @ T_tracker_tcp
+                e_mm = np.linalg.norm(tcp[:, :3, 3] - truth_tcp[common, :3, 3], axis=1) * 1e3
+                e_deg = _angle_deg(tcp[:, :3, :3], truth_tcp[common, :3, :3])
+                pooled[m][0].append(e_mm)
+                pooled[m][1].append(e_deg)
+                row["methods"][m] = {
+                    "pos_mm": _stats(e_mm),
+                    "rot_deg": _stats(e_deg),
+                    "valid_fraction": float(valid.mean()),
+                    "seconds": round(seconds[m], 3),
+                }
+            out["trackers"][side] = row
+        pos = {m: np.concatenate(pooled[m][0]) for m in METHODS}
+        rot = {m: np.concatenate(pooled[m][1]) for m in METHODS}
+        out["pos_rmse_mm"] = {m: float(np.sqrt(np.mean(pos[m] ** 2))) for m in METHODS}
+        out["rot_err_deg"] = {m: float(np.sqrt(np.mean(rot[m] ** 2))) for m in METHODS}
+        out["pos_median_mm"] = {m: float(np.median(pos[m])) for m in METHODS}
+        ours = out["pos_rmse_mm"]["ours"]
+        out["targets"] = {
+            f"ours <= {k} x {m}": bool(ours <= k * out["pos_rmse_mm"][m])
+            for m, k in TARGETS.items()
+        }
+        return out
+
+
+def bench_real(config: FusionConfig) -> dict:
+    if not FIXTURES.exists():
+        return {"skipped": f"{FIXTURES} not found"}
+    out = {}
+    for name, device in REAL:
+        path = FIXTURES / name
+        if not path.exists():
+            out[name] = {"skipped": "file not found"}
+            continue
+        t, T, trusted, clean = clean_samples(read_libsurvive(path)[device])
+        frames = np.arange(t[0], t[-1], 33_333_333)
+        start = time.perf_counter()
+        fused = fuse_tracker(t, T, trusted, np.concatenate([t, frames]), config=config)
+        seconds = time.perf_counter() - start
+        n = len(t)
+        reason, valid = fused.reason, fused.valid
+        p, R = T[:, :3, 3], T[:, :3, :3]
+        step_m = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        step_deg = _angle_deg(R[:-1], R[1:])
+        jumps = np.flatnonzero((step_m > 0.05) | (step_deg > 10))
+        acc = fused.accepted & valid[:n]
+        dev_mm = np.linalg.norm(fused.T[:n][acc, :3, 3] - p[acc], axis=1) * 1e3
+        dev_deg = _angle_deg(fused.T[:n][acc, :3, :3], R[acc])
+        rejected_at = (t[fused.rejected] - t[0]) * 1e-9
+        out[f"{name}/{device}"] = {
+            "n_samples": n,
+            "duration_s": float((t[-1] - t[0]) * 1e-9),
+            "clean": clean.as_dict(),
+            "rejected_by_reason": {f.name: int(((reason & f) != 0).sum()) for f in Reject},
+            "n_rejected": int(fused.rejected.sum()),
+            "rejected_in_first_second": int((rejected_at < 1.0).sum()),
+            "jumps_gt_5cm_or_10deg": len(jumps),
+            "jumps_rejected": int((fused.rejected[jumps] | fused.rejected[jumps + 1]).sum()),
+            "n_tracks": fused.report.n_tracks,
+            "n_switches": fused.report.n_switches,
+            "n_dropped_tracks": fused.report.n_dropped_tracks,
+            "frames_valid_fraction": float(valid[n:].mean()),
+            "deviation_from_accepted_mm": _stats(dev_mm),
+            "deviation_from_accepted_deg": _stats(dev_deg),
+            "seconds": round(seconds, 3),
+        }
+    return out
+
+
+def _print(result: dict) -> None:
+    sim = result["sim"]
+    print(f"Simulated session: seed {result['seed']}, {result['minutes']} min")
+    print(f"{'method':<12}{'pos RMSE mm':>14}{'pos median mm':>16}{'rot RMS deg':>14}")
+    for m in METHODS:
+        print(
+            f"{m:<12}{sim['pos_rmse_mm'][m]:>14.3f}{sim['pos_median_mm'][m]:>16.3f}"
+            f"{sim['rot_err_deg'][m]:>14.4f}"
+        )
+    for side, row in sim["trackers"].items():
+        times = ", ".join(f"{m} {row['methods'][m]['seconds']:.2f} s" for m in METHODS)
+        print(
+            f"  {side}: {row['n_samples']} samples, {row['n_frames_compared']}/{row['n_frames']}"
+            f" frames compared; outlier recall {row['outlier_recall']:.3f} of"
+            f" {row['n_outliers']}, normal rejected {row['normal_rejected_fraction']:.4f}; {times}"
+        )
+    ref = sim["reference"]
+    print(f"  world from reference: {ref['error_mm']:.3f} mm, {ref['error_deg']:.4f} deg")
+    for name, ok in sim["targets"].items():
+        print(f"  target {name}: {'met' if ok else 'NOT met'}")
+    print("Real VIVE recordings (libsurvive):")
+    for name, row in result["real"].items():
+        if "skipped" in row:
+            print(f"  {name}: skipped ({row['skipped']})")
+            continue
+        print(
+            f"  {name}: {row['n_samples']} samples, rejected {row['n_rejected']}"
+            f" {row['rejected_by_reason']} ({row['rejected_in_first_second']} in the first"
+            f" second); jumps >5 cm/>10 deg rejected {row['jumps_rejected']}/"
+            f"{row['jumps_gt_5cm_or_10deg']}; {row['n_tracks']} tracks, {row['n_switches']}"
+            f" switches, {row['n_dropped_tracks']} dropped; frames valid"
+            f" {row['frames_valid_fraction']:.3f}; deviation from accepted samples median"
+            f" {row['deviation_from_accepted_mm']['median']:.2f} mm, p95"
+            f" {row['deviation_from_accepted_mm']['p95']:.2f} mm"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--minutes", type=float, default=2.0)
+    args = parser.parse_args(argv)
+    config = FusionConfig()
+    result = {
+        "seed": args.seed,
+        "minutes": args.minutes,
+        "config": dataclasses.asdict(config),
+        "sim": bench_sim(args.seed, args.minutes, config),
+        "real": bench_real(config),
+    }
+    _print(result)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2, default=float) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

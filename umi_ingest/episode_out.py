@@ -1,0 +1,169 @@
+"""Write one planned episode as MCAP v1: streams merged in time order into the EpisodeWriter.
+
+Each stream is a generator of ``(t_ns, order, write)`` in time order; :func:`heapq.merge` interleaves
+them. Frame ``k`` of the episode is grid frame ``start + k``: the primary camera's frame at its
+exposure time, with the other camera's paired frame, both TCP poses, widths and tracking quality
+logged at that same time. Video frames the stream needs but that are not episode frames (the
+lead-in from the previous keyframe, a frame that lost its timestamp or its partner) are written as
+decode-only, at their own time when known, else at the time of the frame before them.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from schemas import mcap_format as M
+from umi_ingest.mcap_writer import EpisodeWriter
+from umi_ingest.video import H264Passthrough, encode_jpeg
+
+Event = tuple[int, int, Callable[[EpisodeWriter], None]]
+
+
+@dataclass
+class ArmTrack:
+    """Per grid frame (the whole session's grid) for one arm."""
+
+    T_world_tracker: np.ndarray
+    T_world_tcp: np.ndarray
+    T_world_camera: np.ndarray
+    pose_valid: np.ndarray
+    pose_gap_ms: np.ndarray
+    pos_cov: np.ndarray
+    rot_cov: np.ndarray
+    width_m: np.ndarray
+    width_valid: np.ndarray
+    width_gap_ms: np.ndarray
+    width_source: str
+    rejected_before: np.ndarray  # cumulative count of rejected samples up to each grid frame
+    T_tracker_tcp: np.ndarray
+    T_tracker_camera: np.ndarray
+
+
+@dataclass
+class CameraStream:
+    side: str
+    video_path: Path
+    video_index: np.ndarray  # per grid frame: this camera's video frame shown at it
+    t_of_video: dict[int, int]  # video frame -> own exposure time, for the usable ones
+
+
+def _video_events(cam: CameraStream, grid_t: np.ndarray, start: int, stop: int) -> Iterator[Event]:
+    shown = {int(cam.video_index[k]): int(grid_t[k]) for k in range(start, stop)}
+    first, last = min(shown), max(shown)
+    with H264Passthrough(cam.video_path) as video:
+        t_prev = None
+        for frame in video.frames(first, last + 1):
+            decode_only = frame.lead_in or frame.index not in shown
+            if not decode_only:
+                t = shown[frame.index]
+            else:
+                t = cam.t_of_video.get(frame.index, t_prev if t_prev is not None else shown[first])
+                t = max(t, t_prev) if t_prev is not None else t
+            t_prev = t
+            yield (
+                t,
+                -1 if decode_only else 0,
+                lambda w, f=frame, t=t, d=decode_only: w.add_video_frame(
+                    cam.side, t, f.data, f.keyframe, decode_only=d
+                ),
+            )
+
+
+def _jpeg_events(
+    cam: CameraStream, grid_t: np.ndarray, start: int, stop: int, quality: int
+) -> Iterator[Event]:
+    shown = {int(cam.video_index[k]): int(grid_t[k]) for k in range(start, stop)}
+    with H264Passthrough(cam.video_path, decode="rgb") as video:
+        for index, image in video.decoded(min(shown), max(shown) + 1):
+            if index in shown:
+                t, data = shown[index], encode_jpeg(image, quality)
+                yield t, 0, lambda w, t=t, d=data: w.add_jpeg(cam.side, t, d)
+
+
+def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) -> Iterator[Event]:
+    t0 = int(grid_t[start])
+    for side in arms:
+        yield t0, 1, lambda w, s=side: w.add_calibration(s, t0, intrinsics[s])
+    for k in range(start, stop):
+        t = int(grid_t[k])
+
+        def write(w: EpisodeWriter, k=k, t=t) -> None:
+            tf = {}
+            for side, arm in arms.items():
+                tf[M.tracker_frame(side)] = (M.WORLD_FRAME, arm.T_world_tracker[k])
+                if k == start:
+                    tf[M.tcp_frame(side)] = (M.tracker_frame(side), arm.T_tracker_tcp)
+                    tf[M.camera_frame(side)] = (M.tracker_frame(side), arm.T_tracker_camera)
+            w.add_transforms(t, tf)
+            for side, arm in arms.items():
+                w.add_tcp_pose(side, t, arm.T_world_tcp[k])
+                w.add_gripper_state(
+                    side,
+                    t,
+                    float(np.nan_to_num(arm.width_m[k])),
+                    bool(arm.width_valid[k]),
+                    float(min(arm.width_gap_ms[k], 1e9)),
+                    arm.width_source,
+                )
+                rejected = int(arm.rejected_before[k] - arm.rejected_before[max(k - 1, start)])
+                w.add_tracking_quality(
+                    side,
+                    t,
+                    valid=bool(arm.pose_valid[k]),
+                    tracking_result=200 if arm.pose_valid[k] else 0,
+                    gap_ms=float(min(arm.pose_gap_ms[k], 1e9)),
+                    position_covariance=np.nan_to_num(arm.pos_cov[k]),
+                    orientation_covariance=np.nan_to_num(arm.rot_cov[k]),
+                    outlier_rejected=rejected > 0,
+                    rejected_outliers=rejected,
+                )
+
+        yield t, 2, write
+
+
+def write_episode(
+    path: Path,
+    session_doc: dict,
+    session_json: bytes,
+    episode_id: str,
+    episode_index: int,
+    grid_t: np.ndarray,
+    start: int,
+    stop: int,
+    cameras: list[CameraStream],
+    arms: dict[str, ArmTrack],
+    metadata: dict[str, dict],
+    logs: list[tuple[int, str, str]],
+    codec: str = "video",
+    jpeg_quality: int = 90,
+) -> Path:
+    intrinsics = {c["side"]: c["intrinsics"] for c in session_doc["cameras"]}
+    streams = [_frame_events(arms, grid_t, start, stop, intrinsics)]
+    for cam in cameras:
+        if codec == "jpeg":
+            streams.append(_jpeg_events(cam, grid_t, start, stop, jpeg_quality))
+        else:
+            streams.append(_video_events(cam, grid_t, start, stop))
+    # Keys (time, kind, stream, n) never tie, so the write callables are never compared.
+    keyed = [
+        (((t, order, i, n), fn) for n, (t, order, fn) in enumerate(stream))
+        for i, stream in enumerate(streams)
+    ]
+    with EpisodeWriter(
+        path,
+        session_doc,
+        episode_id,
+        session_json=session_json,
+        metadata=metadata,
+        episode_index=episode_index,
+    ) as writer:
+        for t, level, message in logs:
+            writer.add_log(int(t), level, message)
+        for _, fn in heapq.merge(*keyed, key=lambda e: e[0]):
+            fn(writer)
+    return path

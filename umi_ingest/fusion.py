@@ -1,0 +1,205 @@
+"""Pose fusion: one VIVE tracker's irregular, glitchy pose log -> its pose at every camera frame.
+
+Conventions (stated once for all ``fusion_*`` modules):
+
+- Poses are ``T_parent_child`` 4x4 (``schemas.poses``); the fusion works in whatever fixed frame its
+  samples are in (OpenVR's universe as logged, or the world after
+  :meth:`~umi_ingest.fusion_reference.WorldFrame.to_world`) and answers in that frame.
+- Times are int64 nanoseconds on the host clock at the interface, float seconds inside.
+- Lengths metres, angles radians; quaternions scalar-last (scipy). Rotation covariances are in the
+  tangent space of the parent frame (left perturbation ``R = Exp(delta) R_hat``), rad^2.
+
+The pipeline: :func:`clean_samples` sorts a log by time and settles duplicated stamps;
+:func:`fuse_tracker` gates samples (forward pass, :mod:`umi_ingest.fusion_gate`), smooths every track
+(backward pass, :mod:`umi_ingest.fusion_smooth`) and evaluates it at the query times; the static
+reference defines the world (:func:`world_from_reference`); extrinsics turn tracker poses into TCP
+and camera poses (:func:`gripper_poses`). With a reference, fuse the samples in the world frame
+(``fuse_tracker(t, world.to_world(t, T), ...)``): a universe shift is then undone before the
+filter sees it, instead of being a jump the track must stop at.
+
+Why not filterpy's ``KalmanFilter`` in the pipeline: its per-step Python makes one forward pass of
+the two filters cost ~4 s per tracker-minute here (the ``kf_forward`` baseline of
+``benchmarks/fusion.py``, which keeps filterpy); the same maths (checked against filterpy by the
+tests) on floats for the forward pass and vectorised for the backward pass costs ~0.2 s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from schemas.poses import is_rotation, make_T
+from umi_ingest.fusion_clean import CleanReport, clean_samples
+from umi_ingest.fusion_config import FusionConfig, Reject
+from umi_ingest.fusion_extrinsics import GripperPoses, apply_extrinsics, gripper_poses
+from umi_ingest.fusion_gate import gate_samples
+from umi_ingest.fusion_reference import ReferenceReport, WorldFrame, world_from_reference
+from umi_ingest.fusion_smooth import smooth_track
+
+__all__ = [
+    "FusionConfig",
+    "Reject",
+    "CleanReport",
+    "FusionReport",
+    "FusedTrack",
+    "clean_samples",
+    "fuse_tracker",
+    "world_from_reference",
+    "WorldFrame",
+    "ReferenceReport",
+    "apply_extrinsics",
+    "gripper_poses",
+    "GripperPoses",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class FusionReport:
+    n_samples: int
+    n_trusted: int
+    n_accepted: int
+    rejected: dict[str, int]  # per Reject flag name (a sample failing both gates counts twice)
+    n_tracks: int
+    n_switches: int  # the tracker jumped and stayed (solver re-acquisition, universe shift)
+    n_dropped_tracks: int  # brief wrong solutions dropped whole
+    tracks: list[dict] = field(default_factory=list)  # t_start_ns, t_end_ns, n_samples, start, end
+    n_queries: int = 0
+    n_valid: int = 0
+
+    def as_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+@dataclass(frozen=True, eq=False)
+class FusedTrack:
+    """The fused pose of one tracker at the query times, and the verdict on every sample.
+
+    Per query (``M``): ``T`` the tracker's pose (NaN where not valid), ``valid``, ``pos_cov`` /
+    ``rot_cov`` ``(M, 3, 3)`` (m^2, rad^2; NaN where not valid), ``gap_ms`` (length of the interval
+    between the accepted samples that bracket the query: 0 on a sample, inf with none on one side),
+    ``track`` (index into ``report.tracks``, -1 where not valid).
+    Per input sample (``N``): ``reason`` (:class:`Reject` flags, 0 = accepted).
+    A query is valid iff it lies inside a track; tracks never span more than ``max_gap_s``
+    without an accepted sample, nor a jump of the tracker.
+    """
+
+    query_t_ns: np.ndarray
+    T: np.ndarray
+    valid: np.ndarray
+    pos_cov: np.ndarray
+    rot_cov: np.ndarray
+    gap_ms: np.ndarray
+    track: np.ndarray
+    reason: np.ndarray
+    report: FusionReport
+
+    @property
+    def accepted(self) -> np.ndarray:
+        return self.reason == 0
+
+    @property
+    def rejected(self) -> np.ndarray:
+        return self.reason != 0
+
+
+def _gap_ms(accepted_ns: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
+    n = len(accepted_ns)
+    gap = np.full(len(query_ns), np.inf)
+    if n == 0:
+        return gap
+    nxt = np.searchsorted(accepted_ns, query_ns, side="left")
+    on_sample = (nxt < n) & (accepted_ns[np.minimum(nxt, n - 1)] == query_ns)
+    inside = (nxt > 0) & (nxt < n)
+    j = nxt[inside]
+    gap[inside] = (accepted_ns[j] - accepted_ns[j - 1]) * 1e-6
+    gap[on_sample] = 0.0
+    return gap
+
+
+def fuse_tracker(
+    t_ns: np.ndarray,
+    T_universe_tracker: np.ndarray,
+    trusted: np.ndarray,
+    query_t_ns: np.ndarray,
+    *,
+    max_gap_s: float = 0.1,
+    config: FusionConfig = FusionConfig(),
+) -> FusedTrack:
+    """Fuse one tracker's samples into its pose at ``query_t_ns`` (any order).
+
+    ``t_ns`` must strictly increase (use :func:`clean_samples`); ``T_universe_tracker`` ``(N, 4,
+    4)``; ``trusted`` ``(N,)``. Samples that are not finite rigid transforms count as untrusted.
+    """
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    T = np.asarray(T_universe_tracker, dtype=np.float64)
+    query_t_ns = np.asarray(query_t_ns, dtype=np.int64)
+    n, m = len(t_ns), len(query_t_ns)
+    if T.shape != (n, 4, 4) or np.shape(trusted) != (n,):
+        raise ValueError(f"expected T (N, 4, 4) and trusted (N,) for N={n} stamps")
+    if n > 1 and not (np.diff(t_ns) > 0).all():
+        raise ValueError("t_ns must strictly increase: pass the log through clean_samples first")
+    trusted = np.asarray(trusted, dtype=bool).copy()
+    finite = np.isfinite(T).all(axis=(1, 2))
+    trusted &= finite
+    trusted[trusted] = is_rotation(T[trusted, :3, :3], tol=1e-4)
+
+    t0 = int(t_ns[0]) if n else 0
+    t = (t_ns - t0) * 1e-9
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    if trusted.any():
+        quat[trusted] = Rotation.from_matrix(T[trusted, :3, :3]).as_quat()
+    pos = np.where(trusted[:, None], T[:, :3, 3], 0.0)
+    gate = gate_samples(t, pos, quat, trusted, max_gap_s, config)
+
+    out_T = np.full((m, 4, 4), np.nan)
+    pos_cov = np.full((m, 3, 3), np.nan)
+    rot_cov = np.full((m, 3, 3), np.nan)
+    track_of = np.full(m, -1, dtype=np.int64)
+    tq = (query_t_ns - t0) * 1e-9
+    tracks = []
+    for k, tr in enumerate(gate.tracks):
+        smoothed = smooth_track(tr, config.q_pos, config.q_rot)
+        t_start, t_end = t_ns[tr.index[0]], t_ns[tr.index[-1]]
+        inside = np.flatnonzero((query_t_ns >= t_start) & (query_t_ns <= t_end))
+        if len(inside):
+            p, R, var_p, var_r = smoothed.at(tq[inside])
+            out_T[inside] = make_T(R.as_matrix(), p)
+            pos_cov[inside] = var_p[:, None, None] * np.eye(3)
+            rot_cov[inside] = var_r[:, None, None] * np.eye(3)
+            track_of[inside] = k
+        tracks.append(
+            {
+                "t_start_ns": int(t_start),
+                "t_end_ns": int(t_end),
+                "n_samples": len(tr),
+                "start": tr.start,
+                "end": tr.end,
+            }
+        )
+    accepted = gate.reason == 0
+    valid = track_of >= 0
+    report = FusionReport(
+        n_samples=n,
+        n_trusted=int(trusted.sum()),
+        n_accepted=int(accepted.sum()),
+        rejected={f.name: int((gate.reason & f).astype(bool).sum()) for f in Reject},
+        n_tracks=len(tracks),
+        n_switches=gate.n_switches,
+        n_dropped_tracks=gate.n_dropped_tracks,
+        tracks=tracks,
+        n_queries=m,
+        n_valid=int(valid.sum()),
+    )
+    return FusedTrack(
+        query_t_ns=query_t_ns,
+        T=out_T,
+        valid=valid,
+        pos_cov=pos_cov,
+        rot_cov=rot_cov,
+        gap_ms=_gap_ms(t_ns[accepted], query_t_ns),
+        track=track_of,
+        reason=gate.reason,
+        report=report,
+    )

@@ -1,0 +1,46 @@
+"""Cheap per-frame image statistics for QC, measured on the small grayscale frames ingest decodes.
+
+- ``sharpness``: variance of the Laplacian (a standard focus / motion-blur measure; lower = blurrier).
+- ``brightness``: mean grey level (0..255), for over- and under-exposure.
+- ``change``: mean absolute grey-level difference to the previous frame; a frozen camera repeats
+  its last image, so its frames change by (almost) nothing while a live sensor always adds noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+# A live global-shutter sensor adds ~1-3 grey levels of noise per pixel; H.264 keeps a good part
+# of it. Mean change far below that means the same image again.
+FROZEN_CHANGE = 0.2
+
+
+@dataclass
+class ImageStats:
+    sharpness: list[float] = field(default_factory=list)
+    brightness: list[float] = field(default_factory=list)
+    change: list[float] = field(default_factory=list)
+    _prev: np.ndarray | None = None
+
+    def add(self, gray_small: np.ndarray) -> None:
+        self.sharpness.append(float(cv2.Laplacian(gray_small, cv2.CV_32F).var()))
+        self.brightness.append(float(gray_small.mean()))
+        if self._prev is None or self._prev.shape != gray_small.shape:
+            self.change.append(float("nan"))
+        else:
+            self.change.append(float(cv2.absdiff(gray_small, self._prev).mean()))
+        self._prev = gray_small
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "sharpness": np.asarray(self.sharpness),
+            "brightness": np.asarray(self.brightness),
+            "change": np.asarray(self.change),
+        }
+
+
+def frozen(change: np.ndarray) -> np.ndarray:
+    return np.nan_to_num(change, nan=np.inf) < FROZEN_CHANGE

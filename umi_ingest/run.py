@@ -1,0 +1,268 @@
+"""``umi ingest``: many sessions, in parallel, into one output folder with its catalogs.
+
+Per session: skip it when its inputs (by content hash, with the options) were ingested already and
+every episode file is whole; else ingest it and replace its catalog rows and stale episode files;
+or, when it cannot be ingested, write a quarantine record (``quarantine/<session>.json``) with the
+reason. The catalogs are written by this process only, after each session, atomically.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
+from multiprocessing import Manager
+from pathlib import Path
+
+from schemas import catalog
+from schemas.mcap_format import read_episode_info
+from umi_ingest.inputs import IngestError, input_hash, read_inputs
+from umi_ingest.session_ingest import IngestOptions, ingest_session
+
+
+def software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("umi-pipeline")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be written: no session is at fault, so the run stops."""
+
+
+@dataclass
+class SessionOutcome:
+    source: str
+    session_id: str
+    status: str  # "ingested" | "skipped" | "quarantined"
+    reason: str = ""
+    episodes: list[str] = field(default_factory=list)
+    frames_in: int = 0
+    frames_written: int = 0
+    drops: dict[str, int] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+    input_hash: str = ""
+    clock: dict = field(default_factory=dict)
+
+    @property
+    def raw_used_fraction(self) -> float:
+        return self.frames_written / self.frames_in if self.frames_in else 0.0
+
+
+def find_sessions(paths: list[Path]) -> list[Path]:
+    """Session folders among ``paths``: each is one, or a folder whose children are."""
+    found = []
+    for p in paths:
+        p = Path(p)
+        if (p / "session.json").is_file() or not p.is_dir():
+            found.append(p)
+        else:
+            children = sorted(c for c in p.iterdir() if (c / "session.json").is_file())
+            found += children or [p]
+    return found
+
+
+def _whole(path: Path) -> bool:
+    try:
+        read_episode_info(path)
+        return True
+    except Exception:  # noqa: BLE001 - any unreadable file is simply not done
+        return False
+
+
+def _previous(out_dir: Path, session_id: str) -> dict | None:
+    rows = catalog.read_rows(out_dir / catalog.SESSIONS_FILE)
+    return next((r for r in rows if r["session_id"] == session_id), None)
+
+
+def ingest_one(
+    source: Path, out_dir: Path, options: IngestOptions, progress=None
+) -> SessionOutcome:
+    """One session, never raising for the session's own faults (they become a quarantine)."""
+    sid = source.name
+    try:
+        inputs = read_inputs(source)
+        sid = inputs.session_id
+        digest = input_hash(inputs, options.key() + software_version())
+        before = _previous(out_dir, sid)
+        if (
+            before
+            and before["status"] == "ingested"
+            and before["input_hash"] == digest
+            and all(_whole(out_dir / f"{e}.mcap") for e in before["episodes"])
+        ):
+            return SessionOutcome(
+                str(source),
+                sid,
+                "skipped",
+                "unchanged since the last ingest",
+                episodes=list(before["episodes"]),
+                frames_in=before["frames_in"],
+                frames_written=before["frames_written"],
+                drops=json.loads(before["drops_json"]),
+                input_hash=digest,
+            )
+        result = ingest_session(inputs, out_dir, options, digest, progress)
+    except IngestError as exc:
+        notes = [str(p) for p in exc.problems]
+        return SessionOutcome(
+            str(source), sid, "quarantined", str(exc).splitlines()[0], notes=notes
+        )
+    except OSError as exc:
+        if _is_output_problem(exc, out_dir):
+            raise OutputError(f"{out_dir}: cannot write the output: {exc}") from exc
+        return SessionOutcome(str(source), sid, "quarantined", f"{type(exc).__name__}: {exc}")
+    except Exception as exc:  # noqa: BLE001 - a bug must not hide a session: quarantine it
+        return SessionOutcome(
+            str(source),
+            sid,
+            "quarantined",
+            f"unexpected {type(exc).__name__}: {exc}",
+            notes=traceback.format_exc().splitlines(),
+        )
+    return SessionOutcome(
+        str(source),
+        sid,
+        "ingested",
+        episodes=[r["episode_id"] for r in result.episodes],
+        frames_in=result.frames_in,
+        frames_written=result.frames_written,
+        drops=dict(result.drops),
+        notes=result.notes,
+        rows=result.episodes,
+        input_hash=digest,
+        clock=result.clock,
+    )
+
+
+def _is_output_problem(exc: OSError, out_dir: Path) -> bool:
+    name = getattr(exc, "filename", None) or ""
+    return str(Path(out_dir).resolve()) in str(Path(str(name)).resolve()) if name else False
+
+
+def record(out_dir: Path, outcome: SessionOutcome) -> None:
+    """Catalog rows, stale files and quarantine records for one finished session."""
+    if outcome.status == "skipped":
+        return
+    quarantine = out_dir / "quarantine" / f"{outcome.session_id}.json"
+    before = _previous(out_dir, outcome.session_id)
+    old_episodes = set(before["episodes"]) if before else set()
+    if outcome.status == "quarantined":
+        quarantine.parent.mkdir(exist_ok=True)
+        tmp = quarantine.with_suffix(".json.tmp")
+        tmp.write_text(
+            json.dumps(
+                {
+                    "session": outcome.session_id,
+                    "source": outcome.source,
+                    "reason": outcome.reason,
+                    "details": outcome.notes,
+                },
+                indent=2,
+            )
+        )
+        os.replace(tmp, quarantine)
+    elif quarantine.exists():
+        quarantine.unlink()
+    for stale in old_episodes - set(outcome.episodes):
+        (out_dir / f"{stale}.mcap").unlink(missing_ok=True)
+    version = software_version()
+    catalog.upsert(
+        out_dir / catalog.EPISODES_FILE,
+        catalog.EPISODE_COLUMNS,
+        "episode_id",
+        [{**r, "software_version": version} for r in outcome.rows],
+        replace=old_episodes,
+    )
+    catalog.upsert(
+        out_dir / catalog.SESSIONS_FILE,
+        catalog.SESSION_COLUMNS,
+        "session_id",
+        [
+            catalog.session_row(
+                session_id=outcome.session_id,
+                source=outcome.source,
+                status=outcome.status,
+                reason=outcome.reason,
+                input_hash=outcome.input_hash,
+                episodes=outcome.episodes,
+                frames_in=outcome.frames_in,
+                frames_written=outcome.frames_written,
+                drops=outcome.drops,
+                raw_used_fraction=outcome.raw_used_fraction,
+                software_version=version,
+            )
+        ],
+        replace=set(),
+    )
+
+
+def _worker(source: str, out_dir: str, options: IngestOptions, queue) -> SessionOutcome:
+    def progress(name: str, done: int, total: int) -> None:
+        queue.put((source, name, done, total))
+
+    return ingest_one(Path(source), Path(out_dir), options, progress)
+
+
+def ingest_many(
+    sources: list[Path],
+    out_dir: Path,
+    options: IngestOptions,
+    jobs: int = 1,
+    progress: Callable[[str, str, int, int], None] | None = None,
+    on_done: Callable[[SessionOutcome], None] | None = None,
+) -> list[SessionOutcome]:
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
+    outcomes = []
+
+    def finish(outcome: SessionOutcome) -> None:
+        try:
+            record(out_dir, outcome)
+        except OSError as exc:
+            raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
+        outcomes.append(outcome)
+        if on_done:
+            on_done(outcome)
+
+    if jobs <= 1 or len(sources) <= 1:
+        for s in sources:
+            cb = (lambda n, d, t, s=s: progress(str(s), n, d, t)) if progress else None
+            finish(ingest_one(Path(s), out_dir, options, cb))
+        return outcomes
+    with Manager() as manager, ProcessPoolExecutor(max_workers=jobs) as pool:
+        queue = manager.Queue()
+        futures = [pool.submit(_worker, str(s), str(out_dir), options, queue) for s in sources]
+        pending = set(futures)
+        while pending:
+            while not queue.empty():
+                item = queue.get()
+                if progress:
+                    progress(*item)
+            done = [f for f in pending if f.done()]
+            for f in done:
+                pending.discard(f)
+                finish(f.result())
+            if pending:
+                try:
+                    item = queue.get(timeout=0.2)
+                    if progress:
+                        progress(*item)
+                except Exception:  # noqa: BLE001 - queue.Empty: nothing new to show yet
+                    pass
+        for f in as_completed(futures):
+            f.result()
+    return outcomes

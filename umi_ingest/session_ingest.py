@@ -1,0 +1,340 @@
+"""Ingest one raw session: its frames, clocks, poses and widths, cut into episode MCAPs.
+
+The story, top to bottom: read and validate the inputs; decode each camera once (tags, image
+statistics, clock offset); keep the frames with a trustworthy time and pair the two cameras; find
+the world from the static reference; fuse each gripper tracker at the frame times; measure widths;
+cut episodes; write each one; account for every frame.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from schemas import mcap_format as M
+from schemas.raw_logs import read_encoder_csv
+from umi_ingest.camera_pass import CameraAnalysis, analyse_camera
+from umi_ingest.episode_out import ArmTrack, CameraStream, write_episode
+from umi_ingest.episodes import plan_episodes
+from umi_ingest.frames import UsableFrames, pair_frames, usable_frames
+from umi_ingest.fusion import clean_samples, fuse_tracker
+from umi_ingest.fusion_extrinsics import gripper_poses
+from umi_ingest.fusion_reference import world_from_reference
+from umi_ingest.inputs import SessionInputs
+from umi_ingest.qc import episode_qc
+from umi_ingest.width import widths_from_distances, widths_from_encoder
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    image_codec: str = "video"  # "video" (H.264 passed through) or "jpeg"
+    offset_ms: float | None = None  # overrides the estimated and calibrated clock offsets
+    jpeg_quality: int = 90
+    max_pose_gap_s: float = 0.1
+    max_width_gap_s: float = 0.2
+    min_episode_frames: int = 24
+
+    def key(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+
+@dataclass
+class SessionResult:
+    session_id: str
+    episodes: list[dict] = field(default_factory=list)  # catalog rows
+    frames_in: int = 0
+    frames_written: int = 0
+    drops: Counter = field(default_factory=Counter)
+    notes: list[str] = field(default_factory=list)
+    clock: dict = field(default_factory=dict)
+    fusion: dict = field(default_factory=dict)
+
+    @property
+    def raw_used_fraction(self) -> float:
+        return self.frames_written / self.frames_in if self.frames_in else 0.0
+
+
+def _events(inputs: SessionInputs) -> list[tuple[int, str]]:
+    if inputs.events is None:
+        return []
+    return [
+        (int(t), str(e))
+        for t, e in zip(inputs.events.host_time_ns, inputs.events.event, strict=True)
+    ]
+
+
+def _arm(inputs, side, grid_t, world, analysis, video_index, options) -> tuple[ArmTrack, dict]:
+    role = f"{side}_gripper"
+    t, T, trusted, clean = clean_samples(inputs.logs[role])
+    if world is not None:
+        T = world.to_world(t, T)
+    fused = fuse_tracker(t, T, trusted, grid_t, max_gap_s=options.max_pose_gap_s)
+    ext = inputs.trackers[role]["extrinsics"]
+    T_tracker_tcp = np.asarray(ext["T_tracker_tcp"], dtype=np.float64)
+    T_tracker_camera = np.asarray(ext["T_tracker_camera"], dtype=np.float64)
+    poses = gripper_poses(fused, T_tracker_tcp, T_tracker_camera)
+    grip = inputs.grippers.get(side, {})
+    if grip.get("width_source") == "encoder":
+        log = read_encoder_csv(inputs.root / grip["encoder_log"])
+        widths = widths_from_encoder(
+            log, grid_t, options.max_width_gap_s, grip.get("width_range_m")
+        )
+        source = "encoder"
+    else:
+        distances = analysis.tag_distance_m[video_index]
+        widths = widths_from_distances(
+            grid_t,
+            distances,
+            grip.get("width_calibration"),
+            grip.get("width_range_m", (0.0, 0.088)),
+            options.max_width_gap_s,
+        )
+        source = "finger_tags"
+    rejected_t = t[fused.rejected & trusted]
+    report = {
+        "clean": clean.as_dict(),
+        "fusion": fused.report.as_dict(),
+        "width_detection_rate": widths.detection_rate,
+        "width_warnings": widths.warnings,
+    }
+    return (
+        ArmTrack(
+            T_world_tracker=fused.T,
+            T_world_tcp=poses.T_world_tcp,
+            T_world_camera=poses.T_world_camera,
+            pose_valid=poses.valid,
+            pose_gap_ms=poses.gap_ms,
+            pos_cov=poses.tcp_pos_cov,
+            rot_cov=poses.rot_cov,
+            width_m=widths.width_m,
+            width_valid=widths.valid,
+            width_gap_ms=widths.gap_ms,
+            width_source=source,
+            rejected_before=np.searchsorted(rejected_t, grid_t, side="right"),
+            T_tracker_tcp=T_tracker_tcp,
+            T_tracker_camera=T_tracker_camera,
+        ),
+        report,
+    )
+
+
+def ingest_session(
+    inputs: SessionInputs, out_dir: Path, options: IngestOptions, input_hash: str, progress=None
+) -> SessionResult:
+    result = SessionResult(session_id=inputs.session_id)
+    result.notes += [str(p) for p in inputs.notes]
+    sides = inputs.sides
+    analysis: dict[str, CameraAnalysis] = {}
+    usable: dict[str, UsableFrames] = {}
+    for side in sides:
+        a = analyse_camera(inputs, side, options.offset_ms, progress)
+        analysis[side] = a
+        if a.decode_error:
+            result.notes.append(f"{inputs.cameras[side]['video_file']}: {a.decode_error}")
+        usable[side] = usable_frames(inputs.timestamps[side], a.clock, a.n_video)
+        result.clock[inputs.cameras[side]["name"]] = a.clock.to_dict()
+
+    # The frame grid: the primary camera's usable frames that have a partner in the other camera.
+    primary = sides[0]
+    grid = usable[primary]
+    partner = {primary: np.arange(len(grid))}
+    keep = np.ones(len(grid), dtype=bool)
+    fate = {s: np.full(len(usable[s]), "", dtype=object) for s in sides}
+    for side in sides[1:]:
+        period_ns = int(1e9 / float(inputs.cameras[side].get("fps_nominal", 30.0)))
+        p = pair_frames(grid.t_ns, usable[side].t_ns, period_ns // 2)
+        keep &= p >= 0
+        partner[side] = p
+    fate[primary][~keep] = "no_frame_from_other_camera"
+    grid_rows = np.flatnonzero(keep)
+    grid_t = grid.t_ns[grid_rows]
+
+    world, ref_report = (None, None)
+    if "static_reference" in inputs.logs:
+        t, T, trusted, _ = clean_samples(inputs.logs["static_reference"])
+        world, ref_report = world_from_reference((t, T, trusted))
+        result.fusion["static_reference"] = ref_report.as_dict() if ref_report else None
+        if world is None:
+            result.notes.append("static reference never trusted: world = OpenVR universe")
+        elif world.shifted:
+            result.notes.append(f"tracking universe shifted {len(world.pieces) - 1} time(s)")
+
+    arms: dict[str, ArmTrack] = {}
+    video_index = {}
+    for side in sides:
+        rows = partner[side][grid_rows]
+        video_index[side] = usable[side].video_index[rows]
+        arms[side], result.fusion[f"{side}_gripper"] = _arm(
+            inputs, side, grid_t, world, analysis[side], video_index[side], options
+        )
+    valid = np.logical_and.reduce([a.pose_valid & a.width_valid for a in arms.values()])
+    plan = plan_episodes(grid_t, valid, _events(inputs), options.min_episode_frames)
+    result.notes += plan.notes
+    fate[primary][grid_rows] = plan.fate
+    for side in sides[1:]:
+        paired = partner[side][grid_rows]
+        fate[side][:] = "no_frame_from_other_camera"
+        fate[side][paired] = plan.fate
+
+    cameras = [
+        CameraStream(
+            side=s,
+            video_path=inputs.root / inputs.cameras[s]["video_file"],
+            video_index=video_index[s],
+            t_of_video=dict(
+                zip(usable[s].video_index.tolist(), usable[s].t_ns.tolist(), strict=True)
+            ),
+        )
+        for s in sides
+    ]
+    for ep in plan.episodes:
+        result.episodes.append(
+            _write(
+                inputs,
+                out_dir,
+                options,
+                input_hash,
+                ep,
+                grid_t,
+                cameras,
+                arms,
+                analysis,
+                video_index,
+                result,
+                ref_report,
+            )
+        )
+        if progress:
+            progress("episodes", ep.index + 1, len(plan.episodes))
+
+    for side in sides:
+        drops = Counter(usable[side].drops)
+        drops.update(fate[side][fate[side] != ""].tolist())
+        result.drops.update(drops)
+        result.frames_in += usable[side].frames_in
+        result.frames_written += int(np.sum(fate[side] == ""))
+    assert result.frames_in == result.frames_written + sum(result.drops.values()), (
+        "frame account does not balance"
+    )
+    return result
+
+
+def _write(
+    inputs,
+    out_dir,
+    options,
+    input_hash,
+    ep,
+    grid_t,
+    cameras,
+    arms,
+    analysis,
+    video_index,
+    result,
+    ref_report,
+) -> dict:
+    sl = slice(ep.start, ep.stop)
+    episode_id = M.episode_id(inputs.session_id, ep.index)
+    path = Path(out_dir) / f"{episode_id}.mcap"
+    primary = cameras[0].side
+    stats = {k: v[video_index[primary][sl]] for k, v in analysis[primary].stats.items()}
+    clock = analysis[primary].clock
+    qc = episode_qc(
+        {
+            s: {
+                "T_world_tcp": a.T_world_tcp[sl],
+                "pose_gap_ms": a.pose_gap_ms[sl],
+                "width_valid": a.width_valid[sl],
+                "tag_measured": np.isfinite(analysis[s].tag_distance_m[video_index[s][sl]]),
+                "rejected": int(a.rejected_before[ep.stop - 1] - a.rejected_before[ep.start]),
+            }
+            for s, a in arms.items()
+        },
+        stats,
+        arms[primary].T_world_camera[sl],
+        clock.confidence,
+    )
+    clock_meta = {}
+    for s in arms:
+        c = analysis[s].clock
+        name = inputs.cameras[s]["name"]
+        clock_meta.update(
+            {
+                f"{name}.offset_ns": c.offset_ns,
+                f"{name}.confidence": c.confidence,
+                f"{name}.drift_ppm": c.clock.drift_ppm,
+                f"{name}.source": c.source,
+                f"{name}.method": c.estimate.method if c.estimate else c.source,
+                f"{name}.offset_std_ns": c.estimate.stderr_ns if c.estimate else 0,
+            }
+        )
+    lost = 0
+    for s in arms:
+        ts = inputs.timestamps[s]
+        counter_of = np.full(int(ts.frame_index.max()) + 1, -1, dtype=np.int64)
+        counter_of[ts.frame_index] = ts.frame_counter
+        gaps = np.diff(counter_of[np.minimum(video_index[s][sl], len(counter_of) - 1)])
+        lost += int(np.sum(gaps[gaps > 1] - 1))
+    metadata = {
+        M.META_CLOCK: clock_meta,
+        M.META_QC: {
+            "flags": qc["qc_flags"],
+            **{k: v for k, v in qc.items() if k != "qc_flags"},
+            "raw_used_fraction": len(grid_t[sl]) / max(len(grid_t), 1),
+        },
+        M.META_SESSION: {
+            "input_hash": input_hash,
+            **{
+                f"source_frames.{inputs.cameras[s]['name']}": [
+                    int(video_index[s][ep.start]),
+                    int(video_index[s][ep.stop - 1]),
+                ]
+                for s in arms
+            },
+        },
+    }
+    t0 = int(grid_t[ep.start])
+    logs = [(t0, "info", f"episode {episode_id}: frames {ep.start}..{ep.stop - 1} of the session")]
+    if qc["qc_flags"]:
+        logs.append((t0, "warning", "QC flags: " + ", ".join(qc["qc_flags"])))
+    write_episode(
+        path,
+        inputs.doc,
+        inputs.session_json,
+        episode_id,
+        ep.index,
+        grid_t,
+        ep.start,
+        ep.stop,
+        cameras,
+        arms,
+        metadata,
+        logs,
+        codec=options.image_codec,
+        jpeg_quality=options.jpeg_quality,
+    )
+    task = inputs.doc["task"]
+    return {
+        "episode_id": episode_id,
+        "session_id": inputs.session_id,
+        "path": path.name,
+        "episode_index": ep.index,
+        "site": inputs.doc.get("site", ""),
+        "collector_id": inputs.doc.get("collector_id", ""),
+        "task_id": task["task_id"],
+        "task_family": task["family"],
+        "arms": ",".join(arms),
+        "frames": len(ep),
+        "duration_s": (grid_t[ep.stop - 1] - grid_t[ep.start]) / 1e9,
+        "t_start_ns": int(grid_t[ep.start]),
+        "t_end_ns": int(grid_t[ep.stop - 1]),
+        **{k: v for k, v in qc.items()},
+        "lost_frames": lost,
+        "clock_offset_ms": clock.offset_ms,
+        "clock_confidence": clock.confidence,
+        "input_hash": input_hash,
+    }
