@@ -15,6 +15,7 @@ from umi.cli import app
 # Wide, plain output so that what a user reads is what the assertions read.
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
 STAGES = ("simulate", "validate", "ingest", "annotate", "shard", "tokenizer", "view", "demo")
+NOT_BUILT = ("annotate", "shard", "tokenizer", "view")
 
 
 def test_help_lists_every_stage():
@@ -24,7 +25,7 @@ def test_help_lists_every_stage():
         assert stage in result.output
 
 
-@pytest.mark.parametrize("stage", ["ingest", "annotate", "shard", "tokenizer", "view"])
+@pytest.mark.parametrize("stage", NOT_BUILT)
 def test_stages_not_built_yet_say_so_and_fail(stage):
     result = runner.invoke(app, [stage, "anything"])
     assert result.exit_code != 0

@@ -182,8 +182,11 @@ def test_camera_rate_takes_decoded_frames_or_the_video(sessions):
 # Offset
 
 
-def _synthetic_rates(offset_ms: float, noise: float, seed: int = 0, seconds: float = 30.0):
-    """A tracker rate on a 1 ms grid and camera samples of it at 30 Hz, ``offset_ms`` later.
+def _synthetic_rates(
+    offset_ms: float, noise: float, seed: int = 0, seconds: float = 30.0, drift_ppm: float = 0.0
+):
+    """A tracker rate on a 1 ms grid and camera samples of it at 30 Hz, ``offset_ms`` later
+    (plus ``drift_ppm`` of the time since the middle).
 
     Returns (camera mid times, camera rates, camera intervals, tracker times, tracker rates).
     """
@@ -199,7 +202,7 @@ def _synthetic_rates(offset_ms: float, noise: float, seed: int = 0, seconds: flo
     integral = np.vstack([np.zeros((1, 3)), np.cumsum(omega, axis=0) * 1e-3])
     frames = t_trk[0] + 300 * MS + np.arange(int((seconds - 0.6) * 30)) * 33_333_333
     a, b = frames[:-1], frames[1:]
-    shift = offset_ms * MS
+    shift = offset_ms * MS + drift_ppm * 1e-6 * (frames[:-1] - frames[len(frames) // 2])
     cam = np.stack(
         [
             np.interp(b - shift, nodes, integral[:, k])
@@ -219,6 +222,22 @@ def test_offset_of_synthetic_rates_is_sub_millisecond():
     assert abs(est.offset_ms - 17.3) < 0.5
     assert est.confidence > 0.7
     assert est.second_peak_ratio < 0.5
+
+
+def test_offset_drift_over_windows():
+    t, cam, dt, t_trk, omega = _synthetic_rates(30.0, 0.05, seconds=150.0, drift_ppm=40.0)
+    rates = clock.RotationRate(t, cam, dt)
+    trk = clock.RotationRate(t_trk, omega, np.full(len(t_trk), MS))
+    est = clock.estimate_offset(t, cam, t_trk, omega, cam_dt_ns=dt)
+    assert abs(est.offset_ms - 30.0) < 0.5
+    drift = clock.estimate_drift(rates, trk, est, window_s=25.0)
+    assert len(drift.window_t_ns) == 6
+    assert drift.significant
+    assert drift.drift_ppm == pytest.approx(40.0, abs=5.0)
+    # None where there is none.
+    t, cam, dt, t_trk, omega = _synthetic_rates(30.0, 0.05, seconds=150.0)
+    flat = clock.estimate_drift(clock.RotationRate(t, cam, dt), trk, est, window_s=25.0)
+    assert not flat.significant and abs(flat.drift_ppm) < 5.0
 
 
 def test_no_motion_gives_no_confidence():
@@ -312,8 +331,10 @@ def test_calibrated_offset_in_session_json_wins(sessions, tmp_path):
     assert al.estimate is None  # nothing decoded
     assert al.calibrated == entry["right_camera"]
     np.testing.assert_array_equal(al.t_exposure_host_ns, al.t_arrival_host_ns - 31_400_000)
-    # The other camera has no entry: it is estimated.
-    assert clock.align_session(copy, "left_camera").source == clock.SOURCE_ESTIMATED
+    # The other camera has no entry: it is estimated (from no frames here, to stay quick).
+    left = clock.align_session(copy, "left_camera", frames=[])
+    assert left.source == clock.SOURCE_ESTIMATED
+    assert left.estimate.method == "no_samples" and left.confidence == 0.0
 
 
 def test_argument_beats_session_json(sessions, tmp_path):

@@ -198,7 +198,10 @@ def calibrate_session(
     if "static_reference" in trackers:
         ref_log = read_tracker_log(session_dir / trackers["static_reference"]["pose_log"])
         reference = trusted_poses(ref_log)
-    wanted = {c["side"] for c in doc["cameras"]} if sides is None else set(sides)
+    present = {c["side"] for c in doc["cameras"]}
+    wanted = present if sides is None else set(sides)
+    if not wanted <= present:
+        raise ValueError(f"no camera for side(s) {sorted(wanted - present)} in {session_dir}")
     result: dict[str, GripperCalibration] = {}
     for camera in doc["cameras"]:
         side = camera["side"]

@@ -17,16 +17,25 @@ Clocks and conventions, stated once (all times int64 nanoseconds):
 - Angular velocities ``omega`` are rad/s, of the *camera*, in the camera's optical frame (OpenCV: x
   right, y down, z forward), body frame: ``R_u_cam(t + dt) = R_u_cam(t) @ expm([omega dt]_x)``.
 
-How the offset is found: the camera's rotation between consecutive frames is measured from image
-motion (features tracked on a downscaled image, away from the fingers, then the rotation of the
-dominant plane's homography), and the tracker's from its poses (through ``T_tracker_camera``, so
-both are the camera's). Each camera sample is a rotation over its inter-frame interval, so it is
-compared with the tracker rate averaged over that same interval shifted by a candidate offset; the
-offset is the shift of highest correlation (1 ms steps, then refined to sub-millisecond).
+- Camera motion features, all in the camera frame: ``omega`` (above) and ``translation``, the
+  camera's translation per second over its distance to the dominant plane (1/s), as a
+  homography's ``t / d``: the earlier camera centre seen from the later camera.
+
+How the offset is found: the camera's motion between consecutive frames is measured from image
+motion (features tracked on a downscaled image, away from the fingers, then the homography of the
+dominant plane, the table, decomposed into rotation and translation over plane distance), and the
+same quantities from the tracker's poses (through ``T_tracker_camera``, so both are the camera's;
+the plane is fitted once in the tracking universe). Each camera sample is a motion over its
+inter-frame interval, so it is compared with the tracker's over that same interval shifted by a
+candidate offset; the offset is the shift of highest correlation (2 ms steps, then refined to a
+fraction of a millisecond). Rotation alone works too (``method`` says which was used), but a hand
+moves the image far more by translating than by turning, so translation carries most of the
+timing information.
 """
 
 from __future__ import annotations
 
+import itertools
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -35,6 +44,7 @@ from pathlib import Path
 import av
 import cv2
 import numpy as np
+from scipy import sparse
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -188,7 +198,7 @@ def _lower_hull_line(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------------------------
-# Rotation rate from image motion
+# Camera motion from images
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,7 +255,7 @@ class _Lens:
 
 
 class _PairTracker:
-    """Features of one frame tracked into the next, and the rotation they imply.
+    """Features of one frame tracked into the next, and the camera motion they imply.
 
     Why a homography: the camera translates in front of a table 0.15-0.6 m away, so most image
     motion comes from translation, and a rotation-only fit would read it as rotation. The table is
@@ -259,6 +269,9 @@ class _PairTracker:
         self.ylim = max(8, int(height * (1.0 - exclude_bottom)))
         self.n_features = n_features
         self.min_points = 12
+        # 11 px windows over 4 pyramid levels follow ~40 px of motion between frames at 320 px;
+        # larger windows or more features cost more than they add (benchmarks/clock.py).
+        self.lk = {"winSize": (11, 11), "maxLevel": 3}
 
     def features(self, image: np.ndarray) -> np.ndarray:
         """Up to ``n_features`` Shi-Tomasi corners above the excluded band.
@@ -272,13 +285,15 @@ class _PairTracker:
         return (p.reshape(-1, 2) * 2.0 + 0.5).astype(np.float32)
 
     def candidates(self, prev: np.ndarray, cur: np.ndarray, dt_s: float):
-        """[(omega, n, |t|/d), ...] (one or two) for the camera's motion prev -> cur, or None."""
+        """(solutions, RANSAC inlier ratio) for the camera's motion prev -> cur, or None.
+
+        A solution is (omega rad/s, unit plane normal in prev, |t| / d over the pair, R mapping
+        prev to cur, t / d per second); one or two of them.
+        """
         p0 = self.features(prev)
         if len(p0) < self.min_points:
             return None
-        p1, status, _ = cv2.calcOpticalFlowPyrLK(
-            prev, cur, p0.reshape(-1, 1, 2), None, winSize=(13, 13), maxLevel=3
-        )
+        p1, status, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0.reshape(-1, 1, 2), None, **self.lk)
         p1 = p1.reshape(-1, 2)
         ok = (status.ravel() == 1) & (p1[:, 1] < self.ylim) & (p1[:, 1] >= 0)
         ok &= (p1[:, 0] >= 0) & (p1[:, 0] < cur.shape[1])
@@ -301,7 +316,7 @@ class _PairTracker:
             seen += twins
             # Of (t, n) and (-t, -n), the plane the points lie in front of.
             j = max(twins, key=lambda j: np.mean(x0 @ ns[j].ravel() > 0))
-            omega = -Rotation.from_matrix(Rs[j]).as_rotvec() / dt_s  # R maps prev to cur
+            omega = -cv2.Rodrigues(Rs[j])[0].ravel() / dt_s  # R maps prev to cur
             norm = float(np.linalg.norm(ns[j]))
             t_norm = float(np.linalg.norm(ts[j]))
             if not (norm > 0 and np.isfinite(t_norm)):  # no translation: no plane either
@@ -352,12 +367,21 @@ def decode_gray(
     """Grayscale frames of a video, in order, scaled to ``width`` px (aspect kept) by the decoder.
 
     Pass ``width=0`` for full resolution. With ``select`` (bool per frame), unselected frames are
-    decoded (H.264 needs them) but not converted, and come as None.
+    decoded (H.264 needs them) but not converted, and come as None. A damaged or truncated file
+    ends the frames where decoding fails (the frames before it are good); one that cannot be
+    opened raises ``av.FFmpegError``.
     """
     with av.open(str(video)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        for i, frame in enumerate(container.decode(stream)):
+        frames = container.decode(stream)
+        for i in itertools.count():
+            try:
+                frame = next(frames)
+            except StopIteration:
+                return
+            except av.FFmpegError:
+                return
             if select is not None and (i >= len(select) or not select[i]):
                 yield None
             elif width and frame.width > width:
@@ -376,20 +400,22 @@ def camera_rotation_rate(
     exclude_bottom: float = DEFAULT_EXCLUDE_BOTTOM,
     work_width: int = DEFAULT_WORK_WIDTH,
     max_pair_gap_ns: int = 100 * MS,
-    n_features: int = 120,
+    n_features: int = 100,
 ) -> RotationRate:
-    """The camera's rotation rate between consecutive frames, from image motion.
+    """The camera's rotation rate (and translation over plane distance) between frames.
 
     ``frames``: a video path, or 8-bit grayscale images in video order at any resolution with the
     intrinsics' aspect ratio (full size or already downscaled: pixels are mapped back through the
-    scale). Images wider than ``work_width`` are downscaled to it first. ``intrinsics`` is a
+    scale). Images more than 1.2 times ``work_width`` wide are downscaled to it first. ``intrinsics`` is a
     ``session.json`` intrinsics object (full resolution). ``t_ns``: one time per frame (the
     jitter-free arrivals); ``select``: bool per frame, False frames are skipped unprocessed, which
     is how a caller measures a few high-motion windows only. A pair is two selected frames at most
     ``max_pair_gap_ns`` apart (a lost frame in between is fine). ``exclude_bottom``: the fraction
     of the image height, at the bottom, where the fingers are.
 
-    Returns one sample per pair, at the pair's mid time. ``quality`` is the RANSAC inlier ratio.
+    Returns one sample per pair, at the pair's mid time, with ``translation`` and ``normal`` of
+    the dominant plane filled in; ``quality`` is the RANSAC inlier ratio. Cost: about 1 ms of CPU
+    per pair at 320 px (features at half resolution, pyramidal LK, homography RANSAC).
     """
     t_ns = np.asarray(t_ns, dtype=np.int64)
     select = np.ones(len(t_ns), dtype=bool) if select is None else np.asarray(select, dtype=bool)
@@ -483,16 +509,24 @@ class PoseTrack:
         j = np.minimum(i + 1, n - 1)
         frac = np.clip(u - i, 0.0, 1.0)[:, None]
         valid = (u >= 0) & (u <= n - 1) & self.valid[i] & self.valid[j]
-        return self.p[i] + (self.p[j] - self.p[i]) * frac, valid
+        lo, hi = np.take(self.p, i, axis=0), np.take(self.p, j, axis=0)
+        return lo + (hi - lo) * frac, valid
+
+    def _nearest_quat(self, t_ns: np.ndarray) -> np.ndarray:
+        u = (np.asarray(t_ns, dtype=np.float64) - self.t_ns[0]) / self.step_ns
+        return np.take(self.quat_xyzw, np.clip(np.round(u).astype(np.int64), 0, len(self) - 1), 0)
 
     def to_camera(self, t_ns: np.ndarray, v_universe: np.ndarray) -> np.ndarray:
         """Universe vectors (N, 3) in the camera frame at the nearest grid node to each time."""
-        u = (np.asarray(t_ns, dtype=np.float64) - self.t_ns[0]) / self.step_ns
-        q = self.quat_xyzw[np.clip(np.round(u).astype(np.int64), 0, len(self) - 1)]
+        q = self._nearest_quat(t_ns)
         # R^T v for unit q = (x, y, z, w): rotate by the conjugate, v + w t + r x t, t = 2 r x v.
         r, w = -q[:, :3], q[:, 3:4]
         t = 2.0 * np.cross(r, v_universe)
         return v_universe + w * t + np.cross(r, t)
+
+    def to_universe(self, t_ns: np.ndarray, v_camera: np.ndarray) -> np.ndarray:
+        """Camera-frame vectors (N, 3) in the universe at the nearest grid node to each time."""
+        return Rotation.from_quat(self._nearest_quat(t_ns)).apply(v_camera)
 
 
 def tracker_camera_poses(
@@ -601,10 +635,11 @@ class OffsetEstimate:
     correlation (``peak_correlation``, of the unsmoothed series, noise included: 0 at <= 0.3, 1 at
     >= 0.9), the peak's uniqueness (``second_peak_ratio``, the best smoothed correlation outside
     the main lobe over the peak's: 1 at <= 0.5, 0 at 1), and the precision (``stderr_ns`` from a
-    block jackknife: 1 at 0, 0.5 at 2 ms). Without enough motion or samples
-    it is 0 and ``method`` says why. ``gain`` is the camera's rotation rate over the tracker's,
-    ``translation_gain`` the same for translation over plane distance (NaN when not used): about
-    1 when intrinsics, extrinsics and the plane are right.
+    block jackknife: 1 at 0, 0.5 at 2 ms). Without enough motion or samples it is 0 and
+    ``method`` says why; a peak at the edge of ``search_ms`` also gets 0. ``gain`` is the camera's
+    rotation rate over the tracker's, ``translation_gain`` the same for translation over plane
+    distance (NaN when not used), both on the smoothed series: about 1 when intrinsics,
+    extrinsics and the plane are right.
     """
 
     offset_ns: int
@@ -663,7 +698,8 @@ class _Integral:
     def _at(self, x: np.ndarray) -> np.ndarray:
         """W at fractional node positions ``x`` in [0, n], linearly interpolated."""
         i = np.minimum(x.astype(np.int64), self.n - 1)
-        return self.W[i] + (self.W[i + 1] - self.W[i]) * (x - i)[:, None]
+        lo, hi = np.take(self.W, i, axis=0), np.take(self.W, i + 1, axis=0)  # take: fast gather
+        return lo + (hi - lo) * (x - i)[:, None]
 
     def mean_rate(self, a_ns: np.ndarray, b_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(mean rate over each [a, b] (M, 3), valid (M,)): inside the grid, no gap touched."""
@@ -690,9 +726,10 @@ def _fit_plane(a, b, translation, normal, poses: PoseTrack, lag_ns: float) -> _P
     """The plane the image homographies saw, in the universe, with the tracker poses at a lag.
 
     The normal is the image normals carried into the universe by the tracker's orientation
-    (robust mean); the offset makes the tracker's translation over the plane distance match the
-    image's (median ratio). Only pairs with clear translation count: without it the homography
-    says nothing about the plane. None when the normals disagree (no dominant static plane).
+    (robust mean); its offset ``c`` makes the tracker's translation over the plane distance match
+    the image's (median ratio). Only pairs with clear translation count: without it the
+    homography says nothing about the plane. None when the normals disagree (no dominant static
+    plane), and then the estimate uses rotation alone.
     """
     pa, va = poses.position(a - lag_ns)
     pb, vb = poses.position(b - lag_ns)
@@ -703,14 +740,7 @@ def _fit_plane(a, b, translation, normal, poses: PoseTrack, lag_ns: float) -> _P
     moving &= speed > max(0.1, float(np.median(speed[moving])))
     if moving.sum() < 20:
         return None
-    q = poses.quat_xyzw[
-        np.clip(
-            np.round((a[moving] - lag_ns - poses.t_ns[0]) / poses.step_ns).astype(np.int64),
-            0,
-            len(poses) - 1,
-        )
-    ]
-    n_u = Rotation.from_quat(q).apply(normal[moving])
+    n_u = poses.to_universe(a[moving] - lag_ns, normal[moving])
     mean = np.median(n_u, axis=0)
     inlier = np.ones(len(n_u), dtype=bool)
     for _ in range(3):
@@ -753,30 +783,32 @@ class _Scorer:
         if smooth_ns > 0 and n:
             lo = np.searchsorted(cam_t, cam_t - 3 * smooth_ns, side="left")
             hi = np.searchsorted(cam_t, cam_t + 3 * smooth_ns, side="right")
-            width = int((hi - lo).max())
         else:
-            lo, hi, width = np.arange(n), np.arange(n) + 1, 1
-        span = lo[:, None] + np.arange(width)[None, :]
-        self.nbr = np.minimum(span, max(n - 1, 0))
-        d = (cam_t[self.nbr] - cam_t[:, None]) / smooth_ns if smooth_ns > 0 else 0.0
-        self.kernel = np.where(span < hi[:, None], np.exp(-0.5 * np.square(d)), 0.0)
-        self._cached: tuple[np.ndarray, np.ndarray] | None = None
+            lo, hi = np.arange(n), np.arange(n) + 1
+        rows = np.repeat(np.arange(n), hi - lo)
+        cols = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)] or [[]])
+        cols = cols.astype(np.int64)
+        d = (cam_t[cols] - cam_t[rows]) / smooth_ns if smooth_ns > 0 else np.zeros(len(rows))
+        self.kernel = sparse.csr_matrix((np.exp(-0.5 * d * d), (rows, cols)), shape=(n, n))
+        self._cached: tuple[np.ndarray, sparse.csr_matrix, np.ndarray] | None = None
 
     def tracker(self, lag_ns: float) -> np.ndarray:
         f, valid = self.tracker_at(self.a - lag_ns, self.b - lag_ns)
         return np.where(valid[:, None], np.nan_to_num(f), 0.0)
 
-    def _smooth(self, x: np.ndarray, w: np.ndarray) -> np.ndarray:
-        kw = self.kernel * w[self.nbr]
-        out = np.einsum("nk,nkd->nd", kw, x[self.nbr])
-        return out / np.maximum(kw.sum(axis=1), 1e-12)[:, None]
+    def _operator(self, w: np.ndarray) -> tuple[sparse.csr_matrix, np.ndarray]:
+        """The smoothing for weights ``w`` (row-normalised kernel times w), cached per ``w``."""
+        if self._cached is None or self._cached[0] is not w:
+            S = self.kernel @ sparse.diags(w)
+            norm = np.asarray(S.sum(axis=1)).ravel()
+            S = sparse.diags(1.0 / np.maximum(norm, 1e-12)) @ S
+            self._cached = (w, S.tocsr(), S @ self.c)
+        return self._cached[1], self._cached[2]
 
     def smoothed(self, lag_ns: float, w: np.ndarray | None = None):
         """(camera, tracker) smoothed series at a lag, (N, k) each."""
-        w = self.w if w is None else w
-        if self._cached is None or self._cached[0] is not w:
-            self._cached = (w, self._smooth(self.c, w))
-        return self._cached[1], self._smooth(self.tracker(lag_ns), w)
+        S, camera = self._operator(self.w if w is None else w)
+        return camera, S @ self.tracker(lag_ns)
 
     def score(self, lag_ns: float, w: np.ndarray | None = None, raw: bool = False) -> float:
         """The correlation at a lag; ``raw``: of the unsmoothed series (noise included)."""
@@ -801,10 +833,16 @@ class _Scorer:
         B = self.smoothed(lag_ns)[1][self.keep]
         return float(np.sqrt(np.mean(np.sum(B * B, axis=1))))
 
-    def gains(self, lag_ns: float) -> np.ndarray:
-        """Camera over tracker, least squares, per group of three features."""
-        B = self.tracker(lag_ns)[self.keep]
-        c = self.c[self.keep]
+    def gains(self, lag_ns: float, smoothed: bool = False) -> np.ndarray:
+        """Camera over tracker, least squares, per group of three features.
+
+        Raw series give the fit residuals; smoothed ones a gain less shrunk by tracker noise.
+        """
+        if smoothed:
+            c, B = (x[self.keep] for x in self.smoothed(lag_ns))
+        else:
+            B = self.tracker(lag_ns)[self.keep]
+            c = self.c[self.keep]
         k = c.shape[1] // 3
         return np.array(
             [
@@ -980,7 +1018,7 @@ def estimate_offset(
     confidence = _confidence(peak, ratio, stderr)
     if found.index in (0, len(lags) - 1):
         method, confidence = "peak_at_search_limit", 0.0
-    gains = scorer.gains(lag)
+    gains = scorer.gains(lag, smoothed=True)
     return OffsetEstimate(
         offset_ns=int(round(lag)),
         confidence=confidence,
@@ -1121,11 +1159,14 @@ def select_motion_frames(
     max_frames: int = 1800,
     window_s: float = 4.0,
     distance_m: float = 0.3,
+    spread: int = 5,
 ) -> np.ndarray:
     """bool per frame: the ``valid`` ones (default all) when there are at most ``max_frames``,
-    else whole windows of ``window_s`` with the most motion by the tracker, best first, up to
-    ``max_frames``. Motion is ``|omega|^2 + (|v| / distance_m)^2``: translation counts as the
-    image motion it makes at a typical distance to the table."""
+    else whole windows of ``window_s`` with the most motion by the tracker, up to ``max_frames``:
+    first the best window of each of ``spread`` equal parts of the session (so that a drift of
+    the offset stays measurable), then the best of the rest. Motion is ``|omega|^2 + (|v| /
+    distance_m)^2``: translation counts as the image motion it makes at a typical distance to
+    the table."""
     t = np.asarray(t_frame_ns, dtype=np.int64)
     n = len(t)
     valid = np.ones(n, dtype=bool) if valid is None else np.asarray(valid, dtype=bool)
@@ -1140,8 +1181,11 @@ def select_motion_frames(
     lo = np.searchsorted(rate.t_ns, edges[:-1])
     hi = np.searchsorted(rate.t_ns, edges[1:])
     score = (energy[hi] - energy[lo]) / np.maximum(hi - lo, 1)
+    parts = np.array_split(np.arange(len(score)), max(1, min(spread, len(score))))
+    firsts = [int(p[np.argmax(score[p])]) for p in parts if len(p)]
+    rest = [int(k) for k in np.argsort(-score, kind="stable") if k not in set(firsts)]
     select = np.zeros(n, dtype=bool)
-    for k in np.argsort(-score, kind="stable"):
+    for k in firsts + rest:
         inside = valid & (t >= edges[k]) & (t < edges[k + 1])
         if select.sum() + inside.sum() > max_frames:
             continue
@@ -1220,6 +1264,10 @@ def align_session(
     size; e.g. what ingest decodes once for everything); otherwise the video is decoded here.
     A calibrated ``drift_ppm`` in session.json is reported in ``calibrated``, not applied: the
     device clock's drift is measured from the timestamps themselves.
+
+    Raises what :func:`~schemas.session.load_session` raises for a bad session.json, ``KeyError``
+    for an unknown camera or a side without a gripper tracker, and ``av.FFmpegError`` when the
+    video (decoded here) cannot be opened; a truncated video is used as far as it decodes.
     """
     session_dir = Path(session_dir)
     doc = load_session(session_dir)

@@ -32,6 +32,11 @@ class IngestError(RuntimeError):
         self.problems = list(problems or [])
 
 
+class OutputError(RuntimeError):
+    """The output folder cannot be written (full, read-only, not a folder): no session is at
+    fault, so the run stops instead of quarantining sessions."""
+
+
 @dataclass
 class SessionInputs:
     root: Path

@@ -19,7 +19,7 @@ from pathlib import Path
 
 from schemas import catalog
 from schemas.mcap_format import read_episode_info
-from umi_ingest.inputs import IngestError, input_hash, read_inputs
+from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.session_ingest import IngestOptions, ingest_session
 
 
@@ -30,10 +30,6 @@ def software_version() -> str:
         return version("umi-pipeline")
     except PackageNotFoundError:
         return "0+unknown"
-
-
-class OutputError(RuntimeError):
-    """The output folder cannot be written: no session is at fault, so the run stops."""
 
 
 @dataclass
@@ -69,6 +65,15 @@ def find_sessions(paths: list[Path]) -> list[Path]:
     return found
 
 
+def _session_id(source: Path) -> str:
+    """The session's id from its session.json when that much can be read, else the folder name."""
+    try:
+        sid = json.loads((source / "session.json").read_text()).get("session_id")
+        return sid if isinstance(sid, str) and sid else source.name
+    except (OSError, ValueError, AttributeError):
+        return source.name
+
+
 def _whole(path: Path) -> bool:
     try:
         read_episode_info(path)
@@ -86,7 +91,7 @@ def ingest_one(
     source: Path, out_dir: Path, options: IngestOptions, progress=None
 ) -> SessionOutcome:
     """One session, never raising for the session's own faults (they become a quarantine)."""
-    sid = source.name
+    sid = _session_id(source)
     try:
         inputs = read_inputs(source)
         sid = inputs.session_id
@@ -115,10 +120,8 @@ def ingest_one(
         return SessionOutcome(
             str(source), sid, "quarantined", str(exc).splitlines()[0], notes=notes
         )
-    except OSError as exc:
-        if _is_output_problem(exc, out_dir):
-            raise OutputError(f"{out_dir}: cannot write the output: {exc}") from exc
-        return SessionOutcome(str(source), sid, "quarantined", f"{type(exc).__name__}: {exc}")
+    except OutputError:
+        raise
     except Exception as exc:  # noqa: BLE001 - a bug must not hide a session: quarantine it
         return SessionOutcome(
             str(source),
@@ -140,11 +143,6 @@ def ingest_one(
         input_hash=digest,
         clock=result.clock,
     )
-
-
-def _is_output_problem(exc: OSError, out_dir: Path) -> bool:
-    name = getattr(exc, "filename", None) or ""
-    return str(Path(out_dir).resolve()) in str(Path(str(name)).resolve()) if name else False
 
 
 def record(out_dir: Path, outcome: SessionOutcome) -> None:
@@ -171,6 +169,9 @@ def record(out_dir: Path, outcome: SessionOutcome) -> None:
         os.replace(tmp, quarantine)
     elif quarantine.exists():
         quarantine.unlink()
+    if outcome.status == "quarantined":
+        # Whole episodes of an earlier good ingest stay: they were made from data that was fine.
+        outcome.episodes = sorted(old_episodes)
     for stale in old_episodes - set(outcome.episodes):
         (out_dir / f"{stale}.mcap").unlink(missing_ok=True)
     version = software_version()
@@ -179,7 +180,7 @@ def record(out_dir: Path, outcome: SessionOutcome) -> None:
         catalog.EPISODE_COLUMNS,
         "episode_id",
         [{**r, "software_version": version} for r in outcome.rows],
-        replace=old_episodes,
+        replace=old_episodes if outcome.status == "ingested" else set(),
     )
     catalog.upsert(
         out_dir / catalog.SESSIONS_FILE,

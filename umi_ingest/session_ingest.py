@@ -24,7 +24,7 @@ from umi_ingest.frames import UsableFrames, pair_frames, usable_frames
 from umi_ingest.fusion import clean_samples, fuse_tracker
 from umi_ingest.fusion_extrinsics import gripper_poses
 from umi_ingest.fusion_reference import world_from_reference
-from umi_ingest.inputs import SessionInputs
+from umi_ingest.inputs import OutputError, SessionInputs
 from umi_ingest.qc import episode_qc
 from umi_ingest.width import widths_from_distances, widths_from_encoder
 
@@ -301,6 +301,14 @@ def _write(
     logs = [(t0, "info", f"episode {episode_id}: frames {ep.start}..{ep.stop - 1} of the session")]
     if qc["qc_flags"]:
         logs.append((t0, "warning", "QC flags: " + ", ".join(qc["qc_flags"])))
+    try:
+        _write_file(path, inputs, episode_id, ep, grid_t, cameras, arms, metadata, logs, options)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot write the episode: {exc}") from exc
+    return _catalog_row(inputs, path, episode_id, ep, grid_t, arms, qc, lost, clock, input_hash)
+
+
+def _write_file(path, inputs, episode_id, ep, grid_t, cameras, arms, metadata, logs, options):
     write_episode(
         path,
         inputs.doc,
@@ -317,6 +325,9 @@ def _write(
         codec=options.image_codec,
         jpeg_quality=options.jpeg_quality,
     )
+
+
+def _catalog_row(inputs, path, episode_id, ep, grid_t, arms, qc, lost, clock, input_hash) -> dict:
     task = inputs.doc["task"]
     return {
         "episode_id": episode_id,

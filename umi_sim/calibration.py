@@ -109,7 +109,7 @@ class _Operator:
         # Views from this hand's side of the table, towards the operator (at -y).
         centre_az = np.arctan2(-1.0, 0.5 * self.sign)
         T_camera_tcp = invert_T(self.rig.T_tcp_camera[self.side])
-        for _ in range(n):
+        for k in range(n):
             tilt = np.deg2rad(self.rng.uniform(5, 40))
             az = centre_az + np.deg2rad(self.rng.uniform(-70, 70))
             normal = np.array([np.sin(tilt) * np.cos(az), np.sin(tilt) * np.sin(az), np.cos(tilt)])
@@ -122,7 +122,7 @@ class _Operator:
             camera_at = target + self.rng.uniform(0.24, 0.34) * normal
             T_table_tcp = make_T(R_table_camera, camera_at) @ T_camera_tcp
             self.traj.to(
-                self.rng.uniform(0.6, 0.8),
+                1.2 if k == 0 else self.rng.uniform(0.6, 0.8),  # the first comes from afar
                 T_table_tcp[:3, 3],
                 Rotation.from_matrix(T_table_tcp[:3, :3]),
                 WIDTH_OPEN_M,
