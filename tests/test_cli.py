@@ -80,7 +80,9 @@ def test_demo_writes_and_reports(tmp_path):
     r = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
     assert r.exit_code == 0, r.output
     assert "raw session v1 (validated)" in r.output
+    assert "episode(s), MCAP v1 (ingested)" in r.output
     assert (tmp_path / "d" / "session" / "session.json").exists()
+    assert (tmp_path / "d" / "episodes" / "episodes.parquet").exists()
     # A re-run replaces its own output instead of failing or duplicating.
     again = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
     assert again.exit_code == 0, again.output

@@ -122,7 +122,7 @@ class _Operator:
             camera_at = target + self.rng.uniform(0.24, 0.34) * normal
             T_table_tcp = make_T(R_table_camera, camera_at) @ T_camera_tcp
             self.traj.to(
-                1.2 if k == 0 else self.rng.uniform(0.6, 0.8),  # the first comes from afar
+                1.2 if k == 0 else self.rng.uniform(0.55, 0.75),  # the first comes from afar
                 T_table_tcp[:3, 3],
                 Rotation.from_matrix(T_table_tcp[:3, :3]),
                 WIDTH_OPEN_M,
@@ -173,7 +173,7 @@ def _script(
     board_centre = np.array([*BOARD_CENTRE_TABLE_M, 0.0])
     hands = {side: _Operator(side, rig, rng) for side in ("right", "left")}
     for h in hands.values():
-        h.wait_until(1.0)
+        h.wait_until(0.5)
     for looking, pivoting in (("right", "left"), ("left", "right")):
         hands[looking].board_views(n_poses, board_centre)
         hands[pivoting].pivots(n_pivots, DIVOTS_TABLE_M[pivoting], board_centre)
@@ -183,7 +183,7 @@ def _script(
         hands[pivoting].lift(DIVOTS_TABLE_M[pivoting])
     for h in hands.values():
         h.go_rest()
-    end = max(h.traj.end_s for h in hands.values()) + 1.0
+    end = max(h.traj.end_s for h in hands.values()) + 0.5
     for h in hands.values():
         h.wait_until(end)
     script = Script(right=hands["right"].traj, left=hands["left"].traj, duration_s=end)
