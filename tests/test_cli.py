@@ -86,3 +86,26 @@ def test_demo_writes_and_reports(tmp_path):
     # A re-run replaces its own output instead of failing or duplicating.
     again = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
     assert again.exit_code == 0, again.output
+
+
+def test_calibrate_command_writes_an_accepted_calibration(tmp_path):
+    rec = tmp_path / "cal"
+    r = runner.invoke(app, ["simulate", str(rec), "--calibration", "--seed", "4"])
+    assert r.exit_code == 0, r.output
+    target = simulate_short(tmp_path / "s", seed=4)
+    before = json.loads((target / "session.json").read_text())
+    r = runner.invoke(app, ["calibrate", str(rec), "--write-to", str(target)])
+    assert r.exit_code == 0, r.output
+    assert "accepted" in r.output and "wrote the extrinsics" in r.output
+    after = json.loads((target / "session.json").read_text())
+    hashes = [t["extrinsics"]["calibration_hash"] for t in after["trackers"] if "extrinsics" in t]
+    assert hashes and hashes != [
+        t["extrinsics"]["calibration_hash"] for t in before["trackers"] if "extrinsics" in t
+    ]
+    assert runner.invoke(app, ["validate", str(target)]).exit_code == 0
+
+
+def simulate_short(path, seed):
+    from umi_sim.session import SimConfig, simulate
+
+    return simulate(path, SimConfig(seed=seed, minutes=0.1)).session_dir

@@ -69,6 +69,14 @@ def simulate(
     list_faults: Annotated[
         bool, typer.Option("--list-faults", help="List faults and exit.")
     ] = False,
+    calibration: Annotated[
+        bool,
+        typer.Option(
+            "--calibration",
+            help="Write a calibration recording (still poses at a ChArUco board, TCP pivots) "
+            "for `umi calibrate` instead; same --seed = same rig as the session.",
+        ),
+    ] = False,
 ) -> None:
     """Write a simulated bimanual recording session in raw session format v1.
 
@@ -88,6 +96,18 @@ def simulate(
         raise typer.Exit(0)
     if task is not None and task not in BRIEFS:
         _fail(f"unknown task {task!r}; known: {', '.join(sorted(BRIEFS))}")
+    if calibration:
+        from umi_sim.calibration import simulate_calibration
+
+        try:
+            with progress_bar(console) as progress:
+                path = simulate_calibration(
+                    out_dir, seed=seed, resolution=_parse_resolution(resolution), progress=progress
+                )
+        except FileExistsError as exc:
+            _fail(str(exc))
+        out.print(f"Calibration recording in {path}: run `umi calibrate {path}`.")
+        raise typer.Exit(0)
     faults = tuple(fault or ())
     unknown = sorted(set(faults) - set(FAULTS))
     if unknown:
@@ -204,6 +224,40 @@ def ingest(
         _fail(str(exc))
     print_summary(out_console=out, outcomes=outcomes, out_dir=out_dir)
     raise typer.Exit(1 if any(o.status == "quarantined" for o in outcomes) else 0)
+
+
+@app.command()
+def calibrate(
+    recording: Annotated[Path, typer.Argument(help="A calibration recording (raw session v1).")],
+    write_to: Annotated[
+        list[Path] | None,
+        typer.Option(help="Session folder(s) whose session.json gets the extrinsics (repeatable)."),
+    ] = None,
+    holdout: Annotated[float, typer.Option(min=0.05, max=0.5, help="Share held out.")] = 0.2,
+    force: Annotated[bool, typer.Option(help="Write even a rejected calibration.")] = False,
+) -> None:
+    """Tracker-to-camera (hand-eye) and tracker-to-TCP (pivot) extrinsics from a recording.
+
+    Accepted only when the held-out residuals are <= 2 mm and <= 1 deg; then written, with its
+    hash, into each --write-to session's session.json. Exits 1 when rejected.
+    """
+    from umi_ingest.calibrate import CalibrationRejected, calibrate_session, write_calibration
+
+    result = calibrate_session(recording, holdout=holdout)
+    for side, g in result.grippers.items():
+        state = "[green]accepted[/]" if g.accepted else f"[red]rejected[/]: {g.reason}"
+        out.print(
+            f"{side} gripper ({g.tracker_serial}): held-out residual {g.residual_mm:.2f} mm, "
+            f"{g.residual_deg:.2f} deg from {g.n_still_windows} still windows: {state}",
+            highlight=False,
+        )
+    for target in write_to or []:
+        try:
+            path = write_calibration(target, result, force=force)
+        except (CalibrationRejected, ValueError) as exc:
+            _fail(f"{target}: not written: {exc}", code=1)
+        out.print(f"wrote the extrinsics into {path}")
+    raise typer.Exit(0 if result.accepted else 1)
 
 
 for _stage, _summary, _issue in (

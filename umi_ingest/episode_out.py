@@ -5,7 +5,8 @@ them. Frame ``k`` of the episode is grid frame ``start + k``: the primary camera
 exposure time, with the other camera's paired frame, both TCP poses, widths and tracking quality
 logged at that same time. Video frames the stream needs but that are not episode frames (the
 lead-in from the previous keyframe, a frame that lost its timestamp or its partner) are written as
-decode-only, at their own time when known, else at the time of the frame before them.
+decode-only, at their own exposure time when known, else 1 ns after the message before them: never
+at a frame's time.
 """
 
 from __future__ import annotations
@@ -62,8 +63,12 @@ def _video_events(cam: CameraStream, grid_t: np.ndarray, start: int, stop: int) 
             if not decode_only:
                 t = shown[frame.index]
             else:
-                t = cam.t_of_video.get(frame.index, t_prev if t_prev is not None else shown[first])
-                t = max(t, t_prev) if t_prev is not None else t
+                # Never at a frame's time: a reader tells frames from decode-only messages by it.
+                t = cam.t_of_video.get(frame.index)
+                if t is None:
+                    t = t_prev + 1 if t_prev is not None else shown[first] - (first - frame.index)
+                if t_prev is not None:
+                    t = max(t, t_prev + 1)
             t_prev = t
             yield (
                 t,

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 
@@ -92,7 +93,11 @@ class H264Writer:
         self._n = 0
 
     def write(self, rgb: np.ndarray) -> None:
-        frame = av.VideoFrame.from_ndarray(rgb, format="rgb24")
+        # Convert with OpenCV rather than letting swscale do it inside PyAV: its SIMD paths left
+        # the last partial block of a frame not exactly reproducible, and the same seed must give
+        # the same bytes.
+        yuv = cv2.cvtColor(rgb, cv2.COLOR_RGB2YUV_I420)
+        frame = av.VideoFrame.from_ndarray(yuv, format="yuv420p")
         frame.pts = self._n
         self._n += 1
         for packet in self._stream.encode(frame):
