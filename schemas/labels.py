@@ -8,8 +8,6 @@ rewritten: ``EPISODE.mcap`` -> ``EPISODE.labels.json``.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from functools import lru_cache
 from os import PathLike
 from pathlib import Path
@@ -17,6 +15,7 @@ from typing import Any
 
 import jsonschema
 
+from schemas.atomic import write_text_atomic
 from schemas.problems import Problem, ValidationError
 from schemas.versioning import LABELS, check_version
 
@@ -288,17 +287,7 @@ def save_labels(path: str | PathLike, doc: dict, validate: bool = True) -> None:
         problems = validate_labels(doc, path)
         if problems:
             raise ValidationError(problems)
-    text = json.dumps(doc, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_text_atomic(path, json.dumps(doc, indent=2, sort_keys=True, ensure_ascii=False) + "\n")
 
 
 def step_at_frame(doc: dict, frame: int) -> dict | None:

@@ -16,24 +16,57 @@ that parsed, plus ``problems``: one :class:`Problem` (file, ``"line N"``, column
 row dropped and for each file-level defect. A missing or wrong header is a Problem and yields no
 rows. Duplicated and out-of-order timestamps are kept (the fusion decides) and counted.
 
-Writers are deterministic (same input, same bytes) and atomic (a temporary file in the target
-directory, then ``os.replace``). Floats are written with ``%.9g``: exact for float32 (OpenVR's own
-precision) and within 5e-10 relative for float64. Integers are exact.
+Writers (in :mod:`schemas.raw_logs_write`), and the column names, enums and tolerances (in
+:mod:`schemas.raw_logs_format`) are re-exported here: import everything from this module.
 """
 
 from __future__ import annotations
 
 import os
-import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
 
+from schemas._csv import (
+    _FLOAT,
+    _INT,
+    _STR,
+    _check_flags,
+    _check_header,
+    _empty,
+    _parse_rows,
+    _Report,
+    _split_file,
+    _time_order_counts,
+)
 from schemas.poses import T_from_openvr_3x4, T_from_pos_quat_xyzw, is_rotation
 from schemas.problems import Problem
+from schemas.raw_logs_format import (
+    _FLAG_COLUMNS,
+    _M_COLUMNS,
+    _POS_COLUMNS,
+    _TRACKING_VALUES,
+    ENCODER_COLUMNS,
+    EVENT_NAMES,
+    EVENTS_COLUMNS,
+    OPENVR_3X4_COLUMNS,
+    POS_QUAT_WXYZ_COLUMNS,
+    POS_QUAT_XYZW_COLUMNS,
+    POSE_FORMATS,
+    QUAT_NORM_TOL,
+    ROTATION_TOL,
+    TIMESTAMPS_COLUMNS,
+    TrackingResult,
+)
+from schemas.raw_logs_format import QUAT_ORDERS as QUAT_ORDERS
+from schemas.raw_logs_write import (
+    write_encoder_csv,
+    write_events_csv,
+    write_timestamps_csv,
+    write_tracker_log,
+)
 
 __all__ = [
     "TrackingResult",
@@ -61,47 +94,8 @@ __all__ = [
     "write_encoder_csv",
 ]
 
-
-class TrackingResult(IntEnum):
-    """OpenVR's ``ETrackingResult``; only ``Running_OK`` poses are trustworthy."""
-
-    Uninitialized = 1
-    Calibrating_InProgress = 100
-    Calibrating_OutOfRange = 101
-    Running_OK = 200
-    Running_OutOfRange = 201
-    Fallback_RotationOnly = 300
-
-
-EVENT_NAMES = ("START", "STOP", "ABORT")
-POSE_FORMATS = ("openvr_3x4", "pos_quat")
-QUAT_ORDERS = ("wxyz", "xyzw")
-
-TIMESTAMPS_COLUMNS = ("frame_counter", "device_time_ns", "host_time_ns")
-_FLAG_COLUMNS = ("pose_valid", "connected", "tracking_result")
-_M_COLUMNS = tuple(f"m{r}{c}" for r in range(3) for c in range(4))
-OPENVR_3X4_COLUMNS = ("host_time_ns", *_M_COLUMNS, *_FLAG_COLUMNS)
-_POS_COLUMNS = ("x_m", "y_m", "z_m")
-POS_QUAT_XYZW_COLUMNS = ("host_time_ns", *_POS_COLUMNS, "qx", "qy", "qz", "qw", *_FLAG_COLUMNS)
-POS_QUAT_WXYZ_COLUMNS = ("host_time_ns", *_POS_COLUMNS, "qw", "qx", "qy", "qz", *_FLAG_COLUMNS)
-EVENTS_COLUMNS = ("host_time_ns", "event")
-ENCODER_COLUMNS = ("host_time_ns", "width_m")
-
-# Logged rotations are float32 at best (OpenVR) and may be printed with few digits, so the check
-# only has to catch garbage (wrong columns, zeros, reflections), not rounding.
-ROTATION_TOL = 1e-4
-QUAT_NORM_TOL = 1e-3
-
-_TRACKING_VALUES = np.array(sorted(int(v) for v in TrackingResult), dtype=np.int64)
-_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-
-
 # --------------------------------------------------------------------------------------------
 # Results
-
-
-def _empty(dtype: type, *shape: int) -> np.ndarray:
-    return np.zeros((0, *shape), dtype=dtype)
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,202 +191,6 @@ class EncoderLog:
 
     def __len__(self) -> int:
         return len(self.line)
-
-
-# --------------------------------------------------------------------------------------------
-# Reading: shared machinery
-
-
-class _Report:
-    """Collects problems of one file; row problems come out sorted by line."""
-
-    def __init__(self, file: str):
-        self.file = file
-        self._items: list[tuple[int, int, Problem]] = []
-
-    def add(self, line: int | None, column: str, message: str) -> None:
-        where = f"line {line}" if line else ""
-        key = line or 0
-        self._items.append((key, len(self._items), Problem(self.file, where, column, message)))
-
-    def problems(self) -> list[Problem]:
-        return [p for _, _, p in sorted(self._items, key=lambda item: item[:2])]
-
-
-@dataclass
-class _Raw:
-    """A CSV file split into its header and data lines."""
-
-    header: list[str] | None
-    header_line: int
-    lines: list[str]
-    linenos: np.ndarray  # int64, aligned with lines
-
-
-def _split_file(path: Path, report: _Report) -> _Raw:
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        report.add(None, "", f"cannot read file: {exc.strerror or exc}")
-        return _Raw(None, 0, [], _empty(np.int64))
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data.count(b"\n", 0, exc.start) + 1
-        report.add(line, "", "not valid UTF-8 (undecodable bytes replaced)")
-        text = data.decode("utf-8", errors="replace")
-    text = text.removeprefix("\ufeff").replace("\r\n", "\n")
-    header: list[str] | None = None
-    header_line = 0
-    lines: list[str] = []
-    linenos: list[int] = []
-    for i, ln in enumerate(text.split("\n"), 1):
-        s = ln.strip()
-        if not s or s[0] == "#":
-            continue
-        if header is None:
-            header, header_line = [h.strip() for h in s.split(",")], i
-        else:
-            lines.append(ln)
-            linenos.append(i)
-    if header is None:
-        report.add(None, "", "file has no header row (empty, or only comments)")
-    return _Raw(header, header_line, lines, np.asarray(linenos, dtype=np.int64))
-
-
-def _check_header(raw: _Raw, required: Sequence[str], report: _Report) -> dict[str, int] | None:
-    """Column name -> index, or None (and a Problem) when a required column is absent."""
-    if raw.header is None:
-        return None
-    names = raw.header
-    ok = True
-    dups = sorted({n for n in names if names.count(n) > 1})
-    if dups:
-        report.add(raw.header_line, ",".join(dups), f"header names column(s) twice: {dups}")
-        ok = False
-    missing = [c for c in required if c not in names]
-    if missing:
-        hint = " (the file seems to have no header row)" if names[0].lstrip("+-").isdigit() else ""
-        report.add(
-            raw.header_line,
-            ",".join(missing),
-            f"header is missing column(s) {', '.join(missing)}: expected {','.join(required)}, "
-            f"got {','.join(names)}{hint}",
-        )
-        ok = False
-    return {n: names.index(n) for n in names} if ok else None
-
-
-# Column kinds: how a field is parsed, and what the message says it should have been.
-_INT, _FLOAT, _STR = "int", "float", "str"
-_EXPECTED = {_INT: "an integer", _FLOAT: "a number", _STR: "a value"}
-
-
-def _convert(strs: Sequence[str], kind: str) -> tuple[np.ndarray, np.ndarray]:
-    """Parse one column: (values, bad mask). A vectorised try first, per value only on failure."""
-    n = len(strs)
-    bad = np.zeros(n, dtype=bool)
-    if kind == _STR:
-        return np.array([s.strip() for s in strs], dtype=str).reshape(n), bad
-    conv, dtype = (int, np.int64) if kind == _INT else (float, np.float64)
-    try:
-        return np.fromiter(map(conv, strs), dtype, count=n), bad
-    except (ValueError, OverflowError):
-        pass
-    out = np.zeros(n, dtype=dtype)
-    for i, s in enumerate(strs):
-        try:
-            v = conv(s)
-        except ValueError:
-            bad[i] = True
-            continue
-        if kind == _INT and not _INT64_MIN <= v <= _INT64_MAX:
-            bad[i] = True
-            continue
-        out[i] = v
-    return out, bad
-
-
-def _parse_rows(
-    raw: _Raw, index: dict[str, int], kinds: dict[str, str], report: _Report, expected=None
-) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Parse the named columns of every data line: (column values, kept positions in raw.lines).
-
-    Lines with the wrong number of fields or an unparsable value are dropped and reported.
-    ``expected`` overrides the "should have been" wording per column (e.g. flags: "0 or 1").
-    """
-    expected = expected or {}
-    names = list(kinds)
-    n = len(raw.lines)
-    ncols = len(raw.header or ())
-    if n == 0:
-        empty = {c: _convert([], kinds[c])[0] for c in names}
-        return empty, _empty(np.int64)
-    commas = np.fromiter((ln.count(",") for ln in raw.lines), np.int64, count=n)
-    if (commas == ncols - 1).all() and _STR not in kinds.values():
-        # Fast path for clean files: numpy's C parser. Any bad value sends us to the slow path,
-        # which finds and reports every bad value.
-        dtype = [(c, np.int64 if kinds[c] == _INT else np.float64) for c in names]
-        try:
-            arr = np.loadtxt(
-                raw.lines,
-                delimiter=",",
-                comments=None,
-                dtype=dtype,
-                usecols=[index[c] for c in names],
-                ndmin=1,
-            )
-        except (ValueError, OverflowError):
-            pass
-        else:
-            return {c: np.ascontiguousarray(arr[c]) for c in names}, np.arange(n, dtype=np.int64)
-
-    rows = [ln.split(",") for ln in raw.lines]
-    good = np.flatnonzero(commas == ncols - 1)
-    for i in np.flatnonzero(commas != ncols - 1):
-        report.add(
-            int(raw.linenos[i]),
-            "",
-            f"expected {ncols} comma-separated values (as the header at line {raw.header_line}), "
-            f"got {commas[i] + 1}",
-        )
-    columns = list(zip(*(rows[i] for i in good), strict=True)) if len(good) else []
-    values: dict[str, np.ndarray] = {}
-    bad_any = np.zeros(len(good), dtype=bool)
-    for c in names:
-        strs = columns[index[c]] if columns else ()
-        vals, bad = _convert(strs, kinds[c])
-        for j in np.flatnonzero(bad):
-            s = strs[j].strip()
-            got = repr(s) if s else "an empty value"
-            report.add(
-                int(raw.linenos[good[j]]),
-                c,
-                f"expected {expected.get(c, _EXPECTED[kinds[c]])}, got {got}",
-            )
-        values[c] = vals
-        bad_any |= bad
-    keep = ~bad_any
-    return {c: v[keep] for c, v in values.items()}, good[keep]
-
-
-def _time_order_counts(t: np.ndarray) -> tuple[int, int]:
-    d = np.diff(t)
-    return int(np.count_nonzero(d == 0)), int(np.count_nonzero(d < 0))
-
-
-def _check_flags(
-    values: dict[str, np.ndarray], lines: np.ndarray, columns: Sequence[str], report: _Report
-) -> np.ndarray:
-    """bool mask of rows whose 0/1 columns hold 0 or 1; the others reported."""
-    ok = np.ones(len(lines), dtype=bool)
-    for c in columns:
-        v = values[c]
-        bad = (v != 0) & (v != 1)
-        for i in np.flatnonzero(bad):
-            report.add(int(lines[i]), c, f"expected 0 or 1, got {v[i]}")
-        ok &= ~bad
-    return ok
 
 
 # --------------------------------------------------------------------------------------------
@@ -633,139 +431,3 @@ def read_encoder_csv(path: str | os.PathLike) -> EncoderLog:
     host = values["host_time_ns"][finite]
     n_dup, n_ooo = _time_order_counts(host)
     return EncoderLog(str(path), host, w[finite], line[finite], n_dup, n_ooo, report.problems())
-
-
-# --------------------------------------------------------------------------------------------
-# Writers
-
-
-def _atomic_write(path: str | os.PathLike, header: Sequence[str], rows: list[str]) -> None:
-    """Write header + rows to ``path`` through a temporary file in the same directory."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    body = "\n".join([",".join(header), *rows]) + "\n"
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        # "x" rather than tempfile: default permissions (umask), like any other file.
-        with open(tmp, "xb") as f:
-            f.write(body.encode("utf-8"))
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def _int_column(values, name: str, n: int | None = None) -> np.ndarray:
-    a = np.asarray(values)
-    if a.ndim != 1:
-        raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
-    if n is not None and len(a) != n:
-        raise ValueError(f"{name} has {len(a)} values, expected {n}")
-    integral = a.dtype.kind in "iub" or len(a) == 0
-    # Integral floats are accepted (times computed in float64 and rounded); anything else is not.
-    if a.dtype.kind == "f" and np.isfinite(a).all() and (a == np.round(a)).all():
-        integral = True
-    if not integral:
-        raise ValueError(f"{name} must hold integers, got dtype {a.dtype}")
-    return a.astype(np.int64)
-
-
-def _rows(fmt: str, columns: Sequence[list]) -> list[str]:
-    # One %-format per row over Python scalars: the fastest exact formatting numpy offers us.
-    return list(map(fmt.__mod__, zip(*columns, strict=True)))
-
-
-def write_timestamps_csv(
-    path: str | os.PathLike, frame_counter, device_time_ns, host_time_ns
-) -> None:
-    """Write a camera timestamps CSV: one row per video frame, in video order (ints, ns)."""
-    fc = _int_column(frame_counter, "frame_counter")
-    dt = _int_column(device_time_ns, "device_time_ns", len(fc))
-    ht = _int_column(host_time_ns, "host_time_ns", len(fc))
-    _atomic_write(
-        path, TIMESTAMPS_COLUMNS, _rows("%d,%d,%d", [fc.tolist(), dt.tolist(), ht.tolist()])
-    )
-
-
-def _quat_xyzw(R: np.ndarray) -> np.ndarray:
-    """Scalar-last quaternions with w >= 0; NaN where R is not a rotation (e.g. invalid zeros)."""
-    from scipy.spatial.transform import Rotation
-
-    q = np.full((len(R), 4), np.nan)
-    finite = np.isfinite(R).all(axis=(1, 2))
-    ok = finite.copy()
-    ok[finite] = is_rotation(R[finite], tol=ROTATION_TOL)
-    if ok.any():
-        q[ok] = Rotation.from_matrix(R[ok]).as_quat(canonical=True)
-    return q
-
-
-def write_tracker_log(
-    path: str | os.PathLike,
-    host_time_ns,
-    T,
-    pose_valid,
-    connected,
-    tracking_result,
-    pose_format: str = "openvr_3x4",
-    quat_order: str = "wxyz",
-) -> None:
-    """Write a tracker pose log.
-
-    ``T`` ``(N, 4, 4)`` is the tracker in the tracking universe; ``pose_valid``/``connected`` are
-    written as 0/1, ``tracking_result`` as OpenVR's integers. ``openvr_3x4`` writes ``T[:3, :4]``
-    row-major; ``pos_quat`` writes ``x_m,y_m,z_m`` then the quaternion (w >= 0) in ``quat_order``
-    (``"wxyz"``: ``qw,qx,qy,qz``; ``"xyzw"``: ``qx,qy,qz,qw``), NaN where ``T``'s rotation block
-    is not a rotation. ``quat_order`` is ignored for ``openvr_3x4``.
-    """
-    if pose_format not in POSE_FORMATS:
-        raise ValueError(f"pose_format must be one of {POSE_FORMATS}, got {pose_format!r}")
-    if quat_order not in QUAT_ORDERS:
-        raise ValueError(f"quat_order must be one of {QUAT_ORDERS}, got {quat_order!r}")
-    ht = _int_column(host_time_ns, "host_time_ns")
-    n = len(ht)
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (n, 4, 4):
-        raise ValueError(f"T must have shape ({n}, 4, 4), got {T.shape}")
-    pv = _int_column(np.asarray(pose_valid).astype(bool), "pose_valid", n)
-    cn = _int_column(np.asarray(connected).astype(bool), "connected", n)
-    tr = _int_column(tracking_result, "tracking_result", n)
-    unknown = ~np.isin(tr, _TRACKING_VALUES)
-    if unknown.any():
-        raise ValueError(f"unknown tracking_result value(s): {sorted(set(tr[unknown].tolist()))}")
-    if pose_format == "openvr_3x4":
-        header, pose = OPENVR_3X4_COLUMNS, T[:, :3, :4].reshape(n, 12)
-    else:
-        q = _quat_xyzw(T[:, :3, :3])
-        if quat_order == "wxyz":
-            header, q = POS_QUAT_WXYZ_COLUMNS, q[:, [3, 0, 1, 2]]
-        else:
-            header = POS_QUAT_XYZW_COLUMNS
-        pose = np.concatenate([T[:, :3, 3], q], axis=1)
-    k = pose.shape[1]
-    fmt = "%d," + ",".join(["%.9g"] * k) + ",%d,%d,%d"
-    columns = [ht.tolist(), *pose.T.tolist(), pv.tolist(), cn.tolist(), tr.tolist()]
-    _atomic_write(path, header, _rows(fmt, columns))
-
-
-def write_events_csv(path: str | os.PathLike, host_time_ns, events: Sequence[str]) -> None:
-    """Write an events CSV; ``events`` are ``"START"``, ``"STOP"`` or ``"ABORT"``."""
-    ht = _int_column(host_time_ns, "host_time_ns")
-    events = [str(e) for e in events]
-    if len(events) != len(ht):
-        raise ValueError(f"events has {len(events)} values, expected {len(ht)}")
-    unknown = sorted(set(events) - set(EVENT_NAMES))
-    if unknown:
-        raise ValueError(f"unknown event(s) {unknown}; expected {EVENT_NAMES}")
-    _atomic_write(path, EVENTS_COLUMNS, _rows("%d,%s", [ht.tolist(), events]))
-
-
-def write_encoder_csv(path: str | os.PathLike, host_time_ns, width_m) -> None:
-    """Write an encoder CSV: gripper width in metres per host timestamp."""
-    ht = _int_column(host_time_ns, "host_time_ns")
-    w = np.asarray(width_m, dtype=np.float64)
-    if w.shape != ht.shape:
-        raise ValueError(f"width_m must have shape {ht.shape}, got {w.shape}")
-    _atomic_write(path, ENCODER_COLUMNS, _rows("%d,%.9g", [ht.tolist(), w.tolist()]))

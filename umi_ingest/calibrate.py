@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import json
 import os
-import secrets
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +42,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from schemas.atomic import write_text_atomic
 from schemas.charuco import DEFAULT_BOARD, CharucoSpec
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
@@ -491,18 +491,5 @@ def write_calibration(
         written += 1
     if not written:
         raise CalibrationRejected("no gripper has extrinsics to write")
-    _replace_atomically(path, json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
     return path
-
-
-def _replace_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    try:
-        with open(tmp, "x", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise

@@ -18,6 +18,7 @@ from multiprocessing import Manager
 from pathlib import Path
 
 from schemas import catalog
+from schemas.atomic import write_text_atomic
 from schemas.mcap_format import read_episode_info
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.session_ingest import IngestOptions, ingest_session
@@ -154,8 +155,8 @@ def record(out_dir: Path, outcome: SessionOutcome) -> None:
     old_episodes = set(before["episodes"]) if before else set()
     if outcome.status == "quarantined":
         quarantine.parent.mkdir(exist_ok=True)
-        tmp = quarantine.with_suffix(".json.tmp")
-        tmp.write_text(
+        write_text_atomic(
+            quarantine,
             json.dumps(
                 {
                     "session": outcome.session_id,
@@ -164,9 +165,8 @@ def record(out_dir: Path, outcome: SessionOutcome) -> None:
                     "details": outcome.notes,
                 },
                 indent=2,
-            )
+            ),
         )
-        os.replace(tmp, quarantine)
     elif quarantine.exists():
         quarantine.unlink()
     if outcome.status == "quarantined":
