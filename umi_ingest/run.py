@@ -14,7 +14,7 @@ import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
-from multiprocessing import Manager
+from multiprocessing import get_context
 from pathlib import Path
 
 from schemas import catalog
@@ -244,7 +244,10 @@ def ingest_many(
             cb = (lambda n, d, t, s=s: progress(str(s), n, d, t)) if progress else None
             finish(ingest_one(Path(s), out_dir, options, cb))
         return outcomes
-    with Manager() as manager, ProcessPoolExecutor(max_workers=jobs) as pool:
+    # Spawned, not forked: forking a process that already runs decoder and BLAS threads can leave
+    # a child holding a lock no thread will release (seen as crashes under load).
+    context = get_context("spawn")
+    with context.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=context) as pool:
         queue = manager.Queue()
         futures = [pool.submit(_worker, str(s), str(out_dir), options, queue) for s in sources]
         pending = set(futures)
