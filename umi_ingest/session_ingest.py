@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -130,8 +131,14 @@ def ingest_session(
     sides = inputs.sides
     analysis: dict[str, CameraAnalysis] = {}
     usable: dict[str, UsableFrames] = {}
+    # One thread per camera: decoding and OpenCV release the GIL, so the two passes overlap.
+    with ThreadPoolExecutor(len(sides)) as pool:
+        passes = {
+            s: pool.submit(analyse_camera, inputs, s, options.offset_ms, progress) for s in sides
+        }
+        analysed = {s: f.result() for s, f in passes.items()}
     for side in sides:
-        a = analyse_camera(inputs, side, options.offset_ms, progress)
+        a = analysed[side]
         analysis[side] = a
         if a.decode_error:
             result.notes.append(f"{inputs.cameras[side]['video_file']}: {a.decode_error}")
