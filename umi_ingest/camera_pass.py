@@ -20,7 +20,7 @@ from umi_ingest.inputs import IngestError, SessionInputs
 from umi_ingest.video import H264Passthrough
 from umi_ingest.width import TagWidthMeter
 
-WORK_WIDTH_PX = 320  # image statistics and motion need no more
+WORK_WIDTH_PX = 320  # image statistics and motion need no more (at least this wide, < 2x wider)
 
 
 @dataclass
@@ -71,8 +71,16 @@ def analyse_camera(
     def measured() -> Iterator[np.ndarray]:
         for gray in _decode(video, errors):
             distances.append(meter.measure(gray)[0] if meter else float("nan"))
-            h = round(gray.shape[0] * WORK_WIDTH_PX / gray.shape[1])
-            small = cv2.resize(gray, (WORK_WIDTH_PX, h), interpolation=cv2.INTER_AREA)
+            # A whole-number factor: OpenCV's area averaging has a fast path for it (a 4.5x one
+            # cost more than the tag detection at 1440x1080).
+            k = max(1, gray.shape[1] // WORK_WIDTH_PX)
+            small = (
+                gray
+                if k == 1
+                else cv2.resize(
+                    gray, (gray.shape[1] // k, gray.shape[0] // k), interpolation=cv2.INTER_AREA
+                )
+            )
             stats.add(small)
             if progress and len(distances) % 30 == 0:
                 progress(f"{side} camera", len(distances), total)
