@@ -198,23 +198,11 @@ def ingest_session(
         )
         for s in sides
     ]
+    ctx = _EpisodeContext(
+        inputs, out_dir, options, input_hash, grid_t, cameras, arms, analysis, video_index
+    )
     for ep in plan.episodes:
-        result.episodes.append(
-            _write(
-                inputs,
-                out_dir,
-                options,
-                input_hash,
-                ep,
-                grid_t,
-                cameras,
-                arms,
-                analysis,
-                video_index,
-                result,
-                ref_report,
-            )
-        )
+        result.episodes.append(_write(ctx, ep))
         if progress:
             progress("episodes", ep.index + 1, len(plan.episodes))
 
@@ -230,20 +218,25 @@ def ingest_session(
     return result
 
 
-def _write(
-    inputs,
-    out_dir,
-    options,
-    input_hash,
-    ep,
-    grid_t,
-    cameras,
-    arms,
-    analysis,
-    video_index,
-    result,
-    ref_report,
-) -> dict:
+@dataclass
+class _EpisodeContext:
+    """What writing any episode of the session needs: the session's frame grid and its tracks."""
+
+    inputs: SessionInputs
+    out_dir: Path
+    options: IngestOptions
+    input_hash: str
+    grid_t: np.ndarray
+    cameras: list[CameraStream]
+    arms: dict[str, ArmTrack]
+    analysis: dict[str, CameraAnalysis]
+    video_index: dict[str, np.ndarray]
+
+
+def _write(ctx: _EpisodeContext, ep) -> dict:
+    inputs, out_dir, options, input_hash = ctx.inputs, ctx.out_dir, ctx.options, ctx.input_hash
+    grid_t, cameras, arms = ctx.grid_t, ctx.cameras, ctx.arms
+    analysis, video_index = ctx.analysis, ctx.video_index
     sl = slice(ep.start, ep.stop)
     episode_id = M.episode_id(inputs.session_id, ep.index)
     path = Path(out_dir) / f"{episode_id}.mcap"
