@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from umi_ingest.clock import ClockAlignment, align_session
+from umi_ingest.clock import ClockAlignment, align_camera
 from umi_ingest.image_stats import ImageStats
 from umi_ingest.inputs import IngestError, SessionInputs
 from umi_ingest.video import H264Passthrough
@@ -88,8 +88,14 @@ def analyse_camera(
 
     frames = measured()
     with video:
-        clock = align_session(
-            inputs.root, cam["name"], override_offset_ms=override_offset_ms, frames=frames
+        clock = align_camera(
+            inputs.root,
+            inputs.doc,
+            cam,
+            inputs.timestamps[side],
+            inputs.logs.get(f"{side}_gripper"),
+            override_offset_ms=override_offset_ms,
+            frames=frames,
         )
         for _ in frames:  # drain what the estimator did not need
             pass

@@ -12,7 +12,7 @@ import json
 import os
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -267,6 +267,4 @@ def ingest_many(
                         progress(*item)
                 except Exception:  # noqa: BLE001 - queue.Empty: nothing new to show yet
                     pass
-        for f in as_completed(futures):
-            f.result()
     return outcomes

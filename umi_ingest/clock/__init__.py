@@ -54,6 +54,7 @@ from umi_ingest.clock.session import (
     SOURCE_ESTIMATED,
     SOURCE_SESSION_JSON,
     ClockAlignment,
+    align_camera,
     align_session,
     select_motion_frames,
 )
@@ -81,5 +82,6 @@ __all__ = [
     "estimate_drift",
     "select_motion_frames",
     "ClockAlignment",
+    "align_camera",
     "align_session",
 ]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.raw_logs import read_timestamps_csv, read_tracker_log
+from schemas.raw_logs import CameraTimestamps, TrackerLog, read_timestamps_csv, read_tracker_log
 from schemas.session import load_session
 from umi_ingest.clock._units import MS, SECOND
 from umi_ingest.clock.device import ClockMap, device_to_host
@@ -153,6 +153,39 @@ def align_session(
         raise KeyError(f"{session_dir}: no camera named {camera_name!r} (have {sorted(cams)})")
     cam = cams[camera_name]
     ts = read_timestamps_csv(session_dir / cam["timestamps_file"])
+    return align_camera(
+        session_dir,
+        doc,
+        cam,
+        ts,
+        None,
+        override_offset_ms=override_offset_ms,
+        frames=frames,
+        search_ms=search_ms,
+        max_frames=max_frames,
+        exclude_bottom=exclude_bottom,
+        estimate_when_overridden=estimate_when_overridden,
+    )
+
+
+def align_camera(
+    session_dir: Path,
+    doc: dict,
+    cam: dict,
+    ts: CameraTimestamps,
+    tracker_log: TrackerLog | None,
+    *,
+    override_offset_ms: float | None = None,
+    frames: Iterable[np.ndarray] | None = None,
+    search_ms: tuple[float, float] = DEFAULT_SEARCH_MS,
+    max_frames: int = 1800,
+    exclude_bottom: float = DEFAULT_EXCLUDE_BOTTOM,
+    estimate_when_overridden: bool = False,
+) -> ClockAlignment:
+    """:func:`align_session` on what the caller has already read and validated: the session's
+    ``doc``, the camera's entry ``cam``, its timestamps and its gripper tracker's log (read here,
+    and only when an estimate is needed, when None)."""
+    camera_name = cam["name"]
     clock = device_to_host(ts)
     t_arrival = clock.t_arrival_host_ns(ts.device_time_ns)
     calibrated = (doc.get("clock_offsets") or {}).get(camera_name)
@@ -167,7 +200,15 @@ def align_session(
     estimate = drift = None
     n_used = 0
     if source == SOURCE_ESTIMATED or estimate_when_overridden:
-        poses = _camera_poses(session_dir, doc, cam)
+        tracker = _gripper_tracker(session_dir, doc, cam)
+        if tracker_log is None:
+            tracker_log = read_tracker_log(
+                session_dir / tracker["pose_log"], tracker["pose_format"]
+            )
+        T_tracker_camera = np.asarray(tracker["extrinsics"]["T_tracker_camera"], dtype=np.float64)
+        poses = tracker_camera_poses(
+            tracker_log.host_time_ns, tracker_log.T, tracker_log.trustworthy, T_tracker_camera
+        )
         trk = poses.rotation_rate()
         image, n_used = _image_motion(
             session_dir, cam, ts, t_arrival, poses, frames, max_frames, exclude_bottom
@@ -208,14 +249,12 @@ def align_session(
     )
 
 
-def _camera_poses(session_dir: Path, doc: dict, cam: dict) -> PoseTrack:
+def _gripper_tracker(session_dir: Path, doc: dict, cam: dict) -> dict:
     role = f"{cam['side']}_gripper"
     tracker = next((t for t in doc["trackers"] if t["role"] == role), None)
     if tracker is None:
         raise KeyError(f"{session_dir}: no tracker with role {role!r}")
-    log = read_tracker_log(session_dir / tracker["pose_log"], tracker["pose_format"])
-    T_tracker_camera = np.asarray(tracker["extrinsics"]["T_tracker_camera"], dtype=np.float64)
-    return tracker_camera_poses(log.host_time_ns, log.T, log.trustworthy, T_tracker_camera)
+    return tracker
 
 
 def _image_motion(session_dir, cam, ts, t_arrival, poses, frames, max_frames, exclude_bottom):
