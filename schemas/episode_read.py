@@ -1,0 +1,204 @@
+"""Reading an episode MCAP (format v1) back: per-frame arrays, and the camera images.
+
+The one reader every later stage uses (annotate, shard, tokenizer, view), so that "frame k" means the
+same thing everywhere: the k-th message on ``/{side}_tcp/pose`` (``mcap_episode_v1.md``). Per-frame
+arrays are indexed by that k; decode-only video messages are skipped by their ``log_time``.
+
+Conventions: times are int64 ns (exposure time on the host clock); ``T_world_tcp`` is (n, 4, 4)
+float64, metres; widths in metres; NaN where a value was not written valid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+from schemas import mcap_format as M
+from schemas.poses import T_from_pos_quat_xyzw
+
+__all__ = ["ArmTrack", "Episode", "read_episode", "iter_camera_frames", "EpisodeReadError"]
+
+
+class EpisodeReadError(ValueError):
+    """An episode file that cannot be read as format v1; the message names the file and topic."""
+
+
+@dataclass
+class ArmTrack:
+    """One arm's per-frame values, each indexed by episode frame."""
+
+    T_world_tcp: np.ndarray  # (n, 4, 4) float64
+    pose_valid: np.ndarray  # (n,) bool: the tracker quality says valid
+    width_m: np.ndarray  # (n,) float64, NaN where not valid
+    width_valid: np.ndarray  # (n,) bool
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Frames whose pose and width are both valid: the ones an action may use."""
+        return self.pose_valid & self.width_valid
+
+
+@dataclass
+class Episode:
+    path: Path
+    episode_id: str
+    session_id: str
+    t_ns: np.ndarray  # (n,) int64, frame times
+    arms: dict[str, ArmTrack]  # "right" / "left", as the episode has them
+    metadata: dict[str, dict[str, str]]
+    cameras: dict[str, str] = field(default_factory=dict)  # side -> "video" | "image"
+    logs: list[tuple[int, str]] = field(default_factory=list)  # (t_ns, message) from /log
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.t_ns.size)
+
+    @property
+    def task_id(self) -> str:
+        return self.metadata.get(M.META_SESSION, {}).get("task_id", "")
+
+    @property
+    def task_brief(self) -> str:
+        return self.metadata.get(M.META_SESSION, {}).get("task_brief", "")
+
+
+def _frame_index(t_ns: np.ndarray, log_time: int, path: Path, topic: str) -> int:
+    k = int(np.searchsorted(t_ns, log_time))
+    if k >= t_ns.size or t_ns[k] != log_time:
+        raise EpisodeReadError(f"{path}: {topic} has a message at {log_time} ns, not a frame time")
+    return k
+
+
+def read_episode(path: str | PathLike) -> Episode:
+    """Per-frame poses, widths and validity of every arm, the metadata and the log of one episode.
+
+    Refuses another major schema version (via :func:`mcap_format.read_episode_info`). Reads every
+    message but the video ones; images come from :func:`iter_camera_frames`.
+    """
+    path = Path(path)
+    info = M.read_episode_info(path)
+    arms_md = info.metadata.get(M.META_SESSION, {}).get("arms", "")
+    sides = [s for s in arms_md.split(",") if s] or [
+        s for s in M.SIDES if M.topic(s, "tcp_pose") in info.channels
+    ]
+    pose_topics = {M.topic(s, "tcp_pose"): s for s in sides}
+    grip_topics = {M.topic(s, "gripper"): s for s in sides}
+    qual_topics = {M.topic(s, "tracking"): s for s in sides}
+    poses: dict[str, list] = {s: [] for s in sides}
+    grips: dict[str, list] = {s: [] for s in sides}
+    quals: dict[str, list] = {s: [] for s in sides}
+    logs: list[tuple[int, str]] = []
+    topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC]
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
+            t, topic = message.log_time, channel.topic
+            if topic in pose_topics:
+                p, q = msg.pose.position, msg.pose.orientation
+                poses[pose_topics[topic]].append((t, [p.x, p.y, p.z], [q.x, q.y, q.z, q.w]))
+            elif topic in grip_topics:
+                grips[grip_topics[topic]].append((t, msg.width_m, msg.valid))
+            elif topic in qual_topics:
+                quals[qual_topics[topic]].append((t, msg.valid))
+            else:
+                logs.append((t, msg.message))
+    if not sides or not poses[sides[0]]:
+        raise EpisodeReadError(f"{path}: no TCP pose messages (topics {sorted(pose_topics)})")
+    t_ns = np.array([p[0] for p in poses[sides[0]]], dtype=np.int64)
+    n = t_ns.size
+    arms: dict[str, ArmTrack] = {}
+    for s in sides:
+        T = np.full((n, 4, 4), np.nan)
+        width = np.full(n, np.nan)
+        width_ok = np.zeros(n, bool)
+        pose_ok = np.zeros(n, bool)
+        for t, pos, quat in poses[s]:
+            T[_frame_index(t_ns, t, path, M.topic(s, "tcp_pose"))] = T_from_pos_quat_xyzw(pos, quat)
+        for t, w, ok in grips[s]:
+            k = _frame_index(t_ns, t, path, M.topic(s, "gripper"))
+            width_ok[k] = bool(ok) and np.isfinite(w)
+            width[k] = w if width_ok[k] else np.nan
+        for t, ok in quals[s]:
+            pose_ok[_frame_index(t_ns, t, path, M.topic(s, "tracking"))] = bool(ok)
+        pose_ok &= np.isfinite(T).all(axis=(1, 2))
+        arms[s] = ArmTrack(T, pose_ok, width, width_ok)
+    session_md = info.metadata.get(M.META_SESSION, {})
+    cameras = {}
+    for s in M.SIDES:
+        if M.topic(s, "video") in info.channels:
+            cameras[s] = "video"
+        elif M.topic(s, "image") in info.channels:
+            cameras[s] = "image"
+    return Episode(
+        path=path,
+        episode_id=session_md.get("episode_id", path.stem),
+        session_id=session_md.get("session_id", ""),
+        t_ns=t_ns,
+        arms=arms,
+        metadata=info.metadata,
+        cameras=cameras,
+        logs=logs,
+    )
+
+
+def iter_camera_frames(
+    path: str | PathLike,
+    side: str,
+    t_ns: np.ndarray,
+    frames: Iterable[int] | None = None,
+    color: str = "rgb",
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Yield ``(k, image)`` for the episode frames ``frames`` (all when None) of one camera.
+
+    ``t_ns``: the episode's frame times (``Episode.t_ns``), which tell frames from decode-only
+    messages. ``color``: ``"rgb"`` (H, W, 3) uint8 or ``"gray"`` (H, W) uint8. H.264 is decoded in
+    stream order (every message must be decoded, wanted or not); JPEG only where wanted.
+    """
+    path = Path(path)
+    wanted = None if frames is None else set(int(k) for k in frames)
+    if wanted is not None and not wanted:
+        return
+    last = None if wanted is None else max(wanted)
+    fmt = "rgb24" if color == "rgb" else "gray"
+    video_topic, image_topic = M.topic(side, "video"), M.topic(side, "image")
+    codec = None
+    pending: list[int | None] = []  # frame index (or None, decode-only) of each parsed packet
+
+    def frames_out(decoded) -> Iterator[tuple[int, np.ndarray]]:
+        for frame in decoded:
+            k = pending.pop(0)
+            if k is not None and (wanted is None or k in wanted):
+                yield k, frame.to_ndarray(format=fmt)
+
+    with path.open("rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        for _, channel, message, msg in reader.iter_decoded_messages(
+            topics=[video_topic, image_topic]
+        ):
+            k = int(np.searchsorted(t_ns, message.log_time))
+            is_frame = k < t_ns.size and t_ns[k] == message.log_time
+            if channel.topic == image_topic:
+                if is_frame and (wanted is None or k in wanted):
+                    img = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+                    if img is None:
+                        raise EpisodeReadError(f"{path}: {image_topic} frame {k}: bad JPEG")
+                    code = cv2.COLOR_BGR2RGB if color == "rgb" else cv2.COLOR_BGR2GRAY
+                    yield k, cv2.cvtColor(img, code)
+            else:
+                if codec is None:
+                    codec = av.CodecContext.create("h264", "r")
+                pending.append(k if is_frame else None)
+                # One access unit per message: decode it as one packet (no parser delay).
+                yield from frames_out(codec.decode(av.Packet(msg.data)))
+            if last is not None and is_frame and k >= last and not pending:
+                return
+        if codec is not None:
+            yield from frames_out(codec.decode(None))
