@@ -188,3 +188,23 @@ def valid_session_dir(tmp_path: Path) -> Path:
     session_dir = tmp_path / "session"
     write_session_files(session_dir, make_session_doc())
     return session_dir
+
+
+@pytest.fixture(scope="session")
+def sim_episodes(tmp_path_factory) -> tuple[Path, Path]:
+    """(session_dir, episodes_dir): a 1-minute bimanual simulated session (seed 13, task A038,
+    three START..STOP episodes, 480x360), ingested once for the whole test run. Shared by the later
+    stages' tests (annotate, shard, tokenizer, curate): treat both folders as read-only; copy what a
+    test must change. Ground truth is in ``session_dir / "ground_truth"``.
+    """
+    from umi_ingest.run import ingest_many
+    from umi_ingest.session_ingest import IngestOptions
+    from umi_sim.session import SimConfig, simulate
+
+    root = tmp_path_factory.mktemp("sim_episodes")
+    session = simulate(
+        root / "session", SimConfig(seed=13, minutes=1.0, task_id="A038")
+    ).session_dir
+    episodes = root / "episodes"
+    ingest_many([session], episodes, IngestOptions())
+    return session, episodes
