@@ -1,0 +1,1 @@
+"""Curation: catalog queries, QC detectors and report, privacy (issue 7)."""
