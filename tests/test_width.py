@@ -114,6 +114,14 @@ def test_widths_within_1mm_of_ground_truth(occluded, occluded_distances):
     assert np.ptp(s.width_m[s.visible][within]) > 0.03
 
 
+def test_tracking_crops_measure_as_the_roi_search_does(occluded, occluded_distances):
+    """Tracking (the default) finds the tags near where they were: same distances, lost and found
+    again around the occlusion, as a search of the whole ROI on every frame."""
+    untracked, _ = measure_all(meter(occluded, track=False), occluded.frames)
+    assert np.array_equal(np.isnan(untracked), np.isnan(occluded_distances))
+    assert np.nanmax(np.abs(untracked - occluded_distances)) < 0.1 * MM
+
+
 def test_occlusion_beyond_bridge_is_invalid_and_lowers_detection_rate(occluded, occluded_distances):
     s = occluded
     (fault,) = [f for f in s.faults if f["name"] == "tag_occlusion"]
@@ -337,7 +345,8 @@ def test_real_photos_downscaled_detection(name, tolerance_px):
     for key in ("cx", "cy"):
         intrinsics[key] = 2 * intrinsics[key] + 0.5
     largest = sorted(gold, key=lambda i: -np.ptp(gold[i][:, 0]))[:2]
-    m = TagWidthMeter(intrinsics, largest, 0.04, dictionary=dictionary, roi=None)
+    # No tracking: after a measurement a tracking meter looks near its own two tags only.
+    m = TagWidthMeter(intrinsics, largest, 0.04, dictionary=dictionary, roi=None, track=False)
     assert np.isfinite(m.measure(big)[0])
     assert m.detection_scale(big.shape[1]) == 0.5, "detection must now run at half resolution"
     gold2 = {i: 2 * g + 0.5 for i, g in gold.items()}  # pixel centres under a 2x upscale

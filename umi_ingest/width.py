@@ -57,6 +57,10 @@ DEFAULT_MAX_DETECT_WIDTH_PX = 720
 # Once seen, detection runs as small as keeps the tags at least this wide: well above what ArUco
 # needs to read a 4x4 code; tests/test_width.py checks the widths against full resolution.
 DEFAULT_MIN_TAG_PX = 32
+# Crop margin around where a tag was in the previous frame, in tag sides: fingers closing at
+# ~0.3 m/s move a tag ~10 mm between 30 Hz frames, under 0.75 of a 15 mm tag; tighter crops also
+# starve ArUco's adaptive threshold of background. A miss costs only a search of the ROI.
+DEFAULT_TRACK_MARGIN = 0.75
 MIN_DETECTION_RATE = 0.9  # UMI warns below this
 REFINE_METHODS = ("edges", "subpix", "none")
 # Below this many pixels per marker cell the edge search window (0.4 cells) is too narrow to be
@@ -82,10 +86,13 @@ class TagWidthMeter:
     been seen, to at most about ``max_detect_width_px`` wide; then as often as keeps the smaller
     tag at least ``min_tag_px`` pixels wide (finger tags are rigid in the camera, so their size
     hardly changes; at 1440x1080 the simulator's 154 px tags are found at a quarter of the
-    resolution). Accuracy does not depend on that scale: corners are always refined on the
-    full-resolution image (``refine``: ``"edges"``, see :func:`refine_corners_by_edges`;
-    ``"subpix"``, ``cv2.cornerSubPix``; ``"none"``). The detector is stateful only through that
-    scale (``tag_side_px``).
+    resolution). With ``track``, a frame first looks for both tags in crops around where they were
+    in the previous frame (``track_margin`` tag sides around each), and searches the ROI only when
+    that misses one; so ``measure`` reports only this gripper's tags while it tracks. Accuracy
+    does not depend on that scale: corners are always refined on the full-resolution image
+    (``refine``: ``"edges"``, see :func:`refine_corners_by_edges`; ``"subpix"``,
+    ``cv2.cornerSubPix``; ``"none"``). The detector is stateful only through that scale
+    (``tag_side_px``) and the tracked corners.
     """
 
     def __init__(
@@ -103,6 +110,8 @@ class TagWidthMeter:
         gate_m: float = DEFAULT_GATE_M,
         refine: str = "edges",
         detector_parameters: cv2.aruco.DetectorParameters | None = None,
+        track: bool = True,
+        track_margin: float = DEFAULT_TRACK_MARGIN,
     ):
         if refine not in REFINE_METHODS:
             raise ValueError(f"refine must be one of {REFINE_METHODS}, got {refine!r}")
@@ -137,6 +146,9 @@ class TagWidthMeter:
         self.max_detect_width_px = max_detect_width_px
         self.min_tag_px = min_tag_px
         self.tag_side_px: float | None = None  # smaller tag's side, full resolution, last seen
+        self.track = track
+        self.track_margin = track_margin
+        self._last: dict[int, np.ndarray] = {}  # both tags' corners in the previous frame
         self.gate = None
         if width_calibration is not None:
             lo, hi = sorted(
@@ -177,11 +189,64 @@ class TagWidthMeter:
                 f"image is {gray.shape[1]}x{gray.shape[0]}, the intrinsics are for "
                 f"{self.width}x{self.height}"
             )
-        found = self._detect_in(gray, self._roi_box(gray.shape))
+        found = self._detect_around_last(gray)
+        if not found:
+            found = self._detect_in(gray, self._roi_box(gray.shape))
         if self.full_frame_fallback and self.roi is not None:
             if not all(t in found for t in self.tag_ids):
                 found = {**found, **self._detect_in(gray, (0, 0, gray.shape[1], gray.shape[0]))}
-        return {i: self._refine(gray, c) for i, c in found.items()}
+        refined = {i: self._refine(gray, c) for i, c in found.items()}
+        both = all(t in refined for t in self.tag_ids)
+        self._last = {t: refined[t] for t in self.tag_ids} if both and self.track else {}
+        return refined
+
+    def _detect_around_last(self, gray: np.ndarray) -> dict[int, np.ndarray]:
+        """Both tags from crops around where they were in the previous frame, else ``{}``.
+
+        Finger tags move only as the fingers open and close, a fraction of their size per frame,
+        so a crop of about three tag widths finds them at a tenth of the ROI's cost.
+        """
+        if not self._last:
+            return {}
+        step = 1 << self._halvings(0)
+        tiles, origins = [], []
+        for t in self.tag_ids:
+            corners = self._last[t]
+            margin = max(self.track_margin * _min_side(corners), 8.0)
+            (u0, v0), (u1, v1) = corners.min(axis=0) - margin, corners.max(axis=0) + margin
+            x0, y0 = max(0, int(u0)), max(0, int(v0))
+            x1, y1 = min(gray.shape[1], int(np.ceil(u1)) + 1), min(gray.shape[0], int(v1) + 2)
+            x1, y1 = x0 + (x1 - x0) // step * step, y0 + (y1 - y0) // step * step
+            if x1 <= x0 or y1 <= y0:
+                return {}
+            tile = gray[y0:y1, x0:x1]
+            if step > 1:
+                tile = cv2.resize(
+                    tile, ((x1 - x0) // step, (y1 - y0) // step), interpolation=cv2.INTER_AREA
+                )
+            tiles.append(tile)
+            origins.append((x0, y0))
+        # Both crops side by side in one image: one detector call costs about as much as one
+        # small crop, whatever its size (fixed costs dominate at this size).
+        gap = 4
+        h = max(t.shape[0] for t in tiles)
+        canvas = np.full((h, sum(t.shape[1] for t in tiles) + gap), 255, dtype=np.uint8)
+        offsets, x = [], 0
+        for tile in tiles:
+            canvas[: tile.shape[0], x : x + tile.shape[1]] = tile
+            offsets.append(x)
+            x += tile.shape[1] + gap
+        corners_found, ids, _ = self._detector.detectMarkers(canvas)
+        if ids is None:
+            return {}
+        found: dict[int, np.ndarray] = {}
+        for c, i in zip(corners_found, ids.ravel(), strict=True):
+            c = c.reshape(4, 2).astype(np.float64)
+            j = int(np.searchsorted(offsets, c[:, 0].mean(), side="right")) - 1
+            c[:, 0] -= offsets[j]
+            # Downscaled pixel u covers full-resolution pixels step * u .. step * u + step - 1.
+            found[int(i)] = (c + 0.5) * step - 0.5 + origins[j]
+        return found if all(t in found for t in self.tag_ids) else {}
 
     def _roi_box(self, shape: tuple[int, ...]) -> tuple[int, int, int, int]:
         h, w = shape[:2]
