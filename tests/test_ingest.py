@@ -17,8 +17,12 @@ from mcap_protobuf.decoder import DecoderFactory
 from typer.testing import CliRunner
 
 from schemas import catalog
+from schemas import mcap_format as M
 from schemas.mcap_format import read_episode_info
+from schemas.privacy import pseudonym
 from umi.cli import app
+from umi_ingest.inputs import read_inputs
+from umi_ingest.privacy import WITHHELD, scrub_collector
 from umi_ingest.run import OutputError, ingest_many
 from umi_ingest.session_ingest import IngestOptions
 from umi_sim.session import SimConfig, simulate
@@ -37,8 +41,46 @@ def clean(tmp_path_factory) -> tuple[Path, Path, list]:
     root = tmp_path_factory.mktemp("ingest")
     session = simulate(root / "s", SimConfig(seed=4, minutes=0.5, task_id="B012")).session_dir
     out = root / "episodes"
-    outcomes = ingest_many([session], out, IngestOptions())
+    outcomes = ingest_many([session], out, IngestOptions(pseudonym_secret=SECRET))
     return session, out, outcomes
+
+
+SECRET = "test-secret-not-for-production"
+
+
+def test_collector_id_reaches_outputs_only_as_its_pseudonym(clean):
+    session, out, (outcome,) = clean
+    raw_id = json.loads((session / "session.json").read_text())["collector_id"]
+    alias = pseudonym(raw_id, SECRET)
+    rows = pq.read_table(out / catalog.EPISODES_FILE).to_pylist()
+    assert rows and {r["collector_id"] for r in rows} == {alias}
+    for row in rows:
+        with open(out / row["path"], "rb") as f:
+            reader = make_reader(f)
+            metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+            (attachment,) = list(reader.iter_attachments())
+        assert metadata[M.META_SESSION]["collector_id"] == alias
+        assert json.loads(attachment.data)["collector_id"] == alias
+        assert raw_id not in json.dumps(metadata) and raw_id.encode() not in attachment.data
+    for table in out.glob("*.parquet"):
+        assert raw_id not in json.dumps(pq.read_table(table).to_pylist(), default=str), table
+
+
+def test_without_a_secret_a_raw_collector_id_is_withheld_with_a_note(valid_session_dir):
+    inputs = read_inputs(valid_session_dir)
+    raw_id = inputs.doc["collector_id"]
+    scrubbed = scrub_collector(inputs, None)
+    assert scrubbed.doc["collector_id"] == WITHHELD
+    assert raw_id.encode() not in scrubbed.session_json
+    assert any(
+        "collector_id" in str(n) and "UMI_PSEUDONYM_SECRET" in str(n) for n in scrubbed.notes
+    )
+    keyed = scrub_collector(inputs, SECRET)
+    assert (
+        keyed.doc["collector_id"] == pseudonym(raw_id, SECRET)
+        and not keyed.notes[len(inputs.notes) :]
+    )
+    assert scrub_collector(keyed, "another-secret-entirely").doc == keyed.doc  # already a pseudonym
 
 
 def _messages(path: Path) -> dict[str, list]:

@@ -192,6 +192,15 @@ def ingest(
         float | None,
         typer.Option(help="Camera-to-tracker clock offset; overrides estimate and session.json."),
     ] = None,
+    pseudonym_secret: Annotated[
+        str | None,
+        typer.Option(
+            envvar="UMI_PSEUDONYM_SECRET",
+            show_default=False,
+            help="Key (16+ characters) for the HMAC pseudonyms that replace collector ids in "
+            "every output. Without it a raw collector id is written as 'withheld'.",
+        ),
+    ] = None,
 ) -> None:
     """Fuse the wrist-camera frames and VIVE tracker poses of sessions into MCAP episodes.
 
@@ -207,7 +216,9 @@ def ingest(
     if image_codec not in ("video", "jpeg"):
         _fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
     sources = find_sessions(sessions)
-    options = IngestOptions(image_codec=image_codec, offset_ms=offset_ms)
+    options = IngestOptions(
+        image_codec=image_codec, offset_ms=offset_ms, pseudonym_secret=pseudonym_secret
+    )
     try:
         with progress_bar(console) as bar:
             outcomes = ingest_many(

@@ -21,6 +21,7 @@ from schemas import catalog
 from schemas.atomic import write_text_atomic
 from schemas.mcap_format import read_episode_info
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
+from umi_ingest.privacy import scrub_collector
 from umi_ingest.session_ingest import IngestOptions, ingest_session
 
 
@@ -94,7 +95,7 @@ def ingest_one(
     """One session, never raising for the session's own faults (they become a quarantine)."""
     sid = _session_id(source)
     try:
-        inputs = read_inputs(source)
+        inputs = scrub_collector(read_inputs(source), options.pseudonym_secret)
         sid = inputs.session_id
         digest = input_hash(inputs, options.key() + software_version())
         before = _previous(out_dir, sid)

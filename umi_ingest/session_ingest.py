@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas import mcap_format as M
+from schemas.privacy import pseudonym
 from schemas.raw_logs import read_encoder_csv
 from umi_ingest.camera_pass import CameraAnalysis, analyse_camera
 from umi_ingest.episode_out import ArmTrack, CameraStream, write_episode
@@ -38,9 +39,15 @@ class IngestOptions:
     max_pose_gap_s: float = 0.1
     max_width_gap_s: float = 0.2
     min_episode_frames: int = 24
+    # HMAC key for collector pseudonyms (schemas/privacy.py); None withholds raw collector ids.
+    pseudonym_secret: str | None = field(default=None, repr=False)
 
     def key(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
+        values = asdict(self)
+        # What the secret does (its pseudonyms) decides the output, never the secret itself.
+        if self.pseudonym_secret:
+            values["pseudonym_secret"] = pseudonym("umi-ingest-options", self.pseudonym_secret)
+        return json.dumps(values, sort_keys=True)
 
 
 @dataclass
