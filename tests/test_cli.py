@@ -14,8 +14,10 @@ from umi.cli import app
 
 # Wide, plain output so that what a user reads is what the assertions read.
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
-STAGES = ("simulate", "validate", "ingest", "annotate", "shard", "tokenizer", "view", "demo")
-NOT_BUILT = ("annotate", "shard", "tokenizer", "view")
+STAGES = (
+    "simulate", "validate", "ingest", "calibrate", "annotate", "shard", "bounds", "tokenizer",
+    "catalog", "qc", "view", "demo",
+)  # fmt: skip
 
 
 def test_help_lists_every_stage():
@@ -25,12 +27,27 @@ def test_help_lists_every_stage():
         assert stage in result.output
 
 
-@pytest.mark.parametrize("stage", NOT_BUILT)
-def test_stages_not_built_yet_say_so_and_fail(stage):
-    result = runner.invoke(app, [stage, "anything"])
-    assert result.exit_code != 0
-    assert "not implemented yet" in result.output
-    assert "not implemented yet" in runner.invoke(app, [stage, "--help"]).output
+def test_help_lists_stages_in_pipeline_order_without_importing_them():
+    code = (
+        "import sys; from typer.testing import CliRunner; from umi.cli import app; "
+        "r = CliRunner().invoke(app, ['--help']); assert r.exit_code == 0, r.output; "
+        "print(sorted(m for m in ('annotate', 'shard', 'tokenizer', 'curate', 'viewer', 'torch') "
+        "if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]", "umi --help imported stage packages"
+    listed = runner.invoke(app, ["--help"]).output
+    assert [listed.index(f" {s} ") for s in STAGES] == sorted(
+        listed.index(f" {s} ") for s in STAGES
+    )
+
+
+@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc"])
+def test_each_stage_explains_itself(stage):
+    result = runner.invoke(app, [stage, "--help"])
+    assert result.exit_code == 0, result.output
+    assert "Usage: umi " + stage in result.output and "--install-completion" not in result.output
 
 
 def test_console_script_is_installed():

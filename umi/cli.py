@@ -13,9 +13,11 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from umi.lazy import LazyGroup
 from umi.progress import progress_bar
 
 app = typer.Typer(
+    cls=LazyGroup,
     name="umi",
     help=(
         "Open data pipeline for UMI-style robot learning: raw recording sessions -> MCAP episodes "
@@ -166,17 +168,6 @@ def validate(
     raise typer.Exit(1 if bad else 0)
 
 
-def _not_implemented(stage: str, issue: str):
-    def command(
-        args: Annotated[
-            list[str] | None, typer.Argument(help="Arguments (stage not built yet).")
-        ] = None,
-    ) -> None:
-        _fail(f"`umi {stage}` is not implemented yet ({issue}).", code=3)
-
-    return command
-
-
 @app.command()
 def ingest(
     sessions: Annotated[
@@ -269,17 +260,6 @@ def calibrate(
             _fail(f"{target}: not written: {exc}", code=1)
         out.print(f"wrote the extrinsics into {path}")
     raise typer.Exit(0 if result.accepted else 1)
-
-
-for _stage, _summary, _issue in (
-    ("annotate", "Task clips, steps and language augmentation for episodes.", "issue 4"),
-    ("shard", "Write RDT2-layout WebDataset shards with statistics and a manifest.", "issue 5"),
-    ("tokenizer", "Train, evaluate, encode and export the RVQ action tokenizer.", "issue 6"),
-    ("view", "Browse sessions, episodes and shards in Rerun.", "issue 8"),
-):
-    app.command(name=_stage, help=f"{_summary} [dim](not implemented yet)[/]")(
-        _not_implemented(_stage, _issue)
-    )
 
 
 @app.command()

@@ -1,0 +1,87 @@
+"""Stage commands loaded on first use, so that ``umi --help`` does not import every stage.
+
+Each stage exports its typer app (a command group) or a typer-annotated function (one command)
+from ``<package>/cli.py``; the ``umi`` group lists them by name and summary, and imports a stage
+only when its command runs or its own ``--help`` is asked for.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
+import typer
+from typer.core import TyperGroup
+
+# name -> ("module:attribute", one-line summary), in pipeline order.
+STAGES: dict[str, tuple[str, str]] = {
+    "annotate": (
+        "annotate.cli:app",
+        "Task clips, steps, human review, language augmentation and instruction de-duplication.",
+    ),
+    "shard": (
+        "shard.cli:shard_command",
+        "Write RDT2-layout WebDataset shards, stats and manifest.",
+    ),
+    "bounds": (
+        "shard.cli:bounds_command",
+        "Check that a tokenizer's training bounds cover shards.",
+    ),
+    "tokenizer": (
+        "tokenizer.cli:app",
+        "Train, evaluate, encode and export the RVQ action tokenizer.",
+    ),
+    "catalog": ("curate.cli:catalog_app", "List, filter and summarise the episode catalog."),
+    "qc": ("curate.cli:qc_app", "Run the QC detectors and write the HTML QC report."),
+    "view": ("viewer.cli:view_command", "Browse sessions, episodes and shards in Rerun."),
+}
+_WRAPPED: dict[str, object] = {}  # stage functions that umi/cli.py wraps (e.g. shard + tokens)
+
+
+def override(name: str, command) -> None:
+    """Use ``command`` (a typer-annotated function) for stage ``name`` instead of its own."""
+    _WRAPPED[name] = command
+
+
+def load(name: str) -> click.Command:
+    target = _WRAPPED.get(name)
+    if target is None:
+        module, attribute = STAGES[name][0].split(":")
+        target = getattr(importlib.import_module(module), attribute)
+    if isinstance(target, typer.Typer):
+        command = typer.main.get_command(target)
+    else:
+        single = typer.Typer(pretty_exceptions_enable=False)
+        single.command(name=name, help=target.__doc__)(target)
+        command = typer.main.get_command(single)
+    command.name = name
+    # Shell completion is installed for `umi` as a whole, not per stage.
+    command.params = [
+        p for p in command.params if p.name not in ("install_completion", "show_completion")
+    ]
+    return command
+
+
+class LazyGroup(TyperGroup):
+    """The ``umi`` group: its own commands, then the stages of :data:`STAGES`."""
+
+    _listing = False
+
+    def format_help(self, ctx, formatter):
+        self._listing = True  # list stages by their summaries, without importing them
+        try:
+            return super().format_help(ctx, formatter)
+        finally:
+            self._listing = False
+
+    def list_commands(self, ctx) -> list[str]:
+        own = super().list_commands(ctx)
+        head = [c for c in own if c != "demo"]
+        return [*head, *(s for s in STAGES if s not in own), *(c for c in own if c == "demo")]
+
+    def get_command(self, ctx, name: str):
+        if name not in STAGES:
+            return super().get_command(ctx, name)
+        if self._listing:
+            return click.Command(name, help=STAGES[name][1], short_help=STAGES[name][1])
+        return load(name)
