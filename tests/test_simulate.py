@@ -256,3 +256,19 @@ def test_labels_in_truth_cover_clips_and_steps(session):
         assert step["object"] in load_session(session)["task"]["objects"]
     events = [e["event"] for e in t["events"]]
     assert events[0] == "START" and events.count("START") == len(t["clips"])
+
+
+def test_calibration_hash_of_every_rig_matches_its_written_matrices():
+    """The hash covers the matrices as session.json holds them (seed 35 once failed: rounding
+    to 12 places, then to the hash's 9, differs from rounding once)."""
+    from schemas.session import calibration_hash
+    from umi_sim.rig import make_rig
+    from umi_sim.session import session_rngs, tracker_entries
+
+    for seed in range(60):
+        for entry in tracker_entries(make_rig(session_rngs(seed)["rig"])):
+            if "extrinsics" in entry:
+                x = json.loads(json.dumps(entry["extrinsics"]))
+                assert x["calibration_hash"] == calibration_hash(
+                    x["T_tracker_tcp"], x["T_tracker_camera"]
+                ), (seed, entry["serial"])

@@ -402,11 +402,13 @@ def tracker_entries(rig: Rig, with_extrinsics: bool = True) -> list[dict]:
             "pose_format": "openvr_3x4",
         }
         if with_extrinsics:
-            T_tracker_tcp = rig.T_tracker_tcp(side)
-            T_tracker_camera = rig.T_tracker_camera(side)
+            # Hash the matrices as written: rounding to 12 places and then to the hash's 9 can
+            # differ from rounding to 9 places once (a ...5 at the 10th place).
+            T_tracker_tcp = as_list(rig.T_tracker_tcp(side))
+            T_tracker_camera = as_list(rig.T_tracker_camera(side))
             entry["extrinsics"] = {
-                "T_tracker_tcp": as_list(T_tracker_tcp),
-                "T_tracker_camera": as_list(T_tracker_camera),
+                "T_tracker_tcp": T_tracker_tcp,
+                "T_tracker_camera": T_tracker_camera,
                 "calibration_hash": calibration_hash(T_tracker_tcp, T_tracker_camera),
                 "residual_mm": 0.8,
                 "residual_deg": 0.3,
