@@ -1,1 +1,11 @@
-"""annotate stage: not implemented yet (see the open issues)."""
+"""annotate stage: task clips and steps of episodes, human review, language augmentation, dedup.
+
+Labels are v1 sidecars (``schemas/labels_v1.md``); MCAPs are never rewritten. Modules, one job each:
+``signals`` (per-frame motion), ``motion`` (strokes, gripper actions), ``clips`` (stage 1),
+``steps`` (stage 2 rules), ``propose`` (labels documents), ``backends`` / ``vlm`` (labellers),
+``sidecar`` (paths, human edits, idempotent writes), ``pipeline`` (the stages over many episodes,
+with accounts), ``review`` (export / import), ``augment``, ``textsim`` (normalisation and
+similarity), ``dedup``, ``cli`` (``umi annotate``).
+
+For the demo: :func:`annotate.pipeline.label_folder` (tasks + steps + augment into a labels folder).
+"""

@@ -92,3 +92,33 @@ def session_row(**values) -> dict:
     values = dict(values)
     values["drops_json"] = json.dumps(values.pop("drops"), sort_keys=True)
     return values
+
+
+# Added in catalog 1.1 by ``umi qc detect`` (curate): QC flags and what was checked, beside the
+# episode catalog in the same folder (schemas/catalog_v1.md). Upserted by episode_id.
+QC_FLAGS_FILE = "qc_flags.parquet"
+QC_EPISODES_FILE = "qc_episodes.parquet"
+
+QC_FLAG_COLUMNS = pa.schema(
+    [
+        ("episode_id", pa.string()),
+        ("detector", pa.string()),
+        ("reason", pa.string()),
+        ("frame_start", pa.int64()),  # first flagged episode frame
+        ("frame_end", pa.int64()),  # one past the last (half-open)
+        ("severity", pa.string()),  # "error" | "warning"
+        ("value", pa.float64()),  # the measurement that tripped the detector
+        ("t_start_ns", pa.int64()),  # frame_start's time (null for flags stored without times)
+        ("t_end_ns", pa.int64()),  # the last flagged frame's time
+    ]
+)
+
+QC_EPISODE_COLUMNS = pa.schema(
+    [
+        ("episode_id", pa.string()),
+        ("detectors", pa.list_(pa.string())),  # the detectors run on it
+        ("n_flags", pa.int64()),
+        ("features_json", pa.string()),  # fingerprints for the catalog detectors (JSON)
+        ("qc_version", pa.string()),
+    ]
+)

@@ -10,6 +10,7 @@ float64, metres; widths in metres; NaN where a value was not written valid.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from os import PathLike
@@ -24,7 +25,15 @@ from mcap_protobuf.decoder import DecoderFactory
 from schemas import mcap_format as M
 from schemas.poses import T_from_pos_quat_xyzw
 
-__all__ = ["ArmTrack", "Episode", "read_episode", "iter_camera_frames", "EpisodeReadError"]
+__all__ = [
+    "ArmTrack",
+    "Episode",
+    "read_episode",
+    "iter_camera_frames",
+    "read_attachment",
+    "read_session_doc",
+    "EpisodeReadError",
+]
 
 
 class EpisodeReadError(ValueError):
@@ -39,6 +48,10 @@ class ArmTrack:
     pose_valid: np.ndarray  # (n,) bool: the tracker quality says valid
     width_m: np.ndarray  # (n,) float64, NaN where not valid
     width_valid: np.ndarray  # (n,) bool
+    # (n,) float64 ms to the farthest width measurement used (0 = measured at the frame, e.g. both
+    # finger tags seen); NaN where no gripper message. Added in reader 1.1; None if not read.
+    width_gap_ms: np.ndarray | None = None
+    pose_gap_ms: np.ndarray | None = None  # (n,) float64 ms, the tracker interpolation gap
 
     @property
     def valid(self) -> np.ndarray:
@@ -105,9 +118,9 @@ def read_episode(path: str | PathLike) -> Episode:
                 p, q = msg.pose.position, msg.pose.orientation
                 poses[pose_topics[topic]].append((t, [p.x, p.y, p.z], [q.x, q.y, q.z, q.w]))
             elif topic in grip_topics:
-                grips[grip_topics[topic]].append((t, msg.width_m, msg.valid))
+                grips[grip_topics[topic]].append((t, msg.width_m, msg.valid, msg.gap_ms))
             elif topic in qual_topics:
-                quals[qual_topics[topic]].append((t, msg.valid))
+                quals[qual_topics[topic]].append((t, msg.valid, msg.gap_ms))
             else:
                 logs.append((t, msg.message))
     if not sides or not poses[sides[0]]:
@@ -120,16 +133,21 @@ def read_episode(path: str | PathLike) -> Episode:
         width = np.full(n, np.nan)
         width_ok = np.zeros(n, bool)
         pose_ok = np.zeros(n, bool)
+        width_gap = np.full(n, np.nan)
+        pose_gap = np.full(n, np.nan)
         for t, pos, quat in poses[s]:
             T[_frame_index(t_ns, t, path, M.topic(s, "tcp_pose"))] = T_from_pos_quat_xyzw(pos, quat)
-        for t, w, ok in grips[s]:
+        for t, w, ok, gap in grips[s]:
             k = _frame_index(t_ns, t, path, M.topic(s, "gripper"))
             width_ok[k] = bool(ok) and np.isfinite(w)
             width[k] = w if width_ok[k] else np.nan
-        for t, ok in quals[s]:
-            pose_ok[_frame_index(t_ns, t, path, M.topic(s, "tracking"))] = bool(ok)
+            width_gap[k] = gap
+        for t, ok, gap in quals[s]:
+            k = _frame_index(t_ns, t, path, M.topic(s, "tracking"))
+            pose_ok[k] = bool(ok)
+            pose_gap[k] = gap
         pose_ok &= np.isfinite(T).all(axis=(1, 2))
-        arms[s] = ArmTrack(T, pose_ok, width, width_ok)
+        arms[s] = ArmTrack(T, pose_ok, width, width_ok, width_gap, pose_gap)
     session_md = info.metadata.get(M.META_SESSION, {})
     cameras = {}
     for s in M.SIDES:
@@ -202,3 +220,29 @@ def iter_camera_frames(
                 return
         if codec is not None:
             yield from frames_out(codec.decode(None))
+
+
+def read_attachment(path: str | PathLike, name: str) -> bytes | None:
+    """The bytes of the episode's attachment called ``name`` (e.g. ``session.json``), or None."""
+    with Path(path).open("rb") as f:
+        for att in make_reader(f).iter_attachments():
+            if att.name == name:
+                return bytes(att.data)
+    return None
+
+
+def read_session_doc(path: str | PathLike) -> dict:
+    """The raw session's ``session.json`` attached to an episode, parsed; ``{}`` when absent.
+
+    Raises :class:`EpisodeReadError` when the attachment is there but is not a JSON object.
+    """
+    data = read_attachment(path, "session.json")
+    if data is None:
+        return {}
+    try:
+        doc = json.loads(data.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise EpisodeReadError(f"{path}: attachment session.json is not JSON: {exc}") from None
+    if not isinstance(doc, dict):
+        raise EpisodeReadError(f"{path}: attachment session.json is not a JSON object")
+    return doc

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
@@ -94,15 +95,27 @@ def test_list_faults():
 
 
 def test_demo_writes_and_reports(tmp_path):
-    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
+    args = ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.5", "--tokenizer-steps", "10"]
+    r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert "raw session v1 (validated)" in r.output
     assert "episode(s), MCAP v1 (ingested)" in r.output
-    assert (tmp_path / "d" / "session" / "session.json").exists()
-    assert (tmp_path / "d" / "episodes" / "episodes.parquet").exists()
-    # A re-run replaces its own output instead of failing or duplicating.
-    again = runner.invoke(app, ["demo", "--out", str(tmp_path / "d"), "--minutes", "0.2"])
-    assert again.exit_code == 0, again.output
+    d = tmp_path / "d"
+    assert (d / "session" / "session.json").exists()
+    assert (d / "episodes" / "episodes.parquet").exists()
+    assert list((d / "labels").glob("*.labels.json"))
+    assert list((d / "shards").glob("shard-*.tar")) and (d / "shards" / "manifest.json").exists()
+    manifest = json.loads((d / "shards" / "manifest.json").read_text())
+    assert manifest["tokenizer"] is not None, "the demo's tokenizer encoded the shards"
+    assert (d / "tokenizer" / "model.safetensors").exists() and (
+        d / "tokenizer" / "config.json"
+    ).exists()
+    assert (d / "qc.html").stat().st_size > 0 and (d / "demo.rrd").stat().st_size > 0
+    verify = subprocess.run(
+        [str(Path(sys.executable).parent / "rerun"), "rrd", "verify", str(d / "demo.rrd")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert verify.returncode == 0, verify.stdout + verify.stderr
 
 
 def test_calibrate_command_writes_an_accepted_calibration(tmp_path):

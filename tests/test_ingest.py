@@ -152,7 +152,7 @@ def test_rerun_converts_an_episode_with_video_and_transforms(clean, tmp_path):
 def test_rerun_skips_unchanged_sessions_and_keeps_the_catalog_whole(clean):
     session, out, (first,) = clean
     stamps = {p.name: p.stat().st_mtime_ns for p in out.glob("*.mcap")}
-    (again,) = ingest_many([session], out, IngestOptions())
+    (again,) = ingest_many([session], out, IngestOptions(pseudonym_secret=SECRET))
     assert again.status == "skipped" and again.episodes == first.episodes
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.mcap")} == stamps
     rows = pq.read_table(out / catalog.SESSIONS_FILE).to_pylist()

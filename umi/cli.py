@@ -269,11 +269,21 @@ def demo(
     ] = Path("demo_out"),
     seed: Annotated[int, typer.Option(help="Seed of the simulated session.")] = 0,
     minutes: Annotated[float, typer.Option(min=0.1, help="Length of the simulated session.")] = 2.0,
+    tokenizer_steps: Annotated[
+        int, typer.Option(min=1, help="Training steps of the demo's small tokenizer.")
+    ] = 300,
 ) -> None:
     """Run every stage that exists on a simulated bimanual session and say what was written where."""
     from umi.demo import run_demo
 
-    run_demo(out_dir, seed=seed, minutes=minutes, console=console, out=out)
+    run_demo(
+        out_dir,
+        seed=seed,
+        minutes=minutes,
+        console=console,
+        out=out,
+        tokenizer_steps=tokenizer_steps,
+    )
 
 
 def main() -> None:

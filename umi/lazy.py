@@ -13,7 +13,7 @@ import click
 import typer
 from typer.core import TyperGroup
 
-# name -> ("module:attribute", one-line summary), in pipeline order.
+# name -> ("module:attribute", one-line summary), in pipeline order; umi.wiring joins two stages.
 STAGES: dict[str, tuple[str, str]] = {
     "annotate": (
         "annotate.cli:app",
@@ -33,21 +33,13 @@ STAGES: dict[str, tuple[str, str]] = {
     ),
     "catalog": ("curate.cli:catalog_app", "List, filter and summarise the episode catalog."),
     "qc": ("curate.cli:qc_app", "Run the QC detectors and write the HTML QC report."),
-    "view": ("viewer.cli:view_command", "Browse sessions, episodes and shards in Rerun."),
+    "view": ("umi.wiring:view_command", "Browse sessions, episodes and shards in Rerun."),
 }
-_WRAPPED: dict[str, object] = {}  # stage functions that umi/cli.py wraps (e.g. shard + tokens)
-
-
-def override(name: str, command) -> None:
-    """Use ``command`` (a typer-annotated function) for stage ``name`` instead of its own."""
-    _WRAPPED[name] = command
 
 
 def load(name: str) -> click.Command:
-    target = _WRAPPED.get(name)
-    if target is None:
-        module, attribute = STAGES[name][0].split(":")
-        target = getattr(importlib.import_module(module), attribute)
+    module, attribute = STAGES[name][0].split(":")
+    target = getattr(importlib.import_module(module), attribute)
     if isinstance(target, typer.Typer):
         command = typer.main.get_command(target)
     else:

@@ -26,12 +26,14 @@ class ImageStats:
     _prev: np.ndarray | None = None
 
     def add(self, gray_small: np.ndarray) -> None:
-        self.sharpness.append(float(cv2.Laplacian(gray_small, cv2.CV_32F).var()))
-        self.brightness.append(float(gray_small.mean()))
+        # OpenCV's reductions: one pass each in C, where numpy's var makes temporaries.
+        _, std = cv2.meanStdDev(cv2.Laplacian(gray_small, cv2.CV_32F))
+        self.sharpness.append(float(std[0, 0]) ** 2)
+        self.brightness.append(cv2.mean(gray_small)[0])
         if self._prev is None or self._prev.shape != gray_small.shape:
             self.change.append(float("nan"))
         else:
-            self.change.append(float(cv2.absdiff(gray_small, self._prev).mean()))
+            self.change.append(cv2.norm(gray_small, self._prev, cv2.NORM_L1) / gray_small.size)
         self._prev = gray_small
 
     def arrays(self) -> dict[str, np.ndarray]:

@@ -536,7 +536,8 @@ def _bridge(
 
 
 def _min_side(corners: np.ndarray) -> float:
-    return float(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1).min())
+    d = corners[[1, 2, 3, 0]] - corners
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d).min()))
 
 
 def refine_corners_by_edges(

@@ -26,6 +26,9 @@ from umi_ingest.clock.tracker_motion import PoseTrack, tracker_camera_poses
 SOURCE_ESTIMATED = "estimated"
 SOURCE_SESSION_JSON = "session.json"
 SOURCE_ARGUMENT = "--offset-ms"
+# Image motion (optical flow) is measured on at most this many frames, the windows where the
+# tracker moves most: 30 s at 30 Hz, as much as benchmarks/clock.py validates the estimate on.
+MAX_MOTION_FRAMES = 900
 
 
 def select_motion_frames(
@@ -33,7 +36,7 @@ def select_motion_frames(
     poses: PoseTrack,
     *,
     valid=None,
-    max_frames: int = 1800,
+    max_frames: int = MAX_MOTION_FRAMES,
     window_s: float = 4.0,
     distance_m: float = 0.3,
     spread: int = 5,
@@ -127,7 +130,7 @@ def align_session(
     override_offset_ms: float | None = None,
     frames: Iterable[np.ndarray] | None = None,
     search_ms: tuple[float, float] = DEFAULT_SEARCH_MS,
-    max_frames: int = 1800,
+    max_frames: int = MAX_MOTION_FRAMES,
     exclude_bottom: float = DEFAULT_EXCLUDE_BOTTOM,
     estimate_when_overridden: bool = False,
 ) -> ClockAlignment:
@@ -178,7 +181,7 @@ def align_camera(
     override_offset_ms: float | None = None,
     frames: Iterable[np.ndarray] | None = None,
     search_ms: tuple[float, float] = DEFAULT_SEARCH_MS,
-    max_frames: int = 1800,
+    max_frames: int = MAX_MOTION_FRAMES,
     exclude_bottom: float = DEFAULT_EXCLUDE_BOTTOM,
     estimate_when_overridden: bool = False,
 ) -> ClockAlignment:

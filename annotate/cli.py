@@ -1,0 +1,246 @@
+"""``umi annotate``: task clips, steps, human review, augmentation and instruction de-duplication.
+
+Exit codes: 0 done; 1 the run completed but some episodes failed; 2 bad usage or input.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+from annotate.backends import RuleLabeler, VLMLabeler
+from annotate.dedup import dedup as run_dedup
+from annotate.dedup import read_instructions
+from annotate.pipeline import Account, run_augment, run_steps, run_tasks
+from annotate.review import export_review, import_review
+from annotate.sidecar import episode_paths, labels_target
+from annotate.textsim import NEAR_THRESHOLD
+from annotate.vlm import config_from_env
+from schemas.atomic import write_text_atomic
+from schemas.episode_read import EpisodeReadError, read_episode
+from schemas.problems import ValidationError
+from schemas.versioning import SchemaVersionError
+
+app = typer.Typer(
+    help="Label episodes: task clips (tasks), fine-grained steps (steps), human review "
+    "(export / import), language augmentation (augment) and test-set de-duplication (dedup). "
+    "Labels are JSON sidecars (schemas/labels_v1.md); MCAPs are never rewritten.",
+    no_args_is_help=True,
+)
+console = Console(stderr=True)
+
+EPISODES = typer.Argument(..., help="EPISODE.mcap files or folders of *.mcap.")
+LABELS_DIR = typer.Option(
+    None,
+    "--labels-dir",
+    help="Write DIR/{episode_id}.labels.json instead of the sidecar beside each episode.",
+)
+FORCE = typer.Option(False, "--force", help="Relabel records a person edited (else kept).")
+
+
+class _Bar:
+    def __enter__(self):
+        self.p = Progress(
+            TextColumn("{task.description:>10}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            console=console,
+            transient=True,
+        )
+        self.p.__enter__()
+        self.tasks: dict[str, int] = {}
+        return self
+
+    def __call__(self, name: str, done: int, total: int) -> None:
+        if name not in self.tasks:
+            self.tasks[name] = self.p.add_task(name, total=total)
+        self.p.update(self.tasks[name], completed=done, total=total)
+
+    def __exit__(self, *exc):
+        return self.p.__exit__(*exc)
+
+
+def _finish(acc: Account, what: str) -> None:
+    for note in acc.notes:
+        console.print(f"[yellow]note[/]: {note}")
+    for ep, reason in acc.skipped:
+        console.print(f"[yellow]skipped[/] {ep}: {reason}")
+    for ep, reason in acc.failed:
+        console.print(f"[red]failed[/] {ep}: {reason}")
+    console.print(
+        f"{what}: {acc.episodes_in} in, {len(acc.labelled)} labelled "
+        f"({acc.written} written, {acc.unchanged} unchanged), {len(acc.skipped)} skipped, "
+        f"{len(acc.failed)} failed; {acc.clips} clips, {acc.steps} steps, {acc.variants} variants"
+    )
+    if acc.episodes_in == 0:
+        console.print("[red]error[/]: no episodes given or found")
+        raise typer.Exit(2)
+    if acc.failed:
+        raise typer.Exit(1)
+
+
+def _check_exist(paths: list[Path]) -> None:
+    missing = [str(p) for p in paths if not p.exists()]
+    if missing:
+        console.print(f"[red]error[/]: not found: {', '.join(missing)}")
+        raise typer.Exit(2)
+
+
+@app.command()
+def tasks(
+    episodes: list[Path] = EPISODES, labels_dir: Path | None = LABELS_DIR, force: bool = FORCE
+):
+    """Stage 1: task-level clips (frame range, task id, instruction) from operator events,
+    still periods and tracking gaps."""
+    _check_exist(episodes)
+    with _Bar() as bar:
+        acc = run_tasks(episodes, labels_dir, force, progress=bar)
+    _finish(acc, "tasks")
+
+
+@app.command()
+def steps(
+    episodes: list[Path] = EPISODES,
+    labels_dir: Path | None = LABELS_DIR,
+    force: bool = FORCE,
+    backend: str = typer.Option("rule", help="rule (offline, default) or vlm."),
+    vlm_base_url: str | None = typer.Option(
+        None,
+        help="OpenAI-compatible base URL, e.g. http://127.0.0.1:8000/v1 (env UMI_VLM_BASE_URL).",
+    ),
+    vlm_model: str | None = typer.Option(None, help="Model name (env UMI_VLM_MODEL)."),
+    vlm_api_key: str | None = typer.Option(
+        None, help="API key (env UMI_VLM_API_KEY or OPENAI_API_KEY).", show_default=False
+    ),
+):
+    """Stage 2: fine-grained steps (primitive, hand, object, sentence) inside each clip, on the
+    existing sidecar (stage 1 runs first where there is none)."""
+    _check_exist(episodes)
+    if backend == "rule":
+        labeler = RuleLabeler()
+    elif backend == "vlm":
+        cfg = config_from_env(vlm_base_url, vlm_model, vlm_api_key)
+        if not cfg["base_url"] or not cfg["model"]:
+            console.print(
+                "[red]error[/]: --backend vlm needs --vlm-base-url and --vlm-model "
+                "(or UMI_VLM_BASE_URL / UMI_VLM_MODEL)"
+            )
+            raise typer.Exit(2)
+        labeler = VLMLabeler(**cfg)
+    else:
+        console.print(f"[red]error[/]: unknown backend {backend!r} (rule or vlm)")
+        raise typer.Exit(2)
+    with _Bar() as bar:
+        acc = run_steps(episodes, labels_dir, force, labeler, progress=bar)
+    _finish(acc, "steps")
+
+
+@app.command()
+def augment(
+    paths: list[Path] = typer.Argument(..., help="Sidecars (*.labels.json), episodes, or folders."),
+    labels_dir: Path | None = LABELS_DIR,
+    seed: int = typer.Option(0, help="Same seed, same variants."),
+    force: bool = typer.Option(False, "--force", help="Regenerate variants a person edited."),
+):
+    """Per step label, ~16 rewrites and ~3 simplified variants (no exact or near duplicates),
+    from a grammar over its primitive, object and hand; stored in steps[].variants."""
+    _check_exist(paths)
+    with _Bar() as bar:
+        acc = run_augment(paths, labels_dir, seed, force, progress=bar)
+    _finish(acc, "augment")
+
+
+@app.command("export")
+def export_cmd(
+    episodes: list[Path] = EPISODES,
+    labels_dir: Path | None = LABELS_DIR,
+    out: Path | None = typer.Option(
+        None, "--out", "-o", help="Folder for review files (default: review/ beside the sidecars)."
+    ),
+    thumbnails: bool = typer.Option(True, help="Write keyframe JPEG thumbnails."),
+):
+    """Write a review file per episode (labels with frame numbers, one record per line) and
+    keyframe thumbnails, for a person to check and correct; then `import` it."""
+    _check_exist(episodes)
+    failed = 0
+    eps = episode_paths(episodes)
+    for ep in eps:
+        try:
+            target = labels_target(ep, labels_dir, read_episode(ep).episode_id)
+            if not target.exists():
+                raise FileNotFoundError(f"{target}: no labels (run tasks and steps first)")
+            review = export_review(ep, target, out or target.parent / "review", thumbnails)
+            console.print(f"wrote {review}")
+        except (OSError, ValidationError, EpisodeReadError, SchemaVersionError) as exc:
+            failed += 1
+            console.print(f"[red]failed[/] {ep}: {exc}")
+    console.print(f"export: {len(eps)} in, {len(eps) - failed} written, {failed} failed")
+    if not eps:
+        raise typer.Exit(2)
+    if failed:
+        raise typer.Exit(1 if failed < len(eps) else 2)
+
+
+@app.command("import")
+def import_cmd(
+    reviews: list[Path] = typer.Argument(..., help="Review files written by export."),
+    reviewer: str | None = typer.Option(None, help="Pseudonymous reviewer id to record."),
+):
+    """Validate edited review files strictly and apply them to their sidecars, recording the
+    fields a person changed (provenance.edited_fields)."""
+    _check_exist(reviews)
+    bad = 0
+    for r in reviews:
+        try:
+            path, _, n = import_review(r, reviewer)
+            console.print(f"{r}: applied to {path} ({n} record(s) changed)")
+        except ValidationError as exc:
+            bad += 1
+            console.print(f"[red]invalid[/] {exc}")
+        except (OSError, SchemaVersionError) as exc:
+            bad += 1
+            console.print(f"[red]failed[/] {r}: {exc}")
+    if bad:
+        raise typer.Exit(2)
+
+
+@app.command("dedup")
+def dedup_cmd(
+    train: list[Path] = typer.Option([], "--train", help="Training instruction files (repeat)."),
+    test: list[Path] = typer.Option(..., "--test", help="Evaluation instruction files (repeat)."),
+    out: Path | None = typer.Option(None, "-o", "--out", help="Write the report (JSON) here."),
+    threshold: float = typer.Option(NEAR_THRESHOLD, help="Near-duplicate similarity, 0..1."),
+):
+    """Remove evaluation instructions that duplicate training ones (exact after normalisation,
+    or near: similarity >= threshold with words only added or dropped), and repeats within the
+    test set. Files: labels sidecars, {key: text} JSON, TSV with a 'language' column, or text
+    with one instruction per line."""
+    _check_exist([*train, *test])
+    if not 0.0 < threshold <= 1.0:
+        console.print("[red]error[/]: --threshold must be in (0, 1]")
+        raise typer.Exit(2)
+    try:
+        tr = [i for f in train for i in read_instructions(f)]
+        te = [i for f in test for i in read_instructions(f)]
+    except ValidationError as exc:
+        console.print(f"[red]invalid[/] {exc}")
+        raise typer.Exit(2) from None
+    result = run_dedup(tr, te, threshold)
+    report = result.report()
+    report["train_in"] = len(tr)
+    for r in result.removed:
+        score = "" if r.reason.startswith("exact") else f" (score {r.score:.3f})"
+        console.print(
+            f"removed {r.item.where} {r.item.text!r}: {r.reason}{score} of "
+            f"{r.match.where} {r.match.text!r}"
+        )
+    console.print(
+        f"dedup: {len(te)} test in, {len(result.kept)} kept, {len(result.removed)} "
+        f"removed {report['removed_by_reason']}; {len(tr)} train"
+    )
+    if out:
+        write_text_atomic(out, json.dumps(report, indent=2, ensure_ascii=False) + "\n")

@@ -1,0 +1,172 @@
+"""Benchmark of ``annotate``: rule-based labels against simulated ground truth, and augmentation.
+
+Simulates and ingests one short session per (seed, task) below (none is the tests' seed 13 / A038),
+labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment) and scores
+it (``benchmarks/annotate_metrics.py``): ``clip_iou``, ``boundary_f1`` (+-5 frames),
+``primitive_acc``, ``hand_acc``; over every augmented label, ``min_variants_per_label`` (distinct
+rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs within a label, or with
+its sentence, that are exact or near duplicates by ``annotate.textsim``). ``--with-faults`` also
+labels sessions with injected faults and reports that nothing crashed (not scored).
+
+    .venv/bin/python benchmarks/annotate.py --json out/annotate.json [--data DIR] [--with-faults]
+
+Targets: clip IoU, boundary F1, primitive accuracy >= 0.9; >= 19 variants per label; 0 duplicates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import itertools
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# This script's own folder would shadow the ``annotate`` package with this file: drop it.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != ROOT / "benchmarks"]
+sys.path.insert(0, str(ROOT))
+_spec = importlib.util.spec_from_file_location(
+    "annotate_metrics", ROOT / "benchmarks" / "annotate_metrics.py"
+)
+_metrics = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(_metrics)
+Scorer, load_truth = _metrics.Scorer, _metrics.load_truth
+
+from annotate.pipeline import label_folder  # noqa: E402
+from annotate.textsim import near_duplicate, normalize  # noqa: E402
+from schemas.episode_read import read_episode  # noqa: E402
+from schemas.labels import load_labels  # noqa: E402
+
+SESSIONS = [(31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012")]
+FAULTY = [(41, "A038", ("tag_occlusion", "long_tracking_loss")), (42, "D007", ("universe_shift",))]
+MINUTES = 0.8
+TARGETS = {"clip_iou": 0.9, "boundary_f1": 0.9, "primitive_acc": 0.9}
+
+
+def _session(data: Path, seed: int, task: str, faults=()) -> tuple[Path, Path]:
+    from umi_ingest.run import ingest_many
+    from umi_ingest.session_ingest import IngestOptions
+    from umi_sim.session import SimConfig, simulate
+
+    name = f"s{seed}_{task}" + "".join(f"_{f}" for f in faults)
+    session, episodes = data / name / "session", data / name / "episodes"
+    if not (episodes / "episodes.parquet").exists():
+        if not session.exists():
+            simulate(session, SimConfig(seed=seed, minutes=MINUTES, task_id=task, faults=faults))
+        ingest_many([session], episodes, IngestOptions())
+    return session, episodes
+
+
+def _variant_stats(doc: dict) -> tuple[int, int]:
+    worst, dups = 10**9, 0
+    for s in doc["steps"]:
+        v = [*s["variants"]["rewrites"], *s["variants"]["simplified"]]
+        worst = min(worst, len({normalize(t) for t in v}))
+        dups += sum(
+            normalize(a) == normalize(b) or near_duplicate(a, b)
+            for a, b in itertools.combinations([*v, s["sentence"]], 2)
+        )
+    return worst, dups
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, required=True, help="write the results here")
+    ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
+    ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
+    args = ap.parse_args()
+    data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
+    data.mkdir(parents=True, exist_ok=True)
+    total, per_task, rows = Scorer(tol=5), {}, []
+    worst, dups, labels_n = 10**9, 0, 0
+    t_label = 0.0
+    for seed, task in SESSIONS:
+        session, episodes = _session(data, seed, task)
+        out = data / f"labels_s{seed}_{task}"
+        t0 = time.perf_counter()
+        account = label_folder(episodes, out, seed=0)
+        t_label += time.perf_counter() - t0
+        truth = load_truth(session)
+        sc = per_task.setdefault(task, Scorer(tol=5))
+        one = Scorer(tol=5)
+        for mcap in sorted(episodes.glob("*.mcap")):
+            ep = read_episode(mcap)
+            doc = load_labels(out / f"{ep.episode_id}.labels.json")
+            for s in (total, sc, one):
+                s.add(truth, ep.t_ns, doc)
+            if doc["steps"]:
+                w, d = _variant_stats(doc)
+                worst, dups = min(worst, w), dups + d
+                labels_n += len(doc["steps"])
+        r = one.result()
+        rows.append({"seed": seed, "task": task, "episodes": account["episodes_in"], **r})
+    result = total.result()
+    result.update(
+        min_variants_per_label=worst if labels_n else 0,
+        duplicate_variants=dups,
+        labels=labels_n,
+        label_seconds=round(t_label, 2),
+        sessions=rows,
+        per_task={k: v.result() for k, v in per_task.items()},
+        minutes_per_session=MINUTES,
+        resolution=[480, 360],
+    )
+    if args.with_faults:
+        faulty = []
+        for seed, task, faults in FAULTY:
+            _, episodes = _session(data, seed, task, faults)
+            acc = label_folder(episodes, data / f"labels_s{seed}_{task}_faults", seed=0)
+            faulty.append(
+                {
+                    "seed": seed,
+                    "task": task,
+                    "faults": list(faults),
+                    **{
+                        k: acc[k]
+                        for k in ("episodes_in", "episodes_labelled", "clips", "steps", "variants")
+                    },
+                    "failed": acc["failed"],
+                    "skipped": acc["skipped"],
+                }
+            )
+        result["faulty_sessions"] = faulty
+    print(
+        f"{'seed':>4} {'task':>5} {'eps':>4} {'clip_iou':>9} {'bnd_f1':>7} {'prim':>6} {'hand':>6}"
+    )
+    for r in rows:
+        if not r["episodes"]:
+            print(
+                f"{r['seed']:>4} {r['task']:>5}    0  no episodes (ingest quarantined the session)"
+            )
+            continue
+        print(
+            f"{r['seed']:>4} {r['task']:>5} {r['episodes']:>4} {r['clip_iou']:9.3f} "
+            f"{r['boundary_f1']:7.3f} {r['primitive_acc']:6.3f} {r['hand_acc']:6.3f}"
+        )
+    print(
+        f"{'all':>10} {'':>4} {result['clip_iou']:9.3f} {result['boundary_f1']:7.3f} "
+        f"{result['primitive_acc']:6.3f} {result['hand_acc']:6.3f}"
+    )
+    print(
+        f"min_variants_per_label {result['min_variants_per_label']} (target >= 19), "
+        f"duplicate_variants {dups} (target 0), {labels_n} labels"
+    )
+    for k, target in TARGETS.items():
+        print(
+            f"{k}: {result[k]:.3f} (target >= {target}) {'ok' if result[k] >= target else 'MISS'}"
+        )
+    for f in result.get("faulty_sessions", []):
+        print(
+            f"faults {f['faults']}: {f['episodes_in']} in, {f['episodes_labelled']} labelled, "
+            f"{f['steps']} steps, failed {len(f['failed'])}"
+        )
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,130 @@
+"""Detectors on the camera images: motion blur, over- and under-exposure, frozen frames.
+
+Measured by :mod:`curate.image_pass` on every camera of the episode. Thresholds:
+- blur: sharpness (variance of the Laplacian) under a quarter of the episode's 75th percentile for
+  at least 5 frames (1/6 s): the scene is the same, so a sharp frame and a smeared one of it differ
+  by far more than that, and the reference survives blur over up to 3/4 of the episode.
+- over-exposure: a quarter or more of the pixels saturated (>= 250), or a tenth of them with a mean
+  grey level over 160: auto-exposure aims the mean near mid-grey (~118), so a mean that high with
+  clipped highlights is over half a stop too much light and the bright surfaces' texture is gone
+  (a window or a lamp in view saturates a tenth of the image without lifting the mean that far).
+  Under-exposure: the brightest 1 % of pixels below 64, a quarter of the range (two bits of signal
+  lost), or a mean under 25. Both for at least 5 frames.
+- frozen: a frame whose image barely changed (mean absolute difference < 0.15 grey levels on the
+  160 px copy, far under a live sensor's noise) while its gripper moved more than 2 mm or 0.3 deg,
+  so the image must have changed; runs of 2 frames or more (one repeated frame is a driver hiccup
+  that ingest counts; two in a row is a stalled camera).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from curate.episode_view import EpisodeView
+from curate.flags import ERROR, WARNING, Flag, episode_detector, feature, merge_close, runs
+
+BLUR_RATIO = 0.25
+MIN_FRAMES = 5
+SATURATED_SHARE = 0.25
+BRIGHT_SATURATED_SHARE = 0.10
+BRIGHT_MEAN = 160.0
+DARK_P99 = 64.0
+DARK_MEAN = 25.0
+FROZEN_CHANGE = 0.15
+FROZEN_MIN_FRAMES = 2
+MOVED_M = 0.002
+MOVED_DEG = 0.3
+
+
+def _sides(view: EpisodeView) -> list[str]:
+    return [s for s in view.episode.cameras]
+
+
+@episode_detector("motion_blur", images=True)
+def motion_blur(view: EpisodeView) -> list[Flag]:
+    flags = []
+    for side in _sides(view):
+        s_ = view.images(side).sharpness
+        ref = np.nanpercentile(s_, 75) if np.isfinite(s_).any() else np.nan
+        if not np.isfinite(ref) or ref <= 0:
+            continue
+        ratio = s_ / ref
+        for s, e in merge_close(runs(np.nan_to_num(ratio, nan=1) < BLUR_RATIO, MIN_FRAMES), 5):
+            r = float(np.nanmin(ratio[s:e]))
+            flags.append(
+                Flag(
+                    "motion_blur",
+                    f"{side} camera blurred: sharpness down to {r:.0%} of the episode's usual",
+                    s,
+                    e,
+                    ERROR,
+                    r,
+                )
+            )
+    return flags
+
+
+@episode_detector("exposure", images=True)
+def exposure(view: EpisodeView) -> list[Flag]:
+    flags = []
+    for side in _sides(view):
+        im = view.images(side)
+        sat, mean = np.nan_to_num(im.saturated), np.nan_to_num(im.brightness)
+        over = (sat >= SATURATED_SHARE) | ((sat >= BRIGHT_SATURATED_SHARE) & (mean > BRIGHT_MEAN))
+        under = (np.nan_to_num(im.p99, nan=255) < DARK_P99) | (
+            np.nan_to_num(im.brightness, nan=255) < DARK_MEAN
+        )
+        for mask, what, values in ((over, "over", im.saturated), (under, "under", im.p99)):
+            for s, e in merge_close(runs(mask, MIN_FRAMES), 5):
+                v = float(np.nanmax(values[s:e]) if what == "over" else np.nanmin(values[s:e]))
+                detail = f"{v:.0%} of pixels saturated" if what == "over" else f"99th pct {v:.0f}"
+                flags.append(
+                    Flag("exposure", f"{side} camera {what}-exposed ({detail})", s, e, ERROR, v)
+                )
+    return flags
+
+
+def tcp_moved(T: np.ndarray) -> np.ndarray:
+    d = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    R = np.swapaxes(T[:-1, :3, :3], 1, 2) @ T[1:, :3, :3]
+    ang = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    moved = (d > MOVED_M) | (ang > np.deg2rad(MOVED_DEG))
+    return np.r_[False, np.nan_to_num(moved, nan=0).astype(bool)]
+
+
+@episode_detector("frozen_frames", images=True)
+def frozen_frames(view: EpisodeView) -> list[Flag]:
+    flags = []
+    for side in _sides(view):
+        im = view.images(side)
+        arm = view.episode.arms.get(side)
+        if arm is None:
+            continue
+        still = np.nan_to_num(im.change, nan=np.inf) < FROZEN_CHANGE
+        frozen = still & tcp_moved(arm.T_world_tcp)
+        for s, e in merge_close(runs(frozen, 1), 3):
+            if frozen[s:e].sum() < FROZEN_MIN_FRAMES:
+                continue
+            dur = (e - s) / view.fps
+            flags.append(
+                Flag(
+                    "frozen_frames",
+                    f"{side} camera repeats its image for {e - s} frames while moving",
+                    s - 1 if s > 0 else s,  # the first repeat shows frame s-1 again
+                    e,
+                    ERROR if dur >= 0.2 else WARNING,
+                    dur,
+                )
+            )
+    return flags
+
+
+@feature("image", images=True)
+def image_features(view: EpisodeView) -> dict:
+    """A perceptual fingerprint per camera: the dHash of 8 frames spread over the episode."""
+    out = {}
+    for side in _sides(view):
+        dh = view.images(side).dhash
+        picks = np.linspace(0, len(dh) - 1, 8).round().astype(int) if len(dh) else []
+        out[side] = [str(int(dh[k])) for k in picks]
+    return out

@@ -1,0 +1,186 @@
+"""Detectors on the fused TCP poses: tracking loss, pose jumps, jitter, yaw mistakes.
+
+Thresholds are physical, not fitted to the simulator:
+- tracking loss: FastUMI interpolates poses over at most 0.1 s; an invalid run of 0.4 s or more is
+  half an action chunk (24 steps, 0.8 s) without a trustworthy pose.
+- pose jump: a hand cannot change its velocity by 0.6 m/s (2 cm per frame at 30 Hz) or its angular
+  velocity by 240 deg/s (8 deg per frame) within one frame; real VIVE glitches are several cm and up
+  to 180 deg (CONTRACTS section 1, ``fixtures/vive_libsurvive``).
+- jitter: a VIVE tracker's noise is sub-millimetre; more than 2 mm RMS of high-frequency motion over
+  a second (what a local quadratic fit of 0.3 s leaves) is noise the fusion let through (the same
+  bound ``umi ingest`` flags).
+- yaw: UMI flags |yaw| > 40 deg: here the heading of the gripper's approach axis about the world
+  vertical, away from the arm's usual heading (the circular median over the episode), held for 0.2 s
+  or more. A heading, not the twist of the whole rotation: rolling the gripper about its approach
+  axis (pouring, pitched down) has a large twist about the vertical and is no yaw mistake.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+from curate.episode_view import EpisodeView
+from curate.flags import ERROR, WARNING, Flag, episode_detector, merge_close, runs
+
+LOSS_MIN_S = 0.4
+JUMP_M = 0.02
+JUMP_DEG = 8.0
+JITTER_MM = 2.0
+JITTER_WINDOW_S = 1.0
+SMOOTH_S = 0.3
+YAW_DEG = 40.0
+YAW_MIN_S = 0.2
+STEEP_DEG = 15.0
+
+
+@episode_detector("tracking_loss")
+def tracking_loss(view: EpisodeView) -> list[Flag]:
+    flags = []
+    min_len = max(1, int(round(LOSS_MIN_S * view.fps)))
+    for side, arm in view.episode.arms.items():
+        for s, e in runs(~arm.pose_valid, min_len):
+            dur = (e - s) / view.fps
+            flags.append(
+                Flag("tracking_loss", f"{side} tracker lost for {dur:.2f} s", s, e, ERROR, dur)
+            )
+    return flags
+
+
+def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3):
+    """Per step k (frame k -> k+1): how far its translation (m) and rotation (deg) depart from the
+    steps around it, as the smaller of the departures from the median step before and the median
+    step after. A hand that starts or stops moving abruptly continues one side's motion (a kink in
+    position, residual ~0); a glitch (a step in position, or a spike that comes back) matches
+    neither side."""
+    p = T[:, :3, 3]
+    ok = valid[:-1] & valid[1:]
+    v = np.diff(p, axis=0)
+    R = T[:, :3, :3]
+    w = np.zeros_like(v)
+    idx = np.flatnonzero(ok)
+    if idx.size:
+        rel = np.einsum("nji,njk->nik", R[idx], R[idx + 1])  # R_k^T R_k+1, in the TCP frame
+        w[idx] = Rotation.from_matrix(rel).as_rotvec()
+    n = v.shape[0]
+    dp, dr = np.zeros(n), np.zeros(n)
+    for k in np.flatnonzero(ok):
+        before = [j for j in range(max(0, k - half), k) if ok[j]]
+        after = [j for j in range(k + 1, min(n, k + half + 1)) if ok[j]]
+        if len(before) < 2 or len(after) < 2:
+            continue
+        dp[k] = min(np.linalg.norm(v[k] - np.median(v[nb], axis=0)) for nb in (before, after))
+        dr[k] = np.rad2deg(
+            min(np.linalg.norm(w[k] - np.median(w[nb], axis=0)) for nb in (before, after))
+        )
+    return dp, dr
+
+
+@episode_detector("pose_jump")
+def pose_jump(view: EpisodeView) -> list[Flag]:
+    flags = []
+    for side, arm in view.episode.arms.items():
+        if arm.pose_valid.sum() < 8:
+            continue
+        dp, dr = _step_residuals(arm.T_world_tcp, arm.pose_valid)
+        bad = (dp > JUMP_M) | (dr > JUMP_DEG)
+        for s, e in merge_close(runs(bad), gap=3):
+            worst_m, worst_deg = dp[s:e].max(), dr[s:e].max()
+            flags.append(
+                Flag(
+                    "pose_jump",
+                    f"{side} TCP jumps {worst_m * 100:.1f} cm / {worst_deg:.0f} deg in one frame",
+                    s,
+                    e + 1,  # step k joins frames k and k+1
+                    ERROR,
+                    float(worst_m),
+                )
+            )
+    return flags
+
+
+def jitter_per_frame(T: np.ndarray, valid: np.ndarray, fps: float) -> np.ndarray:
+    """Robust RMS (mm) of what a local quadratic fit over ``SMOOTH_S`` leaves, in windows of
+    ``JITTER_WINDOW_S`` centred on each frame; NaN where the window lacks valid frames.
+
+    The window's median squared residual, scaled to an RMS for isotropic Gaussian noise
+    (3-D: mean / median of chi-square(3) = 3 / 2.366): noise is in every frame, while an abrupt
+    start or stop of a real motion leaves a residual at only a frame or two, which the median
+    ignores."""
+    n = len(T)
+    out = np.full(n, np.nan)
+    win = max(5, int(round(SMOOTH_S * fps)) | 1)
+    half = max(1, int(round(JITTER_WINDOW_S * fps / 2)))
+    for s, e in runs(valid, win + 2):
+        p = T[s:e, :3, 3]
+        sq = np.sum((p - savgol_filter(p, win, 2, axis=0)) ** 2, axis=1)
+        for k in range(e - s):
+            a, b = max(0, k - half), min(e - s, k + half + 1)
+            out[s + k] = np.sqrt(np.median(sq[a:b]) * 3 / 2.366) * 1e3
+    return out
+
+
+@episode_detector("jitter")
+def jitter(view: EpisodeView) -> list[Flag]:
+    flags = []
+    for side, arm in view.episode.arms.items():
+        j = jitter_per_frame(arm.T_world_tcp, arm.pose_valid, view.fps)
+        min_len = max(1, int(round(0.5 * view.fps)))
+        for s, e in merge_close(runs(np.nan_to_num(j) > JITTER_MM, min_len), gap=int(view.fps)):
+            worst = float(np.nanmax(j[s:e]))
+            flags.append(
+                Flag("jitter", f"{side} pose jitter {worst:.1f} mm RMS", s, e, WARNING, worst)
+            )
+    return flags
+
+
+def heading_deg(T: np.ndarray, valid: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Per frame, the heading (deg) of the TCP's approach axis (its z, UMI's convention) in the
+    plane normal to ``up``; NaN where a pose is invalid or the axis is within ``STEEP_DEG`` of the
+    vertical (pointing straight down, where a heading means nothing). A roll about the approach
+    axis (pouring) leaves it unchanged."""
+    up = up / np.linalg.norm(up)
+    e1 = np.cross(up, [1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    z = T[:, :3, 2]
+    h = np.rad2deg(np.arctan2(z @ e2, z @ e1))
+    steep = np.abs(z @ up) > np.cos(np.deg2rad(STEEP_DEG))
+    return np.where(valid & ~steep & np.isfinite(h), h, np.nan)
+
+
+def yaw_deg(T: np.ndarray, valid: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Per frame, the signed heading (deg) away from the arm's usual heading: the circular median
+    of its headings over the episode, which a turn over less than half the episode cannot move."""
+    h = heading_deg(T, valid, up)
+    ok = np.isfinite(h)
+    if ok.sum() < 2:
+        return np.full(len(T), np.nan)
+    # Circular median: centre on the circular mean, take the median of the wrapped offsets.
+    rad = np.deg2rad(h[ok])
+    mean = np.rad2deg(np.arctan2(np.sin(rad).mean(), np.cos(rad).mean()))
+    ref = mean + np.median((h[ok] - mean + 180) % 360 - 180)
+    return np.where(ok, (h - ref + 180) % 360 - 180, np.nan)
+
+
+@episode_detector("yaw")
+def yaw(view: EpisodeView) -> list[Flag]:
+    flags = []
+    up = view.world_up()
+    for side, arm in view.episode.arms.items():
+        y = yaw_deg(arm.T_world_tcp, arm.pose_valid, up)
+        min_len = max(1, int(round(YAW_MIN_S * view.fps)))
+        for s, e in merge_close(runs(np.abs(np.nan_to_num(y)) > YAW_DEG, min_len), gap=3):
+            worst = float(np.nanmax(np.abs(y[s:e])))
+            flags.append(
+                Flag(
+                    "yaw",
+                    f"{side} gripper heading {worst:.0f} deg off its usual heading (> 40)",
+                    s,
+                    e,
+                    ERROR,
+                    worst,
+                )
+            )
+    return flags

@@ -1,0 +1,553 @@
+"""``run_shard``: episodes in, training shards + instructions + stats + manifest out, resumable.
+
+Order and splits (all a function of the episode ids and ``seed``, so reproducible):
+
+- validation episodes: the ``round(val_fraction * n)`` episodes (at least 1 when ``val_fraction > 0``
+  and there are 2 or more, never all) with the smallest ``sha256(f"{seed}:split:{episode_id}")``;
+- within a split, episodes in order of ``sha256(f"{seed}:order:{episode_id}")`` (the shuffle), and
+  each episode's samples in frame order; training shards in ``OUT/``, validation shards in
+  ``OUT/val/``, each numbered from 0.
+
+Work happens in ``OUT/.work/``: each episode's account and chunks go there (``shard.episode``).
+With ``jobs > 1``, spawned processes also spool the episodes' samples there and this process copies
+them into the shards in the order above; with one job the samples go straight into the shards. The
+order is the same either way, so ``--jobs`` never changes a byte. ``OUT/.work/journal.json``
+records every shard renamed into place and how many samples of each split they hold; a re-run with
+the same inputs and options reads it, keeps those shards, skips what they hold (without encoding
+their images) and carries on, so an interrupted run ends with the same shards as an uninterrupted
+one. When everything is written, ``.work`` is removed; a re-run that finds a manifest with the
+same fingerprint and its shards is up to date and writes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import shutil
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from itertools import islice
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+
+from schemas import shard_format as S
+from schemas.atomic import write_text_atomic
+from schemas.labels import labels_path_for
+from schemas.shard_tar import iter_samples
+from schemas.versioning import SHARD
+from shard.episode import (
+    EpisodeJob,
+    ImageTransform,
+    encode_episode,
+    file_sha256,
+    plan_episode,
+    plan_samples,
+    save_account,
+    spool_paths,
+)
+from shard.inputs import EpisodeInput, InputError, find_episodes, matches, parse_where
+from shard.stats import action_stats, stats_document
+from shard.writer import RollingShards
+
+__all__ = ["ShardOptions", "ShardAccount", "run_shard", "software_version", "SPLITS", "WORK_DIR"]
+
+SPLITS = ("train", "val")
+WORK_DIR = ".work"
+JOURNAL = "journal.json"
+SOFTWARE_NAME = "umi-pipeline"
+
+Progress = Callable[[str, int, int], None]
+
+
+def software_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(SOFTWARE_NAME)
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+@dataclass(frozen=True)
+class ShardOptions:
+    val_fraction: float = 0.05
+    seed: int = 0
+    shard_samples: int = 20_000
+    shard_bytes: int = 1_000_000_000
+    jpeg_quality: int = 90
+    where: str | None = None
+    labels_dir: Path | None = None  # sidecars as DIR/{episode_id}.labels.json; else beside
+    jobs: int = 1
+    image_transform: ImageTransform | None = None  # (side, rgb) -> rgb, before the resize
+
+    def check(self) -> None:
+        if not 0 <= self.val_fraction < 1:
+            raise InputError(f"--split: val fraction must be in [0, 1), got {self.val_fraction}")
+        if self.shard_samples < 1 or self.shard_bytes < 1:
+            raise InputError("--shard-samples and --shard-bytes must be positive")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise InputError(f"--jpeg-quality must be 1..100, got {self.jpeg_quality}")
+        if self.jobs < 1:
+            raise InputError(f"--jobs must be at least 1, got {self.jobs}")
+
+    def key(self) -> dict:
+        """What the output depends on besides the inputs (``jobs`` is not in it)."""
+        t = self.image_transform
+        return {
+            "val_fraction": self.val_fraction,
+            "seed": self.seed,
+            "shard_samples": self.shard_samples,
+            "shard_bytes": self.shard_bytes,
+            "jpeg_quality": self.jpeg_quality,
+            "where": self.where or "",
+            "image_transform": None if t is None else _transform_name(t),
+        }
+
+
+@dataclass
+class ShardAccount:
+    """What a run did: frames in = samples written + frames dropped (by reason)."""
+
+    out_dir: Path
+    manifest: dict
+    up_to_date: bool = False
+    frames_in: int = 0
+    samples: dict[str, int] = field(default_factory=dict)  # per split
+    shards: dict[str, int] = field(default_factory=dict)  # per split
+    dropped: dict[str, int] = field(default_factory=dict)
+    filtered: list[dict] = field(default_factory=list)
+    failed: list[dict] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and sum(self.samples.values()) > 0
+
+
+def _rank(seed: int, what: str, episode_id: str) -> str:
+    return hashlib.sha256(f"{seed}:{what}:{episode_id}".encode()).hexdigest()
+
+
+def assign_splits(episode_ids: Sequence[str], val_fraction: float, seed: int) -> dict[str, list]:
+    """Split name -> episode ids in write order (module docstring)."""
+    ids = sorted(episode_ids)
+    n_val = 0
+    if val_fraction > 0 and len(ids) >= 2:
+        n_val = min(max(1, round(val_fraction * len(ids))), len(ids) - 1)
+    val = set(sorted(ids, key=lambda e: _rank(seed, "split", e))[:n_val])
+    order = sorted(ids, key=lambda e: _rank(seed, "order", e))
+    return {
+        "train": [e for e in order if e not in val],
+        "val": [e for e in order if e in val],
+    }
+
+
+def _split_dir(out_dir: Path, split: str) -> Path:
+    return out_dir if split == "train" else out_dir / split
+
+
+def _shard_files(out_dir: Path) -> list[Path]:
+    return [p for s in SPLITS for p in sorted(_split_dir(out_dir, s).glob(S.SHARD_GLOB))]
+
+
+def _up_to_date(out_dir: Path, fingerprint: str) -> dict | None:
+    path = out_dir / S.MANIFEST_FILE
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if manifest.get("fingerprint") != fingerprint:
+        return None
+    for shard in manifest.get("shards", []):
+        p = out_dir / shard["name"]
+        if not p.is_file() or p.stat().st_size != shard["bytes"]:
+            return None
+    listed = {s["name"] for s in manifest.get("shards", [])}
+    if any(str(p.relative_to(out_dir)) not in listed for p in _shard_files(out_dir)):
+        return None
+    return manifest
+
+
+def _prepare(out_dir: Path, fingerprint: str) -> dict:
+    """The journal to resume from, or a fresh one (clearing our own earlier output)."""
+    work = out_dir / WORK_DIR
+    journal_path = work / JOURNAL
+    if journal_path.exists():
+        try:
+            journal = json.loads(journal_path.read_text(encoding="utf-8"))
+        except ValueError:
+            journal = {}
+        if journal.get("fingerprint") == fingerprint:
+            for p in out_dir.rglob("*" + S.SHARD_TMP_SUFFIX):
+                p.unlink()
+            return journal
+    ours = (out_dir / S.MANIFEST_FILE).exists() or work.exists()
+    if _shard_files(out_dir) and not ours:
+        raise InputError(
+            f"{out_dir}: holds shard-*.tar files that `umi shard` did not write (no manifest.json); "
+            "use an empty or new folder"
+        )
+    if work.exists():
+        shutil.rmtree(work)
+    for p in _shard_files(out_dir):
+        p.unlink()
+    (work / "spool").mkdir(parents=True)
+    journal = {
+        "fingerprint": fingerprint,
+        "shards": {s: [] for s in SPLITS},
+        "committed": {s: 0 for s in SPLITS},
+    }
+    write_text_atomic(journal_path, json.dumps(journal, sort_keys=True))
+    return journal
+
+
+def _load_result(json_path: Path) -> dict | None:
+    try:
+        return json.loads(json_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+
+
+class _Runner:
+    """Feeds episodes to the spooler (in-process or a spawn pool) and hands results out in order."""
+
+    def __init__(self, jobs: dict[str, EpisodeJob], order: list[str], n_workers: int):
+        self.jobs, self.order = jobs, order
+        self.pool = None
+        if n_workers > 1:
+            ctx = multiprocessing.get_context("spawn")
+            self.pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
+        self.lookahead = 2 * n_workers
+        self.futures: dict[str, Future] = {}
+        self.pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
+        self.plans: dict[str, object] = {}  # in-process: the plan behind an account just made
+
+    def _submit_ahead(self) -> None:
+        if self.pool is None:
+            return
+        while self.pending and len(self.futures) < self.lookahead:
+            e = self.pending.pop(0)
+            self.futures[e] = self.pool.submit(encode_episode, self.jobs[e])
+
+    def result(self, episode_id: str) -> dict:
+        """The episode's account; with workers, its spool is written (or there from a past run)."""
+        job = self.jobs[episode_id]
+        self._submit_ahead()
+        if episode_id in self.futures:
+            result = self.futures.pop(episode_id).result()
+            self._submit_ahead()
+            return result
+        if episode_id in self.pending:
+            self.pending.remove(episode_id)
+        result = _load_result(spool_paths(job.spool, episode_id)[2])
+        if result is not None:
+            return result
+        plan = plan_episode(job)
+        if not isinstance(plan, dict):
+            self.plans[episode_id] = plan
+        return save_account(plan)
+
+    def samples(self, episode_id: str, skip: int) -> Iterator[dict]:
+        """The episode's samples from the ``skip``-th: from its spool, else encoded right here."""
+        tar_path = spool_paths(self.jobs[episode_id].spool, episode_id)[0]
+        plan = self.plans.pop(episode_id, None)
+        if tar_path.exists():
+            yield from islice(iter_samples(tar_path), skip, None)
+            return
+        plan = plan if plan is not None else plan_episode(self.jobs[episode_id])
+        if not isinstance(plan, dict):
+            yield from plan_samples(plan, skip)
+
+    def forget(self, episode_id: str) -> None:
+        self.plans.pop(episode_id, None)
+
+    def close(self, cancel: bool = False) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=cancel)
+
+
+def run_shard(
+    sources: Sequence[str | PathLike],
+    out_dir: str | PathLike,
+    options: ShardOptions = ShardOptions(),
+    *,
+    progress: Progress | None = None,
+    on_shard: Callable[[str, dict], None] | None = None,
+    after_write: Callable[[Path], None] | None = None,
+) -> ShardAccount:
+    """Write the shards of ``sources`` (episode files, folders, catalogs) into ``out_dir``.
+
+    ``progress(name, done, total)`` for a progress bar; ``on_shard(split, entry)`` after each shard
+    is in place and journaled; ``after_write(out_dir)`` once everything is written (also when it
+    was already up to date): where ``umi shard --tokenizer`` adds the action tokens. Raises
+    :class:`InputError` for bad usage or input.
+    """
+    options.check()
+    out_dir = Path(out_dir)
+    progress = progress or (lambda *_: None)
+    conditions = parse_where(options.where)
+    inputs = find_episodes(sources)
+    if not inputs:
+        raise InputError("no episodes given")
+    selected: list[EpisodeInput] = []
+    filtered: list[dict] = []
+    for item in inputs:
+        why = matches(item.row, conditions)
+        if why is None:
+            selected.append(item)
+        else:
+            frames = item.row.get("frames")
+            filtered.append(
+                {
+                    "episode": item.episode_id,
+                    "file": item.path.name,
+                    "frames": int(frames) if frames is not None else 0,
+                    "reason": why,
+                }
+            )
+    if options.labels_dir is not None and not Path(options.labels_dir).is_dir():
+        raise InputError(f"--labels: {options.labels_dir} is not a folder")
+
+    def labels_of(item: EpisodeInput) -> Path | None:
+        if options.labels_dir is not None:
+            p = Path(options.labels_dir) / f"{item.episode_id}.labels.json"
+        else:
+            p = labels_path_for(item.path)
+        return p if p.is_file() else None
+
+    by_id = {item.episode_id: item for item in selected}
+    labels = {e: labels_of(item) for e, item in by_id.items()}
+    hashes = {e: file_sha256(item.path) for e, item in by_id.items()}
+    labels_hashes = {e: (file_sha256(p) if p else None) for e, p in labels.items()}
+    splits = assign_splits(list(by_id), options.val_fraction, options.seed)
+    fingerprint = (
+        "sha256:"
+        + hashlib.sha256(
+            json.dumps(
+                {
+                    "software": software_version(),
+                    "schema_version": SHARD,
+                    "options": options.key(),
+                    "episodes": [[e, hashes[e], labels_hashes[e]] for e in sorted(by_id)],
+                    "filtered": sorted(f["episode"] for f in filtered),
+                },
+                sort_keys=True,
+            ).encode()
+        ).hexdigest()
+    )
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    manifest = _up_to_date(out_dir, fingerprint)
+    if manifest is not None:
+        if after_write is not None:
+            after_write(out_dir)
+        return _account(out_dir, manifest, up_to_date=True)
+
+    journal = _prepare(out_dir, fingerprint)
+    work = out_dir / WORK_DIR
+    spool = work / "spool"
+    jobs = {
+        e: EpisodeJob(
+            path=by_id[e].path,
+            episode_id=e,
+            labels_path=labels[e],
+            spool=spool,
+            jpeg_quality=options.jpeg_quality,
+            image_transform=options.image_transform,
+        )
+        for e in by_id
+    }
+    order = [e for s in SPLITS for e in splits[s]]
+    runner = _Runner(jobs, order, options.jobs)
+    results: dict[str, dict] = {}
+    done = 0
+    progress("episodes", 0, len(order))
+    try:
+        for split in SPLITS:
+            folder = _split_dir(out_dir, split)
+            committed = journal["committed"][split]
+            # Episodes whose samples are all in closed shards, waiting for their spool to go.
+            consumed: list[tuple[int, str]] = []
+
+            def on_close(entry: dict, split=split, consumed=consumed) -> None:
+                journal["shards"][split].append(entry)
+                journal["committed"][split] += entry["samples"]
+                write_text_atomic(work / JOURNAL, json.dumps(journal, sort_keys=True))
+                while consumed and consumed[0][0] <= journal["committed"][split]:
+                    spool_paths(spool, consumed.pop(0)[1])[0].unlink(missing_ok=True)
+                progress(f"{split} shards", len(journal["shards"][split]), 0)
+                if on_shard is not None:
+                    on_shard(split, entry)
+
+            sink = RollingShards(
+                folder,
+                options.shard_samples,
+                options.shard_bytes,
+                on_close,
+                start_index=len(journal["shards"][split]),
+            )
+            pos = 0
+            try:
+                for e in splits[split]:
+                    result = runner.result(e)
+                    results[e] = result
+                    n = result.get("samples", 0)
+                    if pos + n > committed:
+                        for sample in runner.samples(e, skip=max(0, committed - pos)):
+                            sink.write(sample)
+                        consumed.append((pos + n, e))
+                    else:
+                        runner.forget(e)
+                        spool_paths(spool, e)[0].unlink(missing_ok=True)
+                    pos += n
+                    done += 1
+                    progress("episodes", done, len(order))
+                sink.close_shard()
+            except BaseException:
+                sink.abandon()
+                raise
+            # A resumed run may find shards past the end from an earlier, longer attempt.
+            n_shards = len(journal["shards"][split])
+            for p in sorted(folder.glob(S.SHARD_GLOB)):
+                if int(p.stem.split("-")[1]) >= n_shards:
+                    p.unlink()
+    except BaseException:
+        runner.close(cancel=True)
+        raise
+    runner.close()
+
+    manifest = _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hashes)
+    manifest["fingerprint"] = fingerprint
+    manifest["filtered"] = filtered
+    manifest["dropped"]["filtered_out"] = sum(f["frames"] for f in filtered)
+    if not manifest["dropped"]["filtered_out"]:
+        del manifest["dropped"]["filtered_out"]
+    manifest["options"] = options.key()
+    manifest["image"]["jpeg_quality"] = options.jpeg_quality
+    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
+    write_text_atomic(out_dir / S.MANIFEST_FILE, text)
+    shutil.rmtree(work)
+    if after_write is not None:
+        after_write(out_dir)
+    return _account(out_dir, manifest)
+
+
+def _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hashes) -> dict:
+    """Write instructions, stats; return the manifest (not yet written)."""
+    instructions, augmented = {}, {}
+    for e in sorted(results):
+        instructions.update(results[e].get("instructions", {}))
+        augmented.update(results[e].get("instructions_augmented", {}))
+    write_text_atomic(
+        out_dir / S.INSTRUCTIONS_FILE,
+        json.dumps(instructions, indent=2, sort_keys=True, ensure_ascii=False) + "\n",
+    )
+    write_text_atomic(
+        out_dir / S.INSTRUCTIONS_AUGMENTED_FILE,
+        json.dumps(augmented, indent=2, sort_keys=True, ensure_ascii=False) + "\n",
+    )
+
+    def chunks_of(split: str):
+        def gen():
+            for e in splits[split]:
+                p = spool_paths(spool, e)[1]
+                if results[e].get("status") == "ok" and p.exists():
+                    yield np.load(p, mmap_mode="r", allow_pickle=False)
+
+        return gen
+
+    train_eps = [e for e in splits["train"] if results[e].get("samples")]
+    stats = stats_document(
+        action_stats(chunks_of("train")), action_stats(chunks_of("val")), train_eps
+    )
+    if stats["action"] is not None:
+        write_text_atomic(
+            out_dir / S.STATS_FILE, json.dumps(stats, indent=2, sort_keys=True) + "\n"
+        )
+    else:
+        (out_dir / S.STATS_FILE).unlink(missing_ok=True)
+
+    shards = [
+        {
+            **entry,
+            "name": entry["name"] if split == "train" else f"{split}/{entry['name']}",
+            "split": split,
+        }
+        for split in SPLITS
+        for entry in journal["shards"][split]
+    ]
+    episodes, dropped, failed = [], {}, []
+    for split in SPLITS:
+        for e in splits[split]:
+            r = results[e]
+            for reason, n in r.get("dropped", {}).items():
+                dropped[reason] = dropped.get(reason, 0) + n
+            if r.get("status") != "ok":
+                failed.append({"episode": e, "file": r["file"], "error": r["error"]})
+            episodes.append(
+                {
+                    "episode": e,
+                    "session": r.get("session", ""),
+                    "file": by_id[e].path.name,
+                    "sha256": hashes[e],
+                    "labels_sha256": labels_hashes[e],
+                    "frames": r.get("frames", 0),
+                    "samples": r.get("samples", 0),
+                    "arms": r.get("arms", []),
+                    "split": split,
+                    "dropped": r.get("dropped", {}),
+                }
+            )
+    return {
+        "schema_version": SHARD,
+        "software": {"name": SOFTWARE_NAME, "version": software_version()},
+        "created_at_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "num_samples": sum(s["samples"] for s in shards),
+        "shards": shards,
+        "splits": {
+            s: {
+                "folder": "." if s == "train" else s,
+                "episodes": splits[s],
+                "shards": len(journal["shards"][s]),
+                "samples": journal["committed"][s],
+            }
+            for s in SPLITS
+        },
+        "episodes": episodes,
+        "failed": failed,
+        "dropped": dict(sorted(dropped.items())),
+        "image": {
+            "shape": list(S.IMAGE_SHAPE),
+            "side_order": list(S.IMAGE_SIDE_ORDER),
+            "jpeg_quality": None,  # filled by the caller's options below
+        },
+        "action": {"shape": list(S.ACTION_SHAPE), "fps": 30, "relative": True},
+        "tokenizer": None,
+    }
+
+
+def _account(out_dir: Path, manifest: dict, up_to_date: bool = False) -> ShardAccount:
+    frames = sum(e["frames"] for e in manifest["episodes"]) + sum(
+        f["frames"] for f in manifest.get("filtered", [])
+    )
+    return ShardAccount(
+        out_dir=out_dir,
+        manifest=manifest,
+        up_to_date=up_to_date,
+        frames_in=frames,
+        samples={s: v["samples"] for s, v in manifest["splits"].items()},
+        shards={s: v["shards"] for s, v in manifest["splits"].items()},
+        dropped=dict(manifest["dropped"]),
+        filtered=list(manifest.get("filtered", [])),
+        failed=list(manifest.get("failed", [])),
+    )
+
+
+def _transform_name(t) -> str:
+    """A function's or a callable object's qualified name (an instance names its class)."""
+    named = t if hasattr(t, "__qualname__") else type(t)
+    return f"{named.__module__}.{named.__qualname__}"

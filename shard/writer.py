@@ -1,0 +1,101 @@
+"""Rolling shards: samples in, ``shard-%06d.tar`` files out, each complete or absent.
+
+A shard is written as ``shard-NNNNNN.tar.tmp``, fsynced, then renamed; it closes when it holds
+``max_samples`` samples or the next sample would take it past ``max_bytes`` (a shard always holds at
+least one sample, so one huge sample still gets written).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+from schemas import shard_format as S
+from schemas.shard_tar import ShardTarWriter, sample_tar_size
+
+__all__ = ["RollingShards"]
+
+
+class _HashingFile:
+    """A write-only file that hashes what passes through (tarfile needs write and tell)."""
+
+    def __init__(self, path: Path):
+        self._f = open(path, "wb")
+        self._h = hashlib.sha256()
+        self._n = 0
+
+    def write(self, data) -> int:
+        self._h.update(data)
+        self._n += len(data)
+        return self._f.write(data)
+
+    def tell(self) -> int:
+        return self._n
+
+    def finish(self) -> tuple[int, str]:
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        return self._n, "sha256:" + self._h.hexdigest()
+
+    def abandon(self) -> None:
+        self._f.close()
+
+
+class RollingShards:
+    """Write samples into numbered shards in ``folder``, starting at ``start_index``.
+
+    ``on_close(info)`` runs after each shard is renamed into place, with ``{"name", "samples",
+    "bytes", "sha256"}`` (the manifest entry; ``name`` relative to ``folder``).
+    """
+
+    def __init__(
+        self,
+        folder: Path,
+        max_samples: int,
+        max_bytes: int,
+        on_close: Callable[[dict], None],
+        start_index: int = 0,
+    ):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.max_samples, self.max_bytes = max_samples, max_bytes
+        self.on_close = on_close
+        self.index = start_index
+        self._file: _HashingFile | None = None
+        self._tar: ShardTarWriter | None = None
+
+    def _path(self) -> Path:
+        return self.folder / S.shard_name(self.index)
+
+    def write(self, sample: Mapping[str, object]) -> None:
+        if self._tar is not None:
+            full = self._tar.samples >= self.max_samples
+            too_big = self._tar.bytes_written + sample_tar_size(sample) > self.max_bytes
+            if full or too_big:
+                self.close_shard()
+        if self._tar is None:
+            self._file = _HashingFile(self._path().with_name(self._path().name + ".tmp"))
+            self._tar = ShardTarWriter(self._file)
+        self._tar.write(sample)
+
+    def close_shard(self) -> None:
+        if self._tar is None:
+            return
+        samples = self._tar.samples
+        self._tar.close()
+        size, digest = self._file.finish()
+        final = self._path()
+        os.replace(final.with_name(final.name + ".tmp"), final)
+        self._tar = self._file = None
+        self.index += 1
+        self.on_close({"name": final.name, "samples": samples, "bytes": size, "sha256": digest})
+
+    def abandon(self) -> None:
+        """Drop the open shard (after an error): its ``.tmp`` is removed, nothing is renamed."""
+        if self._file is not None:
+            self._file.abandon()
+            self._path().with_name(self._path().name + ".tmp").unlink(missing_ok=True)
+        self._tar = self._file = None

@@ -1,0 +1,93 @@
+# ruff: noqa: F811 (pytest fixtures imported from test_shard_support)
+"""umi shard / umi bounds through typer's CliRunner, and schemas.action_bounds."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+from test_shard_support import labelled_episodes, written_shards  # noqa: F401 (fixtures)
+from typer.testing import CliRunner
+
+from schemas import shard_format as S
+from schemas.action_bounds import StatsError, bounds_cover, load_stats
+from shard import cli
+
+runner = CliRunner()
+
+
+def test_cli_writes_small_shards_and_calls_the_tokenizer_hook(
+    labelled_episodes, tmp_path, monkeypatch
+):
+    _, episodes, labels = labelled_episodes
+    seen = []
+    monkeypatch.setattr(cli, "TOKENIZE", lambda ckpt, out: seen.append((ckpt, out)))
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    out = tmp_path / "shards"
+    args = ["shard", str(episodes), "-o", str(out), "--labels", str(labels), "--split", "val=0"]
+    args += ["--where", "frames<=100", "--jpeg-quality", "80", "--tokenizer", str(ckpt)]
+    result = runner.invoke(cli.app, args)
+    assert result.exit_code == 0, result.output
+    assert "dropped: chunk_past_end" in result.output and "filtered" in result.output
+    assert seen == [(ckpt, out)]
+    m = json.loads((out / S.MANIFEST_FILE).read_text())
+    assert m["image"]["jpeg_quality"] == 80 and m["num_samples"] > 0 and m["tokenizer"] is None
+
+    for bad, message in (
+        (["--where", "colour=red"], "unknown column"),
+        (["--split", "val=2"], "--split"),
+        (["--shard-bytes", "lots"], "--shard-bytes"),
+    ):
+        r = runner.invoke(cli.app, ["shard", str(episodes), "-o", str(tmp_path / "x"), *bad])
+        assert r.exit_code == 2 and message in r.output, r.output
+    r = runner.invoke(cli.app, ["shard", str(tmp_path / "missing"), "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "no such file" in r.output
+
+    # no labels at all: every frame is dropped with a reason, and the run says it wrote nothing
+    r = runner.invoke(
+        cli.app, ["shard", str(episodes), "-o", str(tmp_path / "y"), "--where", "frames<=30"]
+    )
+    assert r.exit_code == 1 and "no_labels" in r.output
+
+
+def test_bounds_cover_and_command(written_shards, tmp_path):
+    out, _ = written_shards
+    data, _ = load_stats(out)
+    train_only = {k: v for k, v in data.items() if k != "val_action"}
+    assert bounds_cover(train_only, train_only) == []
+    # the shards' own training limits need not cover their validation split; the check says so
+    val_over = bounds_cover(train_only, data)
+    assert val_over and all(p.field.startswith("val_action.") for p in val_over)
+    covering = copy.deepcopy(data)
+    for k, pick in (("min", min), ("max", max)):
+        covering["action"][k] = list(map(pick, data["action"][k], data["val_action"][k]))
+    assert bounds_cover(covering, data) == []
+    trained = copy.deepcopy(covering)
+    trained["action"]["max"][0] = data["action"]["max"][0] - 0.01  # right x
+    trained["action"]["min"][19] = data["action"]["min"][19] + 0.005  # left gripper
+    trained["action"]["max"][4] = -5.0  # a rotation dim: not normalised, not compared
+    problems = bounds_cover(trained, data)
+    assert {(p.where, p.field) for p in problems} >= {
+        ("dim 0 (right.pos.x)", "action.max"),
+        ("dim 19 (left.gripper)", "action.min"),
+    }
+    assert not any("dim 4 " in p.where for p in problems)
+
+    ckpt = tmp_path / "tok"
+    ckpt.mkdir()
+    (ckpt / "config.json").write_text(json.dumps({"stats": covering, "depths": [6, 2, 1]}))
+    r = runner.invoke(cli.app, ["bounds", str(ckpt), str(out)])
+    assert r.exit_code == 0 and "covered" in r.output, r.output
+    (ckpt / "config.json").write_text(json.dumps({"stats": trained}))
+    r = runner.invoke(cli.app, ["bounds", str(ckpt), str(out)])
+    assert r.exit_code == 1 and "right.pos.x" in r.output and "left.gripper" in r.output
+    plain = tmp_path / "stats.json"
+    plain.write_text(json.dumps(covering))
+    assert runner.invoke(cli.app, ["bounds", str(plain), str(out)]).exit_code == 0
+    r = runner.invoke(cli.app, ["bounds", str(tmp_path / "none.json"), str(out)])
+    assert r.exit_code == 2 and "none.json" in r.output
+    (tmp_path / "x.json").write_text("{}")
+    with pytest.raises(StatsError, match="no 'action'"):
+        load_stats(tmp_path / "x.json")

@@ -1,0 +1,280 @@
+"""RVQ tokenizer: model, quantiser, training, checkpoints, API, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_tokenizer_helpers import synthetic_chunks, tiny_config, write_shards
+from typer.testing import CliRunner
+
+from tokenizer import ConfigMismatchError, TokenError, Tokenizer, from_vlm_ids, to_vlm_ids
+from tokenizer.checkpoint import CheckpointError, checkpoint_sha256, load_model
+from tokenizer.config import ModelConfig, QuantizerConfig, TrainConfig
+from tokenizer.metrics import chunk_errors
+from tokenizer.model import ActionRVQ, token_layout
+from tokenizer.quantizer import VectorQuantizer, l2norm
+from tokenizer.sources import ChunkSet, load_episodes, stats_document
+from tokenizer.train import train
+
+torch.set_num_threads(1)  # the CI machine is small and shared; one thread avoids thrashing
+
+
+def _chunkset(chunks: np.ndarray) -> ChunkSet:
+    return ChunkSet(
+        chunks, np.zeros(len(chunks), int), ["ep"], stats_document(chunks, ["ep"]), ["ep"]
+    )
+
+
+@pytest.fixture(scope="module")
+def chunks() -> np.ndarray:
+    return np.concatenate([synthetic_chunks(300, seed) for seed in range(3)])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory, chunks):
+    out = tmp_path_factory.mktemp("tok") / "ckpt"
+    cfg = TrainConfig(
+        steps=300,
+        batch_size=64,
+        warmup_steps=20,
+        lr=5e-3,
+        grad_clip=0.0,
+        checkpoint_every=0,
+        threads=1,
+        init_chunks=512,
+    )
+    result = train(_chunkset(chunks), out, tiny_config(), cfg, resume=False)
+    return out, result
+
+
+def test_default_config_is_rdt2_layout():
+    cfg = ModelConfig()
+    assert cfg.num_tokens == 27 and cfg.num_latents == 3
+    assert cfg.quantizer.codebook_size == 1024
+    assert [g.depth for g in cfg.groups] == [6, 2, 1]
+    layout = token_layout(cfg)
+    assert [t["group"] for t in layout] == ["position"] * 18 + ["rotation"] * 6 + ["gripper"] * 3
+    # latent-major, then depth
+    assert [(t["latent"], t["depth"]) for t in layout[:7]] == [
+        (0, 0), (0, 1), (0, 2), (0, 3), (0, 4), (0, 5), (1, 0)
+    ]  # fmt: skip
+    assert [(t["latent"], t["depth"]) for t in layout[18:21]] == [(0, 0), (0, 1), (1, 0)]
+
+
+def test_bad_config_is_refused():
+    with pytest.raises(ConfigMismatchError, match="divisible"):
+        ModelConfig(chunk_steps=20)
+
+
+def test_tokens_shape_dtype_range(trained, chunks):
+    tok = Tokenizer.load(trained[0])
+    tokens = tok.encode(chunks)
+    assert tokens.shape == (len(chunks), 27) and tokens.dtype == np.int16
+    assert tokens.min() >= 0 and tokens.max() < 64
+    one = tok.encode(chunks[0])
+    assert one.shape == (27,) and np.array_equal(one, tokens[0])
+    out = tok.decode(tokens)
+    assert out.shape == chunks.shape and out.dtype == np.float32
+
+
+def test_round_trip_error_bounded_on_training_data(trained, chunks):
+    tok = Tokenizer.load(trained[0])
+    recon = tok.decode(tok.encode(chunks))
+    err = chunk_errors(chunks, recon)
+    mean_chunk = np.broadcast_to(chunks.mean(axis=0), chunks.shape).copy()
+    base = chunk_errors(chunks, mean_chunk)
+    # The tiny 300-step model must beat "always predict the mean chunk" (measured: position
+    # 0.53x, rotation 0.77x, gripper 0.17x of the mean predictor's error).
+    assert err["pos_mm"].mean() < 0.7 * base["pos_mm"].mean()
+    assert err["grip_mm"].mean() < 0.3 * base["grip_mm"].mean()
+    assert err["rot_rad"].mean() < 0.9 * base["rot_rad"].mean()
+    # Deeper prefixes refine position: 1 level is worse than all 6.
+    shallow = chunk_errors(chunks, tok.decode(tok.encode(chunks), depth=1))
+    assert shallow["pos_mm"].mean() > err["pos_mm"].mean()
+    # Decoded rot6d columns are orthonormal (valid actions).
+    r6 = recon[..., 3:9].astype(np.float64)
+    assert np.allclose(np.linalg.norm(r6[..., :3], axis=-1), 1, atol=1e-4)
+    assert np.allclose((r6[..., :3] * r6[..., 3:]).sum(-1), 0, atol=1e-4)
+
+
+def test_training_reports_and_val(trained):
+    _, result = trained
+    assert result.val is not None and result.val["decode_failures"] == 0
+    assert result.val["random_decode_failures"] == 0
+    m = result.metrics
+    assert len(m["utilization"]) == 9 and len(m["perplexity"]) == 9
+    assert np.isfinite(m["loss"])
+    assert result.val["min_utilization"] > 0.5  # 64 codes, ~2.5k latents per level
+
+
+def test_ema_and_dead_code_restart_revive_a_collapsed_codebook():
+    torch.manual_seed(0)
+    q = VectorQuantizer(8, QuantizerConfig(codebook_size=32, code_dim=4, dead_after_steps=3))
+    with torch.no_grad():
+        q.codebook.copy_(l2norm(torch.ones(32, 4)))  # every code the same: collapsed
+        q.embed_avg.copy_(q.codebook)
+        q.initted.fill_(True)
+    q.train()
+    data = torch.randn(4096, 8)
+    _, idx, _, _ = q(data[:512], update=False)
+    assert idx.unique().numel() == 1  # collapsed: one code takes everything
+    for _ in range(40):
+        q(data[torch.randint(0, 4096, (256,))])
+    _, idx, _, _ = q(data, update=False)
+    assert idx.unique().numel() >= 28
+    assert q.restarts >= 25  # most revived codes came back through restarts
+
+
+def test_ema_moves_codes_to_their_cluster():
+    q = VectorQuantizer(4, QuantizerConfig(codebook_size=2, code_dim=4, decay=0.9))
+    with torch.no_grad():
+        q.project_in.weight.copy_(torch.eye(4))
+        q.project_in.bias.zero_()
+        q.codebook.copy_(l2norm(torch.tensor([[1.0, 0.2, 0, 0], [0, 0, 1.0, 0.3]])))
+        q.embed_avg.copy_(q.codebook)
+        q.initted.fill_(True)
+    target = l2norm(torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    x = target + 0.01 * torch.randn(64, 4)
+    x[32:] = torch.tensor([0.0, 0.0, 0.0, 1.0]) + 0.01 * torch.randn(32, 4)
+    q.train()
+    for _ in range(60):
+        q(x)
+    assert float(q.codebook[0] @ target) > 0.999
+    assert float(q.codebook[1] @ l2norm(torch.tensor([0.0, 0, 0, 1]))) > 0.999
+
+
+def test_save_reload_gives_identical_tokens(trained, chunks, tmp_path):
+    ckpt, _ = trained
+    a = Tokenizer.load(ckpt).encode(chunks)
+    b = Tokenizer.load(ckpt).encode(chunks)
+    assert np.array_equal(a, b)
+    model, doc = load_model(ckpt)
+    assert doc["stats"]["action"]["count"] == chunks.shape[0] * 24
+    assert doc["num_tokens"] == 27 and doc["progress"]["done"]
+
+
+def test_checkpoint_from_another_config_is_refused(trained):
+    ckpt, _ = trained
+    with pytest.raises(ConfigMismatchError, match="codebook_size"):
+        Tokenizer.load(ckpt, expected=tiny_config(codebook_size=128))
+    with pytest.raises(ConfigMismatchError, match="cannot resume.*latent_dim"):
+        train(
+            _chunkset(synthetic_chunks(60)),
+            ckpt,
+            ModelConfig(latent_dim=8),
+            TrainConfig(steps=1, threads=1),
+        )
+
+
+def test_tampered_checkpoint_is_refused(trained, tmp_path):
+    ckpt, _ = trained
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in ckpt.iterdir():
+        (bad / f.name).write_bytes(f.read_bytes())
+    data = bytearray((bad / "model.safetensors").read_bytes())
+    data[-1] ^= 0xFF
+    (bad / "model.safetensors").write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="sha256"):
+        Tokenizer.load(bad)
+    with pytest.raises(CheckpointError, match="no config.json"):
+        Tokenizer.load(tmp_path)
+
+
+def test_resume_continues_from_the_checkpoint(tmp_path, chunks):
+    cfg = TrainConfig(steps=6, batch_size=16, warmup_steps=2, checkpoint_every=3, threads=1)
+    data = _chunkset(chunks[:100])
+    first = train(data, tmp_path / "c", tiny_config(), cfg, resume=False)
+    assert first.resumed_from == 0
+    again = train(data, tmp_path / "c", tiny_config(), TrainConfig(**{**cfg.__dict__, "steps": 9}))
+    assert again.resumed_from == 6 and again.steps == 9
+    doc = json.loads((tmp_path / "c" / "config.json").read_text())
+    assert doc["progress"] == {"step": 9, "total_steps": 9, "done": True}
+    with pytest.raises(ConfigMismatchError, match="other stats"):
+        train(_chunkset(chunks[100:200]), tmp_path / "c", tiny_config(), cfg)
+
+
+def test_vlm_id_mapping_inverts():
+    tokens = np.array([[0, 1, 1023], [512, 7, 1000]], dtype=np.int16)
+    ids = to_vlm_ids(tokens, vocab_size=151936)
+    assert ids[0, 0] == 151935 and ids[0, 2] == 151936 - 1024
+    back = from_vlm_ids(ids, vocab_size=151936)
+    assert back.dtype == np.int16 and np.array_equal(back, tokens)
+    with pytest.raises(TokenError, match="outside the action range"):
+        from_vlm_ids(np.array([5]), vocab_size=151936)
+    with pytest.raises(TokenError, match="outside 0..1023"):
+        to_vlm_ids(np.array([1024]), vocab_size=151936)
+
+
+def test_bad_inputs_get_clear_errors(trained, chunks):
+    tok = Tokenizer.load(trained[0])
+    with pytest.raises(TokenError, match=r"\(24, 20\).*got shape \(3, 24, 19\)"):
+        tok.encode(np.zeros((3, 24, 19), np.float32))
+    nan = chunks[:4].copy()
+    nan[2, 5, 7] = np.nan
+    with pytest.raises(TokenError, match=r"non-finite.*\[2, 5, 7\]"):
+        tok.encode(nan)
+    with pytest.raises(TokenError, match="outside 0..63"):
+        tok.decode(np.full((2, 27), 64))
+    with pytest.raises(TokenError, match=r"\(N, 27\)"):
+        tok.decode(np.zeros((2, 26), np.int16))
+    with pytest.raises(TokenError, match="integers"):
+        tok.decode(np.zeros((2, 27), np.float32))
+
+
+def test_rvq_forward_gradients_reach_the_encoder():
+    model = ActionRVQ(tiny_config())
+    x = torch.randn(8, 24, 20)
+    model.init_codebooks(x)
+    model.train()
+    model(x).loss.backward()
+    enc = model.groups[0].encoder.net[0].proj.weight.grad
+    assert enc is not None and float(enc.abs().sum()) > 0
+
+
+def test_episodes_source(sim_episodes):
+    _, episodes_dir = sim_episodes
+    data = load_episodes(episodes_dir, val_fraction=0.34)
+    assert data.chunks.shape[1:] == (24, 20) and data.chunks.dtype == np.float32
+    assert len(data.episode_ids) >= 2 and len(data.val_episodes) >= 1
+    assert set(data.stats["episodes"]) == set(data.train_episodes)
+    acc = data.account
+    assert acc["chunks"] == len(data.chunks)
+    dropped = acc.get("chunk_past_end", 0) + acc.get("invalid_pose_or_width", 0)
+    assert dropped >= 24 * len(data.episode_ids)  # at least the last 24 frames of each episode
+    assert np.isfinite(data.chunks).all()
+
+
+def test_cli_train_eval_encode_export(tmp_path, chunks):
+    from tokenizer.cli import app
+
+    shards = write_shards(tmp_path / "shards", {"ep-a": chunks[:50], "ep-b": chunks[300:330]})
+    runner = CliRunner()
+    ck = tmp_path / "ck"
+    r = runner.invoke(
+        app,
+        [
+            "train", str(shards), "--out", str(ck), "--steps", "3", "--batch-size", "16",
+            "--warmup-steps", "1", "--threads", "1",
+        ],
+    )  # fmt: skip
+    assert r.exit_code == 0, r.output
+    assert (ck / "model.safetensors").exists() and "checkpoint" in r.output
+    r = runner.invoke(app, ["eval", str(ck), str(shards), "--json", str(tmp_path / "e.json")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "e.json").read_text())["num_chunks"] == 30  # val episode
+    r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(ck)])
+    assert r.exit_code == 0, r.output
+    assert "2 written" in r.output
+    r = runner.invoke(app, ["export", str(ck), str(tmp_path / "exp")])
+    assert r.exit_code == 0, r.output
+    assert checkpoint_sha256(tmp_path / "exp") == checkpoint_sha256(ck)
+    assert "| 0..17 | position |" in (tmp_path / "exp" / "README.md").read_text()
+    assert not (tmp_path / "exp" / "optimizer.safetensors").exists()
+    r = runner.invoke(app, ["train", str(tmp_path / "nope"), "--out", str(ck)])
+    assert r.exit_code == 2 and "no such file" in r.output
+    r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])
+    assert r.exit_code == 2 and "not a tokenizer checkpoint" in r.output

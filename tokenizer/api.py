@@ -1,0 +1,179 @@
+"""The Python API: raw action chunks <-> RVQ tokens <-> VLM token ids.
+
+```python
+from tokenizer import Tokenizer, to_vlm_ids, from_vlm_ids
+tok = Tokenizer.load("runs/tokenizer")          # a checkpoint folder (train or export output)
+tokens = tok.encode(chunks)                     # (N, 24, 20) float -> (N, 27) int16, 0..1023
+chunks_hat = tok.decode(tokens)                 # (N, 27) ints -> (N, 24, 20) float32
+ids = to_vlm_ids(tokens, vocab_size=151936)     # vocab_size - 1 - token: the last 1024 ids
+```
+
+Chunks are raw RDT2 actions (``schemas.actions``); the tokenizer normalises them with the stats it
+was trained with (CONTRACTS section 3). Decoded rot6d values are re-orthonormalised (Gram-Schmidt),
+so decoded chunks are valid actions. Batched, under ``torch.inference_mode``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from schemas.actions import normalizer_scale_offset
+from tokenizer.checkpoint import checkpoint_sha256, load_model
+from tokenizer.config import ModelConfig
+from tokenizer.geometry import orthonormalize_rot6d
+from tokenizer.model import ActionRVQ
+
+__all__ = ["Tokenizer", "TokenError", "to_vlm_ids", "from_vlm_ids"]
+
+
+class TokenError(ValueError):
+    """Chunks or tokens that the tokenizer cannot take; the message says which and where."""
+
+
+def _first_bad(mask: np.ndarray) -> str:
+    idx = np.argwhere(mask)[0]
+    return "[" + ", ".join(str(int(i)) for i in idx) + "]"
+
+
+class Tokenizer:
+    def __init__(
+        self,
+        model: ActionRVQ,
+        stats: dict,
+        checkpoint_id: str | None = None,
+        device: str = "cpu",
+        batch_size: int = 8192,
+    ):
+        self.model = model.to(device).eval()
+        self.cfg: ModelConfig = model.cfg
+        self.stats = stats
+        self.checkpoint_id = checkpoint_id
+        self.device = device
+        self.batch_size = batch_size
+        scale, offset = normalizer_scale_offset(stats["action"])
+        self._scale = torch.tensor(scale, dtype=torch.float32, device=device)
+        self._offset = torch.tensor(offset, dtype=torch.float32, device=device)
+        self._rot_pairs = [
+            list(g.dims[i : i + 6])
+            for g in self.cfg.groups
+            if g.loss == "geodesic"
+            for i in range(0, len(g.dims), 6)
+        ]
+
+    @classmethod
+    def load(
+        cls, ckpt_dir: str | Path, device: str = "cpu", expected: ModelConfig | None = None
+    ) -> Tokenizer:
+        model, doc = load_model(ckpt_dir, expected=expected, device=device)
+        return cls(model, doc["stats"], checkpoint_sha256(ckpt_dir), device=device)
+
+    @property
+    def num_tokens(self) -> int:
+        return self.cfg.num_tokens
+
+    @property
+    def codebook_size(self) -> int:
+        return self.cfg.quantizer.codebook_size
+
+    def _check_chunks(self, chunks: np.ndarray) -> tuple[np.ndarray, bool]:
+        a = np.asarray(chunks)
+        shape = (self.cfg.chunk_steps, self.cfg.action_dim)
+        single = a.ndim == 2
+        if single:
+            a = a[None]
+        if a.ndim != 3 or a.shape[1:] != shape:
+            raise TokenError(f"chunks must be {shape} or (N, *{shape}), got shape {a.shape}")
+        if not np.issubdtype(a.dtype, np.floating):
+            raise TokenError(f"chunks must be floating point, got {a.dtype}")
+        bad = ~np.isfinite(a)
+        if bad.any():
+            raise TokenError(
+                f"chunks hold {int(bad.sum())} non-finite value(s), first at "
+                f"[chunk, step, dim] = {_first_bad(bad)}"
+            )
+        return a.astype(np.float32, copy=False), single
+
+    def _check_tokens(self, tokens: np.ndarray, depth: int | None) -> tuple[np.ndarray, bool]:
+        t = np.asarray(tokens)
+        single = t.ndim == 1
+        if single:
+            t = t[None]
+        if t.ndim != 2 or t.shape[1] != self.num_tokens:
+            raise TokenError(
+                f"tokens must be ({self.num_tokens},) or (N, {self.num_tokens}), got {t.shape}"
+            )
+        if not np.issubdtype(t.dtype, np.integer):
+            raise TokenError(f"tokens must be integers, got {t.dtype}")
+        bad = (t < 0) | (t >= self.codebook_size)
+        if bad.any():
+            raise TokenError(
+                f"{int(bad.sum())} token(s) outside 0..{self.codebook_size - 1}, first at "
+                f"[chunk, token] = {_first_bad(bad)} (value {int(t[tuple(np.argwhere(bad)[0])])})"
+            )
+        if depth is not None and depth < 1:
+            raise TokenError(f"depth must be >= 1, got {depth}")
+        return t.astype(np.int64), single
+
+    @torch.inference_mode()
+    def encode(self, chunks: np.ndarray) -> np.ndarray:
+        """Raw chunks ``(N, 24, 20)`` (or one ``(24, 20)``) -> tokens ``(N, 27)`` int16."""
+        a, single = self._check_chunks(chunks)
+        out = np.empty((a.shape[0], self.num_tokens), dtype=np.int16)
+        for s in range(0, a.shape[0], self.batch_size):
+            x = torch.from_numpy(a[s : s + self.batch_size]).to(self.device)
+            x = x * self._scale + self._offset
+            out[s : s + self.batch_size] = self.model.encode(x).cpu().numpy()
+        return out[0] if single else out
+
+    @torch.inference_mode()
+    def decode(self, tokens: np.ndarray, depth: int | None = None) -> np.ndarray:
+        """Tokens ``(N, 27)`` -> raw chunks ``(N, 24, 20)`` float32.
+
+        ``depth`` decodes with the first ``depth`` residual levels of each group only.
+        """
+        t, single = self._check_tokens(tokens, depth)
+        out = np.empty((t.shape[0], self.cfg.chunk_steps, self.cfg.action_dim), np.float32)
+        for s in range(0, t.shape[0], self.batch_size):
+            y = self.model.decode(
+                torch.from_numpy(t[s : s + self.batch_size]).to(self.device), depth
+            )
+            y = (y - self._offset) / self._scale
+            for dims in self._rot_pairs:
+                y[..., dims] = orthonormalize_rot6d(y[..., dims])
+            out[s : s + self.batch_size] = y.cpu().numpy()
+        return out[0] if single else out
+
+
+def _check_vocab(vocab_size: int, codebook_size: int) -> None:
+    if vocab_size < codebook_size:
+        raise TokenError(f"vocab_size {vocab_size} is smaller than the codebook ({codebook_size})")
+
+
+def to_vlm_ids(tokens: np.ndarray, vocab_size: int, codebook_size: int = 1024) -> np.ndarray:
+    """RVQ tokens -> VLM ids ``vocab_size - 1 - token`` (the vocabulary's last ids), int64."""
+    _check_vocab(vocab_size, codebook_size)
+    t = np.asarray(tokens)
+    if not np.issubdtype(t.dtype, np.integer):
+        raise TokenError(f"tokens must be integers, got {t.dtype}")
+    bad = (t < 0) | (t >= codebook_size)
+    if bad.any():
+        raise TokenError(f"token(s) outside 0..{codebook_size - 1}, first at {_first_bad(bad)}")
+    return vocab_size - 1 - t.astype(np.int64)
+
+
+def from_vlm_ids(ids: np.ndarray, vocab_size: int, codebook_size: int = 1024) -> np.ndarray:
+    """Inverse of :func:`to_vlm_ids`; ids outside the last ``codebook_size`` are refused. int16."""
+    _check_vocab(vocab_size, codebook_size)
+    i = np.asarray(ids)
+    if not np.issubdtype(i.dtype, np.integer):
+        raise TokenError(f"ids must be integers, got {i.dtype}")
+    bad = (i < vocab_size - codebook_size) | (i >= vocab_size)
+    if bad.any():
+        raise TokenError(
+            f"id(s) outside the action range {vocab_size - codebook_size}..{vocab_size - 1}, "
+            f"first at {_first_bad(bad)}"
+        )
+    return (vocab_size - 1 - i.astype(np.int64)).astype(np.int16)

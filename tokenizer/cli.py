@@ -1,0 +1,206 @@
+"""``umi tokenizer``: train, evaluate, encode shards with, and export the RVQ action tokenizer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from tokenizer.checkpoint import CheckpointError
+from tokenizer.config import ConfigMismatchError, TrainConfig
+from tokenizer.sources import SourceError
+
+app = typer.Typer(
+    name="tokenizer",
+    help=(
+        "RDT2's RVQ action tokenizer: (24, 20) action chunks <-> 27 int16 tokens. Train on shards "
+        "or episodes, evaluate, fill action_token.npy into shards, export."
+    ),
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    pretty_exceptions_enable=False,
+)
+console = Console(stderr=True)
+out = Console()
+
+USER_ERRORS = (SourceError, CheckpointError, ConfigMismatchError, FileNotFoundError, ValueError)
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _bar() -> Progress:
+    return Progress(
+        TextColumn("{task.description:>10}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"),
+        TimeRemainingColumn(),
+        console=console,
+    )
+
+
+def _eval_table(val: dict, title: str) -> Table:
+    table = Table(title=title)
+    for col in ("depth", "tokens", "pos mm (mean/p95)", "rot rad (mean/p95)", "grip mm (mean/p95)"):
+        table.add_column(col, justify="right")
+    for p in val["prefixes"]:
+        table.add_row(
+            str(p["depth"]),
+            str(p["tokens"]),
+            f"{p['pos_mm_mean']:.2f} / {p['pos_mm_p95']:.2f}",
+            f"{p['rot_rad_mean']:.4f} / {p['rot_rad_p95']:.4f}",
+            f"{p['grip_mm_mean']:.2f} / {p['grip_mm_p95']:.2f}",
+        )
+    return table
+
+
+def _levels_line(val: dict) -> str:
+    return ", ".join(
+        f"{lv['group'][:3]}{lv['depth']} {lv['utilization']:.2f}/{lv['perplexity']:.0f}"
+        for lv in val["levels"]
+    )
+
+
+@app.command()
+def train(
+    source: Annotated[
+        Path,
+        typer.Argument(help="A shard folder (shard-*.tar + stats.json) or episode .mcap files."),
+    ],
+    out_dir: Annotated[Path, typer.Option("--out", help="Checkpoint folder (created or resumed).")],
+    steps: Annotated[int, typer.Option(min=1, help="Total optimiser steps.")] = 3000,
+    batch_size: Annotated[int, typer.Option(min=1, help="Chunks per step (per rank).")] = 256,
+    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 2e-3,
+    warmup_steps: Annotated[int, typer.Option(min=0)] = 100,
+    val_fraction: Annotated[
+        float, typer.Option(help="Episodes held out (episode sources; shards use their split).")
+    ] = 0.1,
+    checkpoint_every: Annotated[int, typer.Option(min=0, help="Steps between checkpoints.")] = 500,
+    device: Annotated[
+        str, typer.Option(help="auto (CUDA when present), cpu, cuda, cuda:N.")
+    ] = "auto",
+    threads: Annotated[int, typer.Option(min=0, help="CPU threads (0: torch's default).")] = 0,
+    seed: Annotated[int, typer.Option()] = 0,
+    resume: Annotated[
+        bool,
+        typer.Option("--resume/--restart", help="Resume a checkpoint in --out, or start over."),
+    ] = True,
+) -> None:
+    """Train (or resume) the tokenizer; [bold]torchrun --nproc-per-node N[/] runs it with DDP."""
+    from tokenizer.train import train as run_train
+
+    tcfg = TrainConfig(
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        warmup_steps=warmup_steps,
+        val_fraction=val_fraction,
+        checkpoint_every=checkpoint_every,
+        device=device,
+        threads=threads,
+        seed=seed,
+    )
+    with _bar() as bar:
+        task = bar.add_task("train", total=steps, info="")
+
+        def progress(step: int, total: int, m: dict) -> None:
+            info = (
+                f"loss {m['loss']:.4f} util {m['min_utilization']:.2f} "
+                f"ppl {min(m['perplexity']):.0f}-{max(m['perplexity']):.0f} "
+                f"restarted {m['dead_restarted']} | {m['chunks_per_s']:.0f} chunks/s"
+            )
+            bar.update(task, completed=step, total=total, info=info)
+
+        try:
+            result = run_train(source, out_dir, train_cfg=tcfg, progress=progress, resume=resume)
+        except USER_ERRORS as exc:
+            _fail(str(exc))
+    if result.resumed_from:
+        console.print(f"resumed from step {result.resumed_from}")
+    acc = ", ".join(f"{k} {v}" for k, v in result.account.items())
+    console.print(f"data: {acc}", highlight=False)
+    if result.val:
+        out.print(_eval_table(result.val, f"round trip on {result.val['split']} chunks"))
+        out.print(f"levels (utilisation/perplexity): {_levels_line(result.val)}")
+    out.print(f"checkpoint: {out_dir}")
+
+
+@app.command("eval")
+def eval_(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint folder.")],
+    source: Annotated[Path, typer.Argument(help="Shard folder or episodes to evaluate on.")],
+    split: Annotated[str, typer.Option(help="val, train or all chunks of the source.")] = "val",
+    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures here.")] = None,
+) -> None:
+    """Round-trip error per depth prefix and codebook usage on a source's chunks."""
+    from tokenizer.api import Tokenizer
+    from tokenizer.evaluate import evaluate_rvq
+    from tokenizer.sources import load_source
+
+    if split not in ("val", "train", "all"):
+        _fail(f"--split must be val, train or all, got {split!r}")
+    try:
+        tok = Tokenizer.load(checkpoint)
+        data = load_source(source)
+    except USER_ERRORS as exc:
+        _fail(str(exc))
+    chunks = {"val": data.val, "train": data.train, "all": data.chunks}[split]
+    if split == "val" and len(chunks) == 0:
+        console.print("no held-out episodes in the source: evaluating on all chunks")
+        chunks = data.chunks
+    res = evaluate_rvq(tok, chunks)
+    out.print(_eval_table(res, f"{len(chunks)} chunks ({split})"))
+    out.print(f"levels (utilisation/perplexity): {_levels_line(res)}")
+    out.print(
+        f"decode failures: {res['decode_failures']}, on random tokens: {res['random_decode_failures']}"
+    )
+    if json_out:
+        json_out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
+
+
+@app.command()
+def encode(
+    shards_dir: Annotated[Path, typer.Argument(help="Shard folder with manifest.json.")],
+    checkpoint: Annotated[Path, typer.Option("--checkpoint", "-c", help="Checkpoint folder.")],
+    name: Annotated[str | None, typer.Option(help="Tokenizer name for the manifest.")] = None,
+) -> None:
+    """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent)."""
+    from tokenizer.encode_shards import encode_shards
+
+    with _bar() as bar:
+        task = bar.add_task("tokenize", total=None, info="")
+
+        def progress(_: str, done: int, total: int) -> None:
+            bar.update(task, completed=done, total=total)
+
+        try:
+            rep = encode_shards(shards_dir, checkpoint, progress=progress, name=name)
+        except USER_ERRORS as exc:
+            _fail(str(exc))
+    out.print(
+        f"{rep.shards} shard(s): {len(rep.written)} written, {len(rep.skipped)} already tokenized "
+        f"by this checkpoint; {rep.samples} samples; checkpoint {rep.checkpoint_sha256}"
+    )
+
+
+@app.command()
+def export(
+    checkpoint: Annotated[Path, typer.Argument(help="Checkpoint folder.")],
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write (weights, config, README).")],
+) -> None:
+    """A standalone inference folder: model.safetensors, config.json, README.md (token layout)."""
+    from tokenizer.export import export_checkpoint
+
+    try:
+        export_checkpoint(checkpoint, out_dir)
+    except USER_ERRORS as exc:
+        _fail(str(exc))
+    out.print(f"exported to {out_dir}")

@@ -1,0 +1,73 @@
+"""Evaluate a trained RVQ tokenizer on raw chunks: errors per depth prefix, codebook usage."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from schemas.actions import ARMS
+from tokenizer.api import Tokenizer
+from tokenizer.metrics import chunk_errors, code_usage, summarize_errors
+from tokenizer.model import token_layout
+
+__all__ = ["evaluate_rvq", "level_usage", "decode_failures"]
+
+
+def level_usage(tok: Tokenizer, tokens: np.ndarray) -> list[dict]:
+    """Utilisation and perplexity of every (group, depth) level over ``tokens`` (N, 27)."""
+    layout = token_layout(tok.cfg)
+    out = []
+    for g in tok.cfg.groups:
+        for d in range(g.depth):
+            cols = [t["index"] for t in layout if t["group"] == g.name and t["depth"] == d]
+            out.append(
+                {"group": g.name, "depth": d, **code_usage(tokens[:, cols], tok.codebook_size)}
+            )
+    return out
+
+
+def decode_failures(tok: Tokenizer, chunks: np.ndarray) -> int:
+    """Decoded chunks that are not valid actions (non-finite values)."""
+    return int((~np.isfinite(chunks).reshape(len(chunks), -1).all(axis=1)).sum())
+
+
+def evaluate_rvq(
+    tok: Tokenizer,
+    chunks: np.ndarray,
+    depths: list[int] | None = None,
+    arms=ARMS,
+    random_strings: int = 1000,
+    seed: int = 0,
+) -> dict:
+    """Round-trip ``chunks`` at every depth prefix (default 1..max depth) and report.
+
+    Returns ``{"num_chunks", "prefixes": [{"depth", "tokens", "bits", errors...}], "levels":
+    [usage per level], "min_utilization", "decode_failures", "random_decode_failures"}``.
+    """
+    tokens = tok.encode(chunks)
+    depths = depths or list(range(1, tok.cfg.max_depth + 1))
+    bits_per_token = float(np.log2(tok.codebook_size))
+    prefixes = []
+    failures = 0
+    for d in depths:
+        recon = tok.decode(tokens, depth=d)
+        n_tok = tok.cfg.num_latents * sum(min(d, g.depth) for g in tok.cfg.groups)
+        failures += decode_failures(tok, recon)
+        prefixes.append(
+            {
+                "depth": d,
+                "tokens": n_tok,
+                "bits": n_tok * bits_per_token,
+                **summarize_errors(chunk_errors(chunks, recon, arms)),
+            }
+        )
+    levels = level_usage(tok, tokens)
+    rng = np.random.default_rng(seed)
+    rand = rng.integers(0, tok.codebook_size, (random_strings, tok.num_tokens))
+    return {
+        "num_chunks": int(len(chunks)),
+        "prefixes": prefixes,
+        "levels": levels,
+        "min_utilization": min(lv["utilization"] for lv in levels),
+        "decode_failures": failures,
+        "random_decode_failures": decode_failures(tok, tok.decode(rand)),
+    }

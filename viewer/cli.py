@@ -1,0 +1,185 @@
+"""``umi view PATH``: browse an episode, a raw session or a shard folder in Rerun.
+
+``view_command`` is the typer command (no tokenizer); ``make_view_command(load_decoder)`` builds
+the same command with ``--tokenizer CKPT`` wired: ``load_decoder(ckpt)`` returns the
+``decode_tokens`` callable (``(N, 27) int16 -> (N, 24, 20)``), so this package never imports the
+tokenizer.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import time
+import urllib.parse
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated
+
+import rerun as rr
+import typer
+from rich.console import Console
+
+from viewer.api import (
+    DecodeTokens,
+    ViewError,
+    ViewSummary,
+    default_rrd_path,
+    log_source,
+    new_recording,
+    open_source,
+    save_rrd,
+)
+
+__all__ = ["view_command", "make_view_command", "app", "has_display", "serve"]
+
+LoadDecoder = Callable[[Path], DecodeTokens]
+
+# One paragraph per line: typer keeps a docstring's line breaks.
+HELP = "\n\n".join(
+    [
+        "Browse an episode, a raw session or a shard folder in Rerun.",
+        "Without --save or --web: opens the native viewer when a display exists (DISPLAY or "
+        "WAYLAND_DISPLAY), else writes PATH's .rrd beside it (or in the current folder) and "
+        "says where; open it later with `rerun FILE.rrd`.",
+    ]
+)
+
+console = Console(stderr=True, soft_wrap=True)  # paths stay whole, on one line
+
+
+def has_display() -> bool:
+    """Whether a native viewer can open a window here."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def _rerun_executable() -> str | None:
+    beside = Path(sys.executable).parent / "rerun"
+    return str(beside) if beside.is_file() else shutil.which("rerun")
+
+
+def _report(summary: ViewSummary) -> None:
+    d = summary.as_dict()
+    where = f" -> {summary.rrd}" if summary.rrd else ""
+    console.print(
+        f"[bold]{summary.kind}[/] {summary.source}{where}: {d['frames']} "
+        f"{'samples' if summary.kind == 'shards' else 'frames'}, {d['entities']} entities, "
+        f"{d['rows']} rows"
+    )
+    for what, n in sorted(summary.dropped.items()):
+        console.print(f"  [yellow]not shown[/] {n} x {what}")
+    for note in summary.notes:
+        console.print(f"  [yellow]note[/] {note}")
+
+
+def serve(
+    source, decode_tokens: DecodeTokens | None, web_port: int, grpc_port: int, block: bool = True
+) -> tuple[str, ViewSummary]:
+    """Serve the recording over gRPC and the web viewer; returns the browser URL."""
+    rec = new_recording(source)
+    grpc_url = rec.serve_grpc(grpc_port=grpc_port, default_blueprint=source.blueprint)
+    rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
+    summary = log_source(rec, source, decode_tokens)
+    rec.flush()
+    url = f"http://localhost:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
+    if block:
+        _report(summary)
+        console.print(f"web viewer: [bold]{url}[/]  (Ctrl-C to stop)")
+        print(url, flush=True)
+        try:
+            while True:
+                time.sleep(1)
+        except KeyboardInterrupt:
+            pass
+    return url, summary
+
+
+def _fail(message: str) -> typer.Exit:
+    console.print(f"[red]error:[/] {message}")
+    return typer.Exit(2)
+
+
+def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., None]:
+    """The ``umi view`` command; ``load_decoder`` enables ``--tokenizer``."""
+
+    def view_command(
+        path: Annotated[
+            Path,
+            typer.Argument(
+                help="An episode .mcap (its labels sidecar is picked up), a raw session folder "
+                "(session.json) or a shard folder (shard-*.tar).",
+                show_default=False,
+            ),
+        ],
+        save: Annotated[
+            Path | None,
+            typer.Option("--save", help="Write the recording to this .rrd file and exit."),
+        ] = None,
+        web: Annotated[
+            bool,
+            typer.Option("--web", help="Serve the web viewer and print its URL (Ctrl-C stops)."),
+        ] = False,
+        labels: Annotated[
+            Path | None,
+            typer.Option("--labels", help="Labels sidecar to show with an episode (labels v1)."),
+        ] = None,
+        tokenizer: Annotated[
+            Path | None,
+            typer.Option(
+                "--tokenizer",
+                help="Tokenizer checkpoint: show each shard sample's decoded action tokens.",
+            ),
+        ] = None,
+        web_port: Annotated[int, typer.Option(help="Port of the web viewer (--web).")] = 9090,
+        grpc_port: Annotated[
+            int, typer.Option(help="Port of the gRPC data server (--web).")
+        ] = 9876,
+    ) -> None:
+        decode_tokens = None
+        try:
+            source = open_source(path, labels)
+            if tokenizer is not None:
+                if load_decoder is None:
+                    raise ViewError(f"{tokenizer}: --tokenizer is not available in this build")
+                if source.kind != "shards":
+                    console.print("[yellow]note[/] --tokenizer only applies to shard folders")
+                else:
+                    decode_tokens = load_decoder(tokenizer)
+            if web:
+                if save is not None:
+                    _report(save_rrd(path, save, labels=labels, decode_tokens=decode_tokens))
+                serve(source, decode_tokens, web_port, grpc_port)
+                return
+            if save is None and has_display():
+                exe = _rerun_executable()
+                rec = new_recording(source)
+                rec.spawn(executable_path=exe, default_blueprint=source.blueprint)
+                summary = log_source(rec, source, decode_tokens)
+                rec.flush()
+                _report(summary)
+                return
+            out = save if save is not None else default_rrd_path(path)
+            with console.status(f"logging {path} ..."):
+                summary = save_rrd(path, out, labels=labels, decode_tokens=decode_tokens)
+            _report(summary)
+            if save is None:
+                console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")
+        except (ValueError, OSError) as exc:  # user errors: bad path, bad file, bad labels
+            raise _fail(str(exc)) from None
+
+    view_command.__doc__ = HELP  # typer shows the docstring as the command's help
+    return view_command
+
+
+view_command = make_view_command()
+
+app = typer.Typer(add_completion=False, help="Browse episodes, raw sessions and shards in Rerun.")
+
+
+@app.callback()
+def _main() -> None:
+    """Browse episodes, raw sessions and shards in Rerun."""
+
+
+app.command("view")(view_command)
