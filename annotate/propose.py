@@ -6,7 +6,6 @@ The episode's context (task id, brief, family, object list) comes from its metad
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +14,7 @@ from annotate.clips import brief_instruction, find_clips
 from annotate.signals import Params, Signals, compute_signals
 from annotate.steps import find_steps
 from schemas.episode_read import Episode, read_episode, read_session_doc
+from schemas.hashing import sha256_file
 from schemas.labels import render_sentence
 from schemas.versioning import LABELS
 
@@ -55,14 +55,6 @@ def load_context(path: str | os.PathLike) -> EpisodeContext:
         family=meta.get("task_family") or str(task.get("family", "")),
         objects=objects,
     )
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return "sha256:" + h.hexdigest()
 
 
 def episode_file_ref(episode_path: Path, labels_path: Path) -> str:

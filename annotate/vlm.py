@@ -25,7 +25,7 @@ import urllib.request
 import cv2
 
 from schemas.episode_read import iter_camera_frames
-from schemas.labels import HANDS, PRIMITIVES, render_sentence, validate_labels
+from schemas.labels import HANDS, PRIMITIVES, STEP_FIELDS, render_sentence, validate_labels
 
 __all__ = ["VLMRejected", "config_from_env", "chat", "refine", "keyframes"]
 
@@ -149,19 +149,7 @@ def refine(labeler, ctx, proposal: dict) -> dict:
                         for c in proposal["clips"]
                     ],
                     "proposed_steps": [
-                        {
-                            k: s[k]
-                            for k in (
-                                "clip_id",
-                                "frame_start",
-                                "frame_end",
-                                "hand",
-                                "object",
-                                "primitive",
-                                "sentence",
-                            )
-                        }
-                        for s in proposal["steps"]
+                        {k: s[k] for k in STEP_FIELDS if k != "variants"} for s in proposal["steps"]
                     ],
                     "keyframes": frames,
                 }

@@ -26,7 +26,6 @@ writer takes them straight from :func:`plan_samples`, so nothing is encoded or t
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -41,6 +40,7 @@ from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
 from schemas.atomic import write_text_atomic
 from schemas.episode_read import EpisodeReadError, iter_camera_frames, read_episode
+from schemas.hashing import sha256_file as file_sha256
 from schemas.labels import load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
@@ -81,14 +81,6 @@ class EpisodeJob:
     spool: Path
     jpeg_quality: int = 90
     image_transform: ImageTransform | None = None
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return "sha256:" + h.hexdigest()
 
 
 def spool_paths(spool: Path, episode_id: str) -> tuple[Path, Path, Path]:

@@ -18,6 +18,8 @@ from pathlib import Path
 import av
 import cv2
 
+from schemas.h264 import NAL_SPS, annexb_parameter_sets, nal_unit_types
+
 __all__ = ["VideoSamples", "read_video_samples"]
 
 _PROBE_PACKETS = 90
@@ -31,35 +33,6 @@ class VideoSamples:
     width: int
     height: int
     truncated: str = ""  # why reading stopped early ("" when the whole file was read)
-
-
-def _annexb_parameter_sets(extradata: bytes | None) -> bytes:
-    """SPS and PPS of an avcC record as Annex B NAL units (b"" if none)."""
-    if not extradata:
-        return b""
-    if extradata[:1] != b"\x01":
-        return bytes(extradata)
-    out, pos = bytearray(), 5
-    for mask in (0x1F, 0xFF):  # number of SPS (5 bits), then of PPS (8 bits)
-        if pos >= len(extradata):
-            break
-        count = extradata[pos] & mask
-        pos += 1
-        for _ in range(count):
-            size = int.from_bytes(extradata[pos : pos + 2], "big")
-            out += b"\x00\x00\x00\x01" + extradata[pos + 2 : pos + 2 + size]
-            pos += 2 + size
-    return bytes(out)
-
-
-def _has_sps(data: bytes) -> bool:
-    """Whether an Annex B access unit holds an SPS (NAL type 7)."""
-    i = 0
-    while (j := data.find(b"\x00\x00\x01", i)) >= 0 and j + 3 < len(data):
-        if data[j + 3] & 0x1F == 7:
-            return True
-        i = j + 3
-    return False
 
 
 def _reorders(container, stream) -> bool:
@@ -83,14 +56,14 @@ def _reorders(container, stream) -> bool:
 
 def _packets(path: Path, container, stream) -> Iterator[tuple[bytes, bool]]:
     bsf = av.BitStreamFilterContext("h264_mp4toannexb", stream)
-    sets = _annexb_parameter_sets(stream.codec_context.extradata)
+    sets = annexb_parameter_sets(stream.codec_context.extradata)
     for p in container.demux(stream):
         if not p.size:
             continue
         key = bool(p.is_keyframe)
         for out in bsf.filter(p):
             data = bytes(out)
-            if key and sets and not _has_sps(data):
+            if key and sets and NAL_SPS not in nal_unit_types(data):
                 data = sets + data  # an IDR must carry SPS/PPS for a decoder to start there
             yield data, key
 
