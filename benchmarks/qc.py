@@ -25,9 +25,10 @@ Data (320x240, seeds and tasks other than the tests'; cached under ``--work``):
 A fault is found when a flag of its detector overlaps its frames (within 3 frames); precision counts
 every flag of a detector against the faults of that kind. A frozen camera that did not move is a
 still camera: such a freeze (the camera moved less than 2 mm / 0.3 deg per frame on fewer than 3 of
-its frames, from the episode's poses) is ``unobservable`` and not scored. The swap detector answers
-``swapped``, ``consistent`` or ``undecided``; an undecided swap counts as a miss unless neither
-camera moved (fewer than 15 such frames): then it is ``unobservable``.
+its frames, from the episode's poses) is ``unobservable`` and not scored, and so is an image fault
+of which fewer than 5 frames fall inside an episode (under every image detector's floor). The swap
+detector answers ``swapped``, ``consistent`` or ``undecided``; an undecided swap counts as a miss
+unless neither camera moved (fewer than 15 such frames): then it is ``unobservable``.
 """
 
 from __future__ import annotations
@@ -283,10 +284,15 @@ class Score:
         self.flags = defaultdict(int)
         self.true_flags = defaultdict(int)
         self.neg = defaultdict(lambda: [0, 0])  # detector -> [clean episodes flagged, clean]
+        self.misses: list[str] = []
+        self.false_alarms: list[str] = []
+        self.where = ""
 
-    def instance(self, det: str, hit: bool) -> None:
+    def instance(self, det: str, hit: bool, what: str = "") -> None:
         self.found[det][1] += 1
         self.found[det][0] += bool(hit)
+        if not hit:
+            self.misses.append(f"{self.where} {what}".strip())
 
     def precision(self, flags, truths) -> None:
         for f in flags:
@@ -308,7 +314,11 @@ class Score:
             if det in tripped:
                 continue
             self.neg[det][1] += 1
-            self.neg[det][0] += any(f.detector == det for f in flags)
+            mine = [f for f in flags if f.detector == det]
+            self.neg[det][0] += bool(mine)
+            self.false_alarms += [
+                f"{self.where}: {f.reason} (frames {f.frame_start}..{f.frame_end})" for f in mine
+            ]
 
 
 def sim_truths(name, truth, v, score: Score, seen: set) -> list[tuple[str, int, int]]:
@@ -345,11 +355,15 @@ def judge(score: Score, kind, s, e, flags, v, side="right", verdict=None) -> Non
         if arm is None or moved_frames(arm.T_world_tcp)[s:e].sum() < 3:
             score.unobservable[det] += 1
             return
+    if e - s < 5 and det in ("exposure", "motion_blur", "frozen_frames"):
+        # A fragment at an episode's edge, shorter than any image detector's 5-frame floor.
+        score.unobservable[det] += 1
+        return
     if det == "swapped_grippers" and verdict == "undecided":
         if max(moved_frames(a.T_world_tcp).sum() for a in v.episode.arms.values()) < 15:
             score.unobservable[det] += 1
             return
-    score.instance(det, overlaps(flags, det, s, e))
+    score.instance(det, overlaps(flags, det, s, e), f"{kind} {s}..{e} {verdict or ''}")
 
 
 def main() -> None:
@@ -382,6 +396,7 @@ def main() -> None:
         for eid, res in results.items():
             flags = res.flags + cat.get(eid, [])
             v = views[eid]
+            score.where = eid
             verdict = res.features.get("swap", {}).get("verdict")
             if name == "dup":
                 if eid.split("_ep")[0].endswith("-copy"):
@@ -453,6 +468,8 @@ def main() -> None:
         "per_detector": per,
         "swap_verdicts": dict(verdicts),
         "sim_faults_outside_episodes": dict(score.outside),
+        "misses": score.misses,
+        "false_alarms_on_clean": score.false_alarms,
         "build_s": round(t_build, 1),
         "total_s": round(time.time() - t0, 1),
         "targets": {"recall_min": 0.95, "fpr_max": 0.02},

@@ -1,9 +1,10 @@
 """Detectors on the camera images: motion blur, over- and under-exposure, frozen frames.
 
 Measured by :mod:`curate.image_pass` on every camera of the episode. Thresholds:
-- blur: sharpness (variance of the Laplacian) under a quarter of the episode's 75th percentile for
+- blur: sharpness (variance of the Laplacian) under a quarter of the episode's 90th percentile for
   at least 5 frames (1/6 s): the scene is the same, so a sharp frame and a smeared one of it differ
-  by far more than that, and the reference survives blur over up to 3/4 of the episode.
+  by far more than that, and the reference survives blur over up to 9/10 of the episode (a short
+  episode can be mostly blurred).
 - over-exposure: a quarter or more of the pixels saturated (>= 250), or a tenth of them with a mean
   grey level over 160: auto-exposure aims the mean near mid-grey (~118), so a mean that high with
   clipped highlights is over half a stop too much light and the bright surfaces' texture is gone
@@ -24,6 +25,7 @@ from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, episode_detector, feature, merge_close, runs
 
 BLUR_RATIO = 0.25
+SHARP_REF_PCT = 90
 MIN_FRAMES = 5
 SATURATED_SHARE = 0.25
 BRIGHT_SATURATED_SHARE = 0.10
@@ -45,7 +47,7 @@ def motion_blur(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
         s_ = view.images(side).sharpness
-        ref = np.nanpercentile(s_, 75) if np.isfinite(s_).any() else np.nan
+        ref = np.nanpercentile(s_, SHARP_REF_PCT) if np.isfinite(s_).any() else np.nan
         if not np.isfinite(ref) or ref <= 0:
             continue
         ratio = s_ / ref

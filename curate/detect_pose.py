@@ -48,21 +48,29 @@ def tracking_loss(view: EpisodeView) -> list[Flag]:
     return flags
 
 
-def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3):
+def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
     """Per step k (frame k -> k+1): how far its translation (m) and rotation (deg) depart from the
     steps around it, as the smaller of the departures from the median step before and the median
     step after. A hand that starts or stops moving abruptly continues one side's motion (a kink in
     position, residual ~0); a glitch (a step in position, or a spike that comes back) matches
-    neither side."""
+    neither side.
+
+    With ``t_ns``, each step is scaled to one median frame interval first: a frame the camera
+    dropped doubles the step of a hand moving steadily, and is no jump."""
     p = T[:, :3, 3]
     ok = valid[:-1] & valid[1:]
     v = np.diff(p, axis=0)
+    scale = np.ones(len(v))
+    if t_ns is not None and len(t_ns) > 2:
+        dt = np.diff(np.asarray(t_ns, np.int64)).astype(float)
+        scale = np.median(dt) / np.maximum(dt, 1.0)
+    v = v * scale[:, None]
     R = T[:, :3, :3]
     w = np.zeros_like(v)
     idx = np.flatnonzero(ok)
     if idx.size:
         rel = np.einsum("nji,njk->nik", R[idx], R[idx + 1])  # R_k^T R_k+1, in the TCP frame
-        w[idx] = Rotation.from_matrix(rel).as_rotvec()
+        w[idx] = Rotation.from_matrix(rel).as_rotvec() * scale[idx, None]
     n = v.shape[0]
     dp, dr = np.zeros(n), np.zeros(n)
     for k in np.flatnonzero(ok):
@@ -83,7 +91,7 @@ def pose_jump(view: EpisodeView) -> list[Flag]:
     for side, arm in view.episode.arms.items():
         if arm.pose_valid.sum() < 8:
             continue
-        dp, dr = _step_residuals(arm.T_world_tcp, arm.pose_valid)
+        dp, dr = _step_residuals(arm.T_world_tcp, arm.pose_valid, t_ns=view.t_ns)
         bad = (dp > JUMP_M) | (dr > JUMP_DEG)
         for s, e in merge_close(runs(bad), gap=3):
             worst_m, worst_deg = dp[s:e].max(), dr[s:e].max()

@@ -19,10 +19,13 @@ motion)``. A camera on its own tracker scores about 0.9, under the other arm's a
 idle) to 0.5 (both hands moving alike).
 
 Per camera with at least ``MIN_MOVING_FRAMES`` moving frames: ``consistent`` when its own arm
-explains at least ``MIN_EXPLAINED`` and beats the other by ``MARGIN``; ``swapped`` when the other
-arm does so; else no vote. The episode's verdict (feature ``swap``): ``swapped`` when some camera
-votes so and none votes consistent, ``consistent`` in the mirror case, ``undecided`` otherwise
-(no camera moved enough, or the cameras disagree). Only ``swapped`` raises a flag. A camera that
+explains at least ``MIN_EXPLAINED`` and the other arm leaves at least ``RATIO`` times as much
+motion unexplained; ``swapped`` when the other arm does so; else no vote. (A ratio, not a
+difference of shares: two hands moving alike both explain most of the flow, 0.97 against 0.90,
+yet the wrong one leaves three times the residual.) The episode's verdict (feature ``swap``):
+``swapped`` when some camera votes so and none votes consistent, ``consistent`` in the mirror
+case, ``undecided`` otherwise (no camera moved enough, or the cameras disagree). Only ``swapped``
+raises a flag. A camera that
 moved but that no arm explains (best under ``MISMATCH_EXPLAINED``) gets ``camera_tracker_mismatch``
 (warning): wrong extrinsics or a loose mount.
 """
@@ -40,7 +43,7 @@ CAP_PX = 2.0
 MAX_INV_DEPTH = 20.0  # 1/m: nothing the camera sees is nearer than 5 cm (the fingers excepted)
 MIN_MOVING_FRAMES = 15
 MIN_EXPLAINED = 0.6
-MARGIN = 0.25
+RATIO = 2.0
 MISMATCH_EXPLAINED = 0.3
 
 
@@ -112,9 +115,10 @@ def swap_evidence(view: EpisodeView) -> dict:
         if frames < MIN_MOVING_FRAMES or not others:
             continue
         own, other = scores[cam], max(scores[a] for a in others)
-        if own >= MIN_EXPLAINED and own - other >= MARGIN:
+        r_own, r_other = 1 - own, 1 - other  # unexplained shares
+        if own >= MIN_EXPLAINED and r_other >= RATIO * r_own:
             votes.append("consistent")
-        elif other >= MIN_EXPLAINED and other - own >= MARGIN:
+        elif other >= MIN_EXPLAINED and r_own >= RATIO * r_other:
             votes.append("swapped")
     if "swapped" in votes and "consistent" not in votes:
         out["verdict"] = "swapped"

@@ -16,7 +16,6 @@ tokenized by another checkpoint is rewritten.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -27,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.atomic import write_text_atomic
+from schemas.hashing import sha256_file
 from schemas.shard_format import (
     ACTION_DTYPE,
     ACTION_EXT,
@@ -37,7 +37,7 @@ from schemas.shard_format import (
 )
 from schemas.shard_tar import ShardTarWriter, iter_samples
 from tokenizer.api import Tokenizer
-from tokenizer.sources import SourceError, find_shards
+from tokenizer.sources import SourceError, find_shards, read_json_object
 
 __all__ = ["EncodeReport", "encode_shards", "rewrite_shard"]
 
@@ -51,14 +51,6 @@ class EncodeReport:
     skipped: list[str] = field(default_factory=list)
     samples: int = 0
     checkpoint_sha256: str = ""
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return "sha256:" + h.hexdigest()
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -108,13 +100,8 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> int:
 
 
 def _read_manifest(path: Path) -> dict:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SourceError(f"{path}: no manifest.json (is this a shard folder?)") from None
-    except json.JSONDecodeError as exc:
-        raise SourceError(f"{path}: line {exc.lineno}: not valid JSON: {exc.msg}") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("shards"), list):
+    doc = read_json_object(path, "manifest.json (is this a shard folder?)")
+    if not isinstance(doc.get("shards"), list):
         raise SourceError(f"{path}: field 'shards' must be a list")
     return doc
 
@@ -149,7 +136,7 @@ def encode_shards(
             entries[rel] = entry
         if progress:
             progress("tokenize", i, len(shards))
-        if entry.get("tokenizer_checkpoint_sha256") == ck and entry.get("sha256") == _sha256_file(
+        if entry.get("tokenizer_checkpoint_sha256") == ck and entry.get("sha256") == sha256_file(
             path
         ):
             report.skipped.append(rel)
@@ -158,7 +145,7 @@ def encode_shards(
         n = rewrite_shard(path, tok)
         entry["samples"] = n
         entry["bytes"] = path.stat().st_size
-        entry["sha256"] = _sha256_file(path)
+        entry["sha256"] = sha256_file(path)
         entry["tokenizer_checkpoint_sha256"] = ck
         report.samples += n
         report.written.append(rel)

@@ -119,11 +119,11 @@ def find_shards(shards_dir: Path) -> list[Path]:
     return found
 
 
-def _read_json(path: Path, what: str) -> dict:
+def read_json_object(path: Path, what: str) -> dict:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise SourceError(f"{path}: no {what} (needed to normalise the actions)") from None
+        raise SourceError(f"{path}: no {what}") from None
     except json.JSONDecodeError as exc:
         raise SourceError(f"{path}: line {exc.lineno}: not valid JSON: {exc.msg}") from None
     if not isinstance(doc, dict):
@@ -200,7 +200,7 @@ def load_shards(shards_dir: str | Path) -> ChunkSet:
     if not shards:
         raise SourceError(f"{shards_dir}: no {SHARD_GLOB} files")
     stats_path = shards_dir / STATS_FILE
-    stats = _read_json(stats_path, STATS_FILE)
+    stats = read_json_object(stats_path, f"{STATS_FILE} (needed to normalise the actions)")
     _check_stats(stats, stats_path)
     chunks: list[np.ndarray] = []
     episodes: list[str] = []
@@ -217,7 +217,7 @@ def load_shards(shards_dir: str | Path) -> ChunkSet:
     split: dict[str, str] = {}
     manifest_path = shards_dir / MANIFEST_FILE
     if manifest_path.exists():
-        manifest = _read_json(manifest_path, MANIFEST_FILE)
+        manifest = read_json_object(manifest_path, MANIFEST_FILE)
         for ep in manifest.get("episodes") or []:
             if isinstance(ep, dict) and "episode" in ep:
                 split[str(ep["episode"])] = str(ep.get("split", "train"))
