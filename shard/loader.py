@@ -4,10 +4,11 @@ Training, as RDT2's loader does it (CONTRACTS section 4), for one or several sha
 weight::
 
     shard set A: resampled shards (this node's, this worker's) -> raw samples ┐
+                 (members are views of the memory-mapped shard: MappedTarSamples)
     shard set B: ...                                                        ├ wds.RandomMix(weights)
                                                                             ┘
     -> shuffle (8192 raw samples) -> refuse pickle members -> explicit decoders
-    -> instruction text joined by key -> batches
+    -> instruction text joined by key -> batches   (samples decoded in threads: ThreadedDecode)
 
 Decoded sample (and batch field, stacked):
 
@@ -27,7 +28,7 @@ Node and worker splitting: each (node, DataLoader worker) resamples from its own
 shards (``shards[i::n]``) when the set has at least as many shards as there are readers, else from
 all of them with its own seed. ``seed`` makes the stream reproducible per (node, worker); it also
 seeds Python's ``random`` in that worker, which ``wds.RandomMix`` draws from. The shuffle buffer holds
-raw samples (about 80 kB each), so 8192 cost about 650 MB per worker, not 7 GB of decoded images.
+raw samples (views of about 80 kB each into the page cache), not 7 GB of decoded images.
 
 A DataLoader a trainer can lift::
 
@@ -58,6 +59,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import mmap
 import random
 import tarfile
 from collections.abc import Iterator, Sequence
@@ -79,6 +81,7 @@ __all__ = [
     "load_instructions",
     "SampleDecoder",
     "ThreadedDecode",
+    "MappedTarSamples",
     "ResampledShardShare",
     "collate",
     "make_train_dataset",
@@ -184,7 +187,7 @@ class SampleDecoder:
         if S.ACTION_TOKEN_EXT in raw:
             t = np.load(io.BytesIO(raw[S.ACTION_TOKEN_EXT]), allow_pickle=False)
             out["action_token"] = torch.from_numpy(t.astype(np.int64))
-        out["meta"] = json.loads(raw[S.META_EXT]) if S.META_EXT in raw else {}
+        out["meta"] = json.loads(bytes(raw[S.META_EXT])) if S.META_EXT in raw else {}
         out["__url__"] = where
         return out
 
@@ -247,6 +250,49 @@ class ResampledShardShare(IterableDataset):
         rng = random.Random(seed)
         while True:
             yield {"url": rng.choice(share)}
+
+
+class MappedTarSamples:
+    """Pipeline stage: ``{"url": shard}`` items -> raw samples, members as memoryviews of the mapped
+    shard file (webdataset's key rule: the name up to its first dot).
+
+    What ``wds.tarfile_to_samples`` does, without copying each member into a new bytes object: the
+    8192-sample shuffle buffer then holds views into the page cache instead of ~650 MB of private
+    copies, whose allocation and churn cost a fifth of the loader's speed. The member index of a
+    shard is read once per process.
+    """
+
+    def __init__(self):
+        self._index: dict[str, tuple[memoryview, list]] = {}
+
+    def _shard(self, url: str) -> tuple[memoryview, list]:
+        if url not in self._index:
+            with open(url, "rb") as f:
+                view = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+            samples: list[tuple[str, list[tuple[str, int, int]]]] = []
+            with tarfile.open(url, mode="r:") as tar:
+                for info in tar:
+                    if not info.isfile():
+                        continue
+                    key, _, ext = info.name.partition(".")
+                    if not samples or samples[-1][0] != key:
+                        samples.append((key, []))
+                    samples[-1][1].append((ext, info.offset_data, info.size))
+            self._index[url] = (view, samples)
+        return self._index[url]
+
+    def __call__(self, src):
+        for item in src:
+            url = item["url"]
+            view, samples = self._shard(url)
+            for key, members in samples:
+                sample = {"__key__": key, "__url__": url}
+                for ext, offset, size in members:
+                    sample[ext] = view[offset : offset + size]
+                yield sample
+
+    def __getstate__(self):  # DataLoader workers map the shards themselves
+        return {"_index": {}}
 
 
 class _Tagged(IterableDataset):
@@ -321,7 +367,7 @@ def make_train_dataset(
             shards = wds.DataPipeline(
                 wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker
             )
-        raw = wds.DataPipeline(shards, wds.tarfile_to_samples())
+        raw = wds.DataPipeline(shards, MappedTarSamples())
         sets.append(_Tagged(raw, i))
     stream = sets[0] if len(sets) == 1 else _Mix(sets, weights, seed)
     stages = [stream]
