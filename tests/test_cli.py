@@ -139,3 +139,14 @@ def simulate_short(path, seed):
     from umi_sim.session import SimConfig, simulate
 
     return simulate(path, SimConfig(seed=seed, minutes=0.1)).session_dir
+
+
+def test_shard_blur_faces_and_tokenizer_are_wired_to_their_stages():
+    import shard.cli
+    import umi.wiring  # noqa: F401 - sets the hooks
+    from shard.run import ShardOptions
+
+    blur = shard.cli.FACE_BLURRER()
+    assert type(blur).__name__ == "FaceBlurrer" and shard.cli.TOKENIZE is not None
+    key = ShardOptions(image_transform=blur).key()  # what resume compares: names the transform
+    assert key["image_transform"] == "curate.faces.FaceBlurrer"
