@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from schemas.mcap_format import GripperState
+from umi_ingest.tag_corners import min_side, refine_corners_by_edges
 
 __all__ = [
     "SOURCE_FINGER_TAGS",
@@ -212,7 +213,7 @@ class TagWidthMeter:
         tiles, origins = [], []
         for t in self.tag_ids:
             corners = self._last[t]
-            margin = max(self.track_margin * _min_side(corners), 8.0)
+            margin = max(self.track_margin * min_side(corners), 8.0)
             (u0, v0), (u1, v1) = corners.min(axis=0) - margin, corners.max(axis=0) + margin
             x0, y0 = max(0, int(u0)), max(0, int(v0))
             x1, y1 = min(gray.shape[1], int(np.ceil(u1)) + 1), min(gray.shape[0], int(v1) + 2)
@@ -292,13 +293,13 @@ class TagWidthMeter:
         return out
 
     def _refine(self, gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
-        cell_px = _min_side(corners) / self._cells
+        cell_px = min_side(corners) / self._cells
         if self.refine == "edges" and cell_px >= MIN_EDGE_CELL_PX:
             return refine_corners_by_edges(gray, corners, self._cells)
         if self.refine in ("edges", "subpix"):
             pts = corners.astype(np.float32).reshape(-1, 1, 2)
             # Well inside the marker's border cell, so the window sees one corner only.
-            win = int(np.clip(_min_side(corners) / (2.0 * self._cells), 2, 12))
+            win = int(np.clip(min_side(corners) / (2.0 * self._cells), 2, 12))
             criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
             cv2.cornerSubPix(gray, pts, (win, win), (-1, -1), criteria)
             return pts.reshape(4, 2).astype(np.float64)
@@ -331,7 +332,7 @@ class TagWidthMeter:
         ids = tuple(sorted(found))
         if not all(t in found for t in self.tag_ids):
             return float("nan"), ids
-        self.tag_side_px = min(_min_side(found[t]) for t in self.tag_ids)
+        self.tag_side_px = min(min_side(found[t]) for t in self.tag_ids)
         a, b = (self.tag_centre(found[t]) for t in self.tag_ids)
         if a is None or b is None:
             return float("nan"), ids
@@ -530,105 +531,3 @@ def _bridge(
     gap[any_side] = np.maximum(dt_prev, dt_next)[any_side] / 1e6
     gap[exact] = 0.0
     return value, exact | bridged, gap
-
-
-# --- corner refinement ----------------------------------------------------------------------
-
-
-def _min_side(corners: np.ndarray) -> float:
-    d = corners[[1, 2, 3, 0]] - corners
-    return float(np.sqrt(np.einsum("ij,ij->i", d, d).min()))
-
-
-def refine_corners_by_edges(
-    gray: np.ndarray, corners: np.ndarray, cells: int, passes: int = 2
-) -> np.ndarray:
-    """(4, 2) marker corners as the intersections of its four outer edges, fitted on ``gray``.
-
-    Why not ``cornerSubPix``: at an L-shaped corner (a dark square on a light margin) it drifts
-    with blur, which scales the whole marker and so its estimated depth (0.4 mm of width on the
-    simulator's 480x360 frames); an edge located by the centroid of the intensity gradient across
-    it does not move with a symmetric blur. Edge points are sampled along the middle 60 % of each
-    side, within 0.4 cells of the current edge (so the marker's inner bits stay out of view), and
-    fitted by total least squares twice, the second time without the points far off the first
-    line. A second pass, from the first's corners, runs when the first moved them by more than a
-    quarter of the window (small markers, or a start found at low resolution). Returns
-    ``corners`` unchanged when an edge cannot be found or the result moves too far to be a
-    refinement (``cells``: marker side in cells, border included).
-    """
-    start = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    c, limit = start, 2.0
-    for _ in range(passes):
-        refined, reach = _edge_pass(gray, c, cells)
-        if refined is None:
-            break
-        limit = max(limit, reach)
-        moved = float(np.abs(refined - c).max())
-        c = refined
-        if moved < 0.25 * reach:  # the window was centred closely enough on the edge
-            break
-    if np.abs(c - start).max() > limit:
-        return start
-    return c
-
-
-def _edge_pass(gray: np.ndarray, c: np.ndarray, cells: int) -> tuple[np.ndarray | None, float]:
-    """One refinement pass: the new corners (None when an edge is not found) and the reach."""
-    sides = c[[1, 2, 3, 0]] - c
-    length = np.hypot(sides[:, 0], sides[:, 1])
-    shortest = float(length.min())
-    if shortest < 4:
-        return None, 0.0
-    reach = min(max(0.4 * shortest / cells, 1.0), 6.0)
-    m = int(min(max(shortest / 4, 6), 24))
-    along = np.linspace(0.2, 0.8, m)
-    across = np.arange(-reach, reach + 1e-9, 0.5)
-    normal = sides[:, ::-1] * (-1.0, 1.0) / length[:, None]
-    base = (c[:, None, :] + along[:, None] * sides[:, None, :]).reshape(-1, 2)  # (4m, 2)
-    normals = np.repeat(normal, m, axis=0)
-    xy = (base[:, None, :] + across[:, None] * normals[:, None, :]).astype(np.float32)
-    profile = cv2.remap(
-        gray, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
-    grad = np.diff(profile.astype(np.float64), axis=1)
-    grad *= np.sign(grad.sum(axis=1, keepdims=True))  # either polarity (inverted markers)
-    # Dropping weak gradients keeps noise from pulling the centroid to the window's middle.
-    weight = grad * (grad > 0.25 * grad.max(axis=1, keepdims=True))
-    total = weight.sum(axis=1)
-    ok = total > 0
-    offset = (weight @ (across[1:] - 0.25)) / np.where(ok, total, 1.0)
-    points = (base + offset[:, None] * normals).reshape(4, m, 2)
-    ok = ok.reshape(4, m)
-    if (ok.sum(axis=1) < m // 2).any():
-        return None, reach
-    lines = _fit_lines(points, ok)
-    r = np.abs(np.einsum("sk,smk->sm", lines[:, :2], points) + lines[:, 2:])
-    rms = np.sqrt((r**2 * ok).sum(axis=1, keepdims=True) / ok.sum(axis=1, keepdims=True))
-    keep = ok & (r <= np.maximum(2.5 * rms, 0.3))
-    if (keep.sum(axis=1) < m // 2).any():
-        return None, reach
-    lines = _fit_lines(points, keep)
-    # Corner k is where side k - 1 meets side k: the cross product of the two lines.
-    a, b = lines[[3, 0, 1, 2]], lines
-    w = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    if (np.abs(w) < 1e-9).any():
-        return None, reach
-    out = np.stack(
-        [a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]], 1
-    )
-    out /= w[:, None]
-    if not np.isfinite(out).all():
-        return None, reach
-    return out, reach
-
-
-def _fit_lines(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """(S, 3) total-least-squares lines ``a x + b y + c = 0`` (unit normal) through masked points."""
-    w = mask.astype(np.float64)
-    mean = np.einsum("sm,smk->sk", w, points) / w.sum(axis=1, keepdims=True)
-    d = points - mean[:, None, :]
-    dx, dy = d[..., 0], d[..., 1]
-    sxx, syy, sxy = (w * dx * dx).sum(1), (w * dy * dy).sum(1), (w * dx * dy).sum(1)
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
-    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
-    return np.concatenate([normal, -(normal * mean).sum(axis=1, keepdims=True)], axis=1)
