@@ -208,7 +208,7 @@ def test_dedup_libero_fixture(tmp_path):
     train.write_text("\n".join([lines[0], *[x for x in lines[1:] if x.startswith("libero_90")]]))
     test.write_text("\n".join([lines[0], *[x for x in lines[1:] if not x.startswith("libero_90")]]))
     out = tmp_path / "report.json"
-    res = CliRunner().invoke(
+    res = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}).invoke(
         app, ["dedup", "--train", str(train), "--test", str(test), "-o", str(out)]
     )
     assert res.exit_code == 0, res.output
@@ -314,7 +314,7 @@ def test_vlm_backend_good_and_malformed_replies(labelled, tmp_path):
 
 
 def test_cli_usage_errors(tmp_path):
-    runner = CliRunner()
+    runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
     res = runner.invoke(app, ["tasks", str(tmp_path / "missing.mcap")])
     assert res.exit_code == 2 and "not found" in res.output
     res = runner.invoke(app, ["steps", str(tmp_path), "--backend", "vlm"])

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from curate.catalog_query import CatalogError, Filter, filter_episodes, load_catalog, summarize
 from curate.cli import catalog_app, qc_app
 
-runner = CliRunner()
+runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
 
 
 @pytest.fixture(scope="module")

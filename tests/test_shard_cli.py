@@ -14,7 +14,7 @@ from schemas import shard_format as S
 from schemas.action_bounds import StatsError, bounds_cover, load_stats
 from shard import cli
 
-runner = CliRunner()
+runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
 
 
 def test_cli_writes_small_shards_and_calls_the_tokenizer_hook(

@@ -252,7 +252,8 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     from tokenizer.cli import app
 
     shards = write_shards(tmp_path / "shards", {"ep-a": chunks[:50], "ep-b": chunks[300:330]})
-    runner = CliRunner()
+    # Wide and plain: rich wraps long paths in error messages at the terminal width.
+    runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
     ck = tmp_path / "ck"
     r = runner.invoke(
         app,
@@ -275,6 +276,6 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert "| 0..17 | position |" in (tmp_path / "exp" / "README.md").read_text()
     assert not (tmp_path / "exp" / "optimizer.safetensors").exists()
     r = runner.invoke(app, ["train", str(tmp_path / "nope"), "--out", str(ck)])
-    assert r.exit_code == 2 and "no such file" in r.output
+    assert r.exit_code == 2 and "no such file" in " ".join(r.output.split())
     r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])
-    assert r.exit_code == 2 and "not a tokenizer checkpoint" in r.output
+    assert r.exit_code == 2 and "not a tokenizer checkpoint" in " ".join(r.output.split())

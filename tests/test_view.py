@@ -246,7 +246,9 @@ def test_cli_saves_beside_the_episode_with_its_sidecar_when_no_display(
     save_labels(labels_path_for(path), make_labels(ep))
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    result = CliRunner().invoke(app, ["view", str(path)])
+    result = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}).invoke(
+        app, ["view", str(path)]
+    )
     assert result.exit_code == 0, result.output
     out = path.with_suffix(".rrd")
     assert out.is_file() and "no display" in result.output and out.name in result.output
@@ -457,12 +459,16 @@ def test_cli_tokenizer_is_wired_through_a_loader(sim_episodes, tmp_path):
     cli.command()(make_view_command(load))
     out = tmp_path / "s.rrd"
     ckpt = tmp_path / "tok.safetensors"
-    r = CliRunner().invoke(cli, [str(folder), "--save", str(out), "--tokenizer", str(ckpt)])
+    r = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}).invoke(
+        cli, [str(folder), "--save", str(out), "--tokenizer", str(ckpt)]
+    )
     assert r.exit_code == 0, r.output
     assert loaded == [ckpt]
     assert Readback(out).rows["plots/token_error/right/position_mm"] == 2
     # the plain command has no tokenizer: a clear error, exit 2
-    r = CliRunner().invoke(app, ["view", str(folder), "--tokenizer", str(ckpt)])
+    r = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}).invoke(
+        app, ["view", str(folder), "--tokenizer", str(ckpt)]
+    )
     assert r.exit_code == 2 and "tokenizer" in r.output
 
 
@@ -471,7 +477,7 @@ def test_cli_tokenizer_is_wired_through_a_loader(sim_episodes, tmp_path):
 
 def test_cli_bad_input_is_a_clear_error(sim_episodes, tmp_path):
     session, episodes = sim_episodes
-    runner = CliRunner()
+    runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
     r = runner.invoke(app, ["view", str(tmp_path / "nothing.mcap")])
     assert r.exit_code == 2 and "nothing.mcap" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["view", str(tmp_path)])
