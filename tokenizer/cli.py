@@ -108,6 +108,8 @@ def train(
         threads=threads,
         seed=seed,
     )
+    if not Path(source).exists():  # before the progress bar, which would sit above the error
+        _fail(f"{source}: no such file or folder")
     with _bar() as bar:
         task = bar.add_task("train", total=steps, info="")
 
