@@ -40,6 +40,7 @@ from schemas.shard_format import (
 )
 from viewer.api import save_rrd
 from viewer.cli import app, make_view_command, serve
+from viewer.raw_overlay import raw_samples
 from viewer.session import suspected_outliers
 
 RERUN = str(Path(sys.executable).parent / "rerun")
@@ -512,3 +513,35 @@ def test_web_serves_the_viewer_and_gives_its_url(sim_episodes):
     page = urllib.request.urlopen(f"http://localhost:{web}/", timeout=20).read().decode()
     assert "rerun" in page.lower()
     assert summary.rows["world/right_tcp"] == read_episode(src).n_frames
+
+
+def test_episode_with_its_session_shows_raw_samples_and_marks_the_glitches(sim_episodes, tmp_path):
+    session, episodes = sim_episodes
+    path = first_episode(episodes)
+    out = tmp_path / "raw.rrd"
+    summary = save_rrd(path, out, session=session)
+    verify(out)
+    rb = Readback(out)
+    ep = read_episode(path)
+    found, notes = raw_samples(ep, session)
+    assert set(found) == set(ep.arms) and not notes
+    hits = truth_n = red_n = 0
+    for side, r in found.items():
+        assert f"world/{side}_raw_samples" in rb.static
+        assert any(n.startswith(f"{side}: {r.t_ns.size} raw samples") for n in summary.notes)
+        kind = np.load(session / "ground_truth" / "trackers" / f"{r.tracker['serial']}.npz")["kind"]
+        # the simulator's outliers that OpenVR vouched for, where the episode's track is known
+        glitch = (kind[r.rows] == 1) & r.trusted & np.isfinite(r.distance_m)
+        red = r.trusted & r.off
+        hits, truth_n, red_n = (
+            hits + (red & glitch).sum(),
+            truth_n + glitch.sum(),
+            red_n + red.sum(),
+        )
+        # the others lie on the fused track: the world-from-universe fit is right
+        assert np.mean(r.off[r.trusted & ~glitch]) < 0.01
+    assert truth_n > 0 and hits / truth_n >= 0.8 and hits / max(red_n, 1) >= 0.8, (
+        hits,
+        truth_n,
+        red_n,
+    )

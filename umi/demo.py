@@ -116,7 +116,12 @@ def run_demo(
     from viewer import save_rrd
 
     first = episodes_dir / f"{outcome.episodes[0]}.mcap"
-    view = save_rrd(first, rrd, labels=labels_dir / f"{outcome.episodes[0]}.labels.json")
+    view = save_rrd(
+        first,
+        rrd,
+        labels=labels_dir / f"{outcome.episodes[0]}.labels.json",
+        session=session_dir,
+    )
     shards_rrd = save_rrd(
         shards_dir, out_dir / "demo_shards.rrd", decode_tokens=Tokenizer.load(tokenizer_dir).decode
     )
@@ -153,7 +158,7 @@ def run_demo(
     )
     out.print(f"  {tokenizer_dir}/  RVQ tokenizer checkpoint (safetensors + config.json)")
     out.print(f"  {qc_html}  QC report")
-    out.print(f"  {rrd}  first episode with its labels: rerun {rrd}")
+    out.print(f"  {rrd}  first episode with its labels and raw tracker samples: rerun {rrd}")
     out.print(f"  {out_dir / 'demo_shards.rrd'}  shard samples with decoded tokens")
     out.print(
         f"\nTrain with: shard.loader.make_train_dataset([{str(shards_dir)!r}], batch_size=32)"

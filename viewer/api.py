@@ -93,6 +93,7 @@ class Source:
     blueprint: rrb.Blueprint
     labels: dict | None = None
     labels_path: Path | None = None
+    session: Path | None = None  # an episode's raw session folder: raw tracker samples too
 
 
 def detect(path: Path) -> str:
@@ -113,12 +114,22 @@ def detect(path: Path) -> str:
     )
 
 
-def open_source(path: str | os.PathLike, labels: str | os.PathLike | None = None) -> Source:
+def open_source(
+    path: str | os.PathLike,
+    labels: str | os.PathLike | None = None,
+    session: str | os.PathLike | None = None,
+) -> Source:
     """Detect what ``path`` is, read what the layout needs, load and validate the labels."""
     path = Path(path)
     kind = detect(path)
     if labels is not None and kind != "episode":
         raise ViewError(f"{labels}: --labels applies to an episode .mcap, and {path} is a {kind}")
+    if session is not None:
+        if kind != "episode":
+            raise ViewError(f"{session}: --session applies to an episode .mcap, not a {kind}")
+        if not (Path(session) / "session.json").is_file():
+            raise ViewError(f"{session}: not a raw session folder (no session.json)")
+        session = Path(session)
     if kind == "episode":
         try:
             info = M.read_episode_info(path)
@@ -136,7 +147,8 @@ def open_source(path: str | os.PathLike, labels: str | os.PathLike | None = None
             doc = load_labels(labels_path)
         else:
             labels_path = None
-        return Source(kind, path, B.episode_blueprint(sides, doc is not None), doc, labels_path)
+        blueprint = B.episode_blueprint(sides, doc is not None)
+        return Source(kind, path, blueprint, doc, labels_path, session)
     if kind == "session":
         doc = load_session(path)
         return Source(kind, path, B.session_blueprint([c["name"] for c in doc["cameras"]]))
@@ -150,7 +162,7 @@ def log_source(
     sink = Sink(rec)
     if source.kind == "episode":
         try:
-            ep = log_episode(sink, source.path, source.labels)
+            ep = log_episode(sink, source.path, source.labels, source.session)
         except (McapError, EOFError, struct.error) as exc:
             raise ViewError(f"{source.path}: damaged MCAP ({exc})") from None
         frames = ep.n_frames
@@ -184,10 +196,12 @@ def save_rrd(
     *,
     labels: str | os.PathLike | None = None,
     decode_tokens: DecodeTokens | None = None,
+    session: str | os.PathLike | None = None,
 ) -> ViewSummary:
     """Write the view of ``path_in`` to ``rrd_out`` (default :func:`default_rrd_path`), with its
-    blueprint; written under a temporary name and renamed when complete."""
-    source = open_source(path_in, labels)
+    blueprint; written under a temporary name and renamed when complete. ``session``: an
+    episode's raw session folder, to draw its raw tracker samples beside the fused poses."""
+    source = open_source(path_in, labels, session)
     out = Path(rrd_out) if rrd_out is not None else default_rrd_path(path_in)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")

@@ -124,6 +124,14 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             Path | None,
             typer.Option("--labels", help="Labels sidecar to show with an episode (labels v1)."),
         ] = None,
+        session: Annotated[
+            Path | None,
+            typer.Option(
+                "--session",
+                help="The episode's raw session folder: draw its raw tracker samples beside the "
+                "fused poses (rejected ones in red).",
+            ),
+        ] = None,
         tokenizer: Annotated[
             Path | None,
             typer.Option(
@@ -138,7 +146,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
     ) -> None:
         decode_tokens = None
         try:
-            source = open_source(path, labels)
+            source = open_source(path, labels, session)
             if tokenizer is not None:
                 if load_decoder is None:
                     raise ViewError(f"{tokenizer}: --tokenizer is not available in this build")
@@ -148,7 +156,11 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
                     decode_tokens = load_decoder(tokenizer)
             if web:
                 if save is not None:
-                    _report(save_rrd(path, save, labels=labels, decode_tokens=decode_tokens))
+                    _report(
+                        save_rrd(
+                            path, save, labels=labels, decode_tokens=decode_tokens, session=session
+                        )
+                    )
                 serve(source, decode_tokens, web_port, grpc_port)
                 return
             if save is None and has_display():
@@ -161,7 +173,9 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
                 return
             out = save if save is not None else default_rrd_path(path)
             with console.status(f"logging {path} ..."):
-                summary = save_rrd(path, out, labels=labels, decode_tokens=decode_tokens)
+                summary = save_rrd(
+                    path, out, labels=labels, decode_tokens=decode_tokens, session=session
+                )
             _report(summary)
             if save is None:
                 console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")

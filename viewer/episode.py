@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 from schemas import mcap_format as M
 from schemas.episode_read import Episode, read_episode
 from viewer.labels import log_labels
+from viewer.raw_overlay import log_raw_samples
 from viewer.sink import GREEN, ORANGE, RED, Sink
 
 __all__ = ["CameraStream", "EpisodeExtras", "read_extras", "log_episode", "camera_entity"]
@@ -325,8 +326,11 @@ def _log_metadata(sink: Sink, ep: Episode) -> list[str]:
     return flags
 
 
-def log_episode(sink: Sink, path: Path, labels: dict | None = None) -> Episode:
-    """Everything of one episode (and its labels document, already validated) into ``sink``."""
+def log_episode(
+    sink: Sink, path: Path, labels: dict | None = None, session: Path | None = None
+) -> Episode:
+    """Everything of one episode (and its labels document, already validated) into ``sink``;
+    with ``session`` (its raw session folder) the raw tracker samples beside the fused poses."""
     ep = read_episode(path)
     extras = read_extras(ep)
     sink.t0_ns = int(ep.t_ns[0])
@@ -336,6 +340,8 @@ def log_episode(sink: Sink, path: Path, labels: dict | None = None) -> Episode:
     for side, cam in extras.cameras.items():
         _log_camera(sink, ep, side, cam)
     _log_metadata(sink, ep)
+    if session is not None:
+        log_raw_samples(sink, ep, session)
     if labels is not None:
         if labels.get("episode_id") != ep.episode_id:
             sink.note(f"labels are for episode {labels.get('episode_id')!r}, not {ep.episode_id!r}")
