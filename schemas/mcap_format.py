@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
+import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, timestamp_pb2
 from google.protobuf.message_factory import GetMessageClass
 from mcap.reader import make_reader
@@ -59,6 +60,7 @@ __all__ = [
     "FILE_DESCRIPTORS",
     "episode_id",
     "metadata_strings",
+    "metadata_matrix",
     "EpisodeInfo",
     "read_episode_info",
 ]
@@ -263,6 +265,16 @@ def metadata_strings(values: Mapping[str, object]) -> dict[str, str]:
         else:
             out[key] = json.dumps(value, sort_keys=True, separators=(",", ":"))
     return out
+
+
+def metadata_matrix(values: Mapping[str, str], key: str) -> np.ndarray | None:
+    """A 4x4 matrix stored by :func:`metadata_strings` (compact JSON), or None when the key is
+    absent or does not hold a finite 4x4 matrix."""
+    try:
+        T = np.asarray(json.loads(values[key]), dtype=np.float64)
+    except (KeyError, ValueError, TypeError):
+        return None
+    return T if T.shape == (4, 4) and np.isfinite(T).all() else None
 
 
 @dataclass(frozen=True)

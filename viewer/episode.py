@@ -119,14 +119,6 @@ def read_extras(ep: Episode) -> EpisodeExtras:
     return EpisodeExtras(cameras, quality)
 
 
-def _matrix(md: dict[str, str], key: str) -> np.ndarray | None:
-    try:
-        T = np.asarray(json.loads(md[key]), dtype=np.float64)
-    except (KeyError, ValueError, TypeError):
-        return None
-    return T if T.shape == (4, 4) and np.isfinite(T).all() else None
-
-
 def _transform_columns(T: np.ndarray) -> rr.ComponentColumnList:
     quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()  # scipy: x, y, z, w (Rerun's order too)
     return rr.Transform3D.columns(translation=T[:, :3, 3], quaternion=quat)
@@ -155,8 +147,8 @@ def _log_arm(sink: Sink, ep: Episode, side: str, extras: EpisodeExtras) -> None:
     sink.columns(tcp, sink.frame_indexes(ep.t_ns[k], k), _transform_columns(T), k.size)
 
     calib = ep.metadata.get(M.META_CALIBRATION, {})
-    T_tracker_tcp = _matrix(calib, f"{side}.T_tracker_tcp")
-    T_tracker_cam = _matrix(calib, f"{side}.T_tracker_camera")
+    T_tracker_tcp = M.metadata_matrix(calib, f"{side}.T_tracker_tcp")
+    T_tracker_cam = M.metadata_matrix(calib, f"{side}.T_tracker_camera")
     cam = camera_entity(side)
     if T_tracker_tcp is not None and T_tracker_cam is not None:
         T_tcp_cam = np.linalg.inv(T_tracker_tcp) @ T_tracker_cam

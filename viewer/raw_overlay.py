@@ -14,7 +14,6 @@ rotation): ``T_world_universe``. Times: tracker logs and episode frames share th
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,10 +31,6 @@ OUTLIER_M = 0.02  # a trusted sample this far from the fused pose was not believ
 OUTLIER_RAD = np.deg2rad(10.0)  # ... or turned this far from it (a flip)
 MARGIN_NS = 500_000_000
 GREY, YELLOW, RED = (150, 150, 150), (230, 200, 40), (230, 40, 40)
-
-
-def _matrix(values: dict[str, str], key: str) -> np.ndarray | None:
-    return np.asarray(json.loads(values[key]), dtype=np.float64) if key in values else None
 
 
 def _nearest(sorted_t: np.ndarray, query: np.ndarray) -> np.ndarray:
@@ -87,7 +82,7 @@ def raw_samples(ep: Episode, session_dir: Path) -> tuple[dict[str, RawSamples], 
     for side, arm in ep.arms.items():
         serial = calib.get(f"{side}.tracker_serial")
         tracker = next((x for x in doc.get("trackers", []) if x.get("serial") == serial), None)
-        T_tracker_tcp = _matrix(calib, f"{side}.T_tracker_tcp")
+        T_tracker_tcp = M.metadata_matrix(calib, f"{side}.T_tracker_tcp")
         if tracker is None or T_tracker_tcp is None:
             notes.append(f"{side}: tracker {serial!r} or its extrinsics not found; no raw samples")
             continue
