@@ -72,10 +72,9 @@ class EpisodeView:
 
     def T_tcp_camera(self, side: str) -> np.ndarray | None:
         cal = self.meta(M.META_CALIBRATION)
-        try:
-            T_tr_tcp = np.array(json.loads(cal[f"{side}.T_tracker_tcp"]), float)
-            T_tr_cam = np.array(json.loads(cal[f"{side}.T_tracker_camera"]), float)
-        except (KeyError, ValueError):
+        T_tr_tcp = M.metadata_matrix(cal, f"{side}.T_tracker_tcp")
+        T_tr_cam = M.metadata_matrix(cal, f"{side}.T_tracker_camera")
+        if T_tr_tcp is None or T_tr_cam is None:
             return None
         return np.linalg.inv(T_tr_tcp) @ T_tr_cam
 
