@@ -128,6 +128,19 @@ class CameraTimestamps:
         d = np.diff(self.frame_counter) - np.diff(self.frame_index)
         return int(np.sum(d[d > 0]))
 
+    def out_of_order_frames(self, n_frames: int) -> np.ndarray:
+        """bool (n_frames,): video frames whose time cannot be trusted because of row order.
+
+        Two swapped lines: the reader flags the second (``not_increasing``); the first carries
+        the other's time too, so the frame before each flagged one is suspect as well.
+        """
+        bad = np.zeros(n_frames, dtype=bool)
+        flagged = self.frame_index[self.not_increasing]
+        flagged = flagged[flagged < n_frames]
+        bad[flagged] = True
+        bad[np.maximum(flagged - 1, 0)] = True
+        return bad
+
 
 @dataclass(frozen=True, eq=False)
 class TrackerLog:

@@ -34,11 +34,7 @@ def usable_frames(ts: CameraTimestamps, clock: ClockAlignment, n_video: int) -> 
     has_row = np.zeros(n, dtype=bool)
     has_row[clock.frame_index] = True
     has_video = np.arange(n) < n_video
-    # Two swapped lines: the reader flags the second; the first carries the other's time too.
-    bad = np.zeros(n, dtype=bool)
-    flagged = ts.frame_index[ts.not_increasing]
-    bad[flagged] = True
-    bad[np.maximum(flagged - 1, 0)] = True
+    bad = ts.out_of_order_frames(n)
     drops = Counter()
     drops["lost_on_rig"] = ts.n_lost_frames
     drops["no_timestamp_row"] = int(np.sum(has_video & ~has_row))

@@ -268,10 +268,7 @@ def _image_motion(session_dir, cam, ts, t_arrival, poses, frames, max_frames, ex
     rows = ts.frame_index < n_video
     t_video[ts.frame_index[rows]] = t_arrival[rows]
     has_row[ts.frame_index[rows]] = True
-    # A row out of order may belong to its neighbour's frame (swapped lines): use neither.
-    bad = ts.frame_index[ts.not_increasing & rows]
-    has_row[bad] = False
-    has_row[np.maximum(bad - 1, 0)] = False
+    has_row &= ~ts.out_of_order_frames(n_video)
     select = select_motion_frames(t_video, poses, valid=has_row, max_frames=max_frames)
     source = frames if frames is not None else session_dir / cam["video_file"]
     rate = camera_rotation_rate(
