@@ -11,6 +11,7 @@ float64, metres; widths in metres; NaN where a value was not written valid.
 from __future__ import annotations
 
 import json
+from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from os import PathLike
@@ -188,11 +189,11 @@ def iter_camera_frames(
     fmt = "rgb24" if color == "rgb" else "gray"
     video_topic, image_topic = M.topic(side, "video"), M.topic(side, "image")
     codec = None
-    pending: list[int | None] = []  # frame index (or None, decode-only) of each parsed packet
+    pending: deque[int | None] = deque()  # frame index (None: decode-only) of each packet sent
 
     def frames_out(decoded) -> Iterator[tuple[int, np.ndarray]]:
         for frame in decoded:
-            k = pending.pop(0)
+            k = pending.popleft()
             if k is not None and (wanted is None or k in wanted):
                 yield k, frame.to_ndarray(format=fmt)
 

@@ -40,7 +40,6 @@ from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
 from schemas.atomic import write_text_atomic
 from schemas.episode_read import EpisodeReadError, iter_camera_frames, read_episode
-from schemas.hashing import sha256_file as file_sha256
 from schemas.labels import load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
@@ -51,7 +50,6 @@ __all__ = [
     "DROP_REASONS",
     "ImageTransform",
     "EpisodeJob",
-    "file_sha256",
     "EpisodePlan",
     "plan_episode",
     "plan_samples",

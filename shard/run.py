@@ -37,6 +37,7 @@ import numpy as np
 
 from schemas import shard_format as S
 from schemas.atomic import write_text_atomic
+from schemas.hashing import sha256_file
 from schemas.labels import labels_path_for
 from schemas.shard_tar import iter_samples
 from schemas.versioning import SHARD
@@ -44,7 +45,6 @@ from shard.episode import (
     EpisodeJob,
     ImageTransform,
     encode_episode,
-    file_sha256,
     plan_episode,
     plan_samples,
     save_account,
@@ -321,8 +321,8 @@ def run_shard(
 
     by_id = {item.episode_id: item for item in selected}
     labels = {e: labels_of(item) for e, item in by_id.items()}
-    hashes = {e: file_sha256(item.path) for e, item in by_id.items()}
-    labels_hashes = {e: (file_sha256(p) if p else None) for e, p in labels.items()}
+    hashes = {e: sha256_file(item.path) for e, item in by_id.items()}
+    labels_hashes = {e: (sha256_file(p) if p else None) for e, p in labels.items()}
     splits = assign_splits(list(by_id), options.val_fraction, options.seed)
     fingerprint = (
         "sha256:"

@@ -116,13 +116,13 @@ def run_demo(
     from viewer import save_rrd
 
     first = episodes_dir / f"{outcome.episodes[0]}.mcap"
-    view = save_rrd(
+    save_rrd(
         first,
         rrd,
         labels=labels_dir / f"{outcome.episodes[0]}.labels.json",
         session=session_dir,
     )
-    shards_rrd = save_rrd(
+    save_rrd(
         shards_dir, out_dir / "demo_shards.rrd", decode_tokens=Tokenizer.load(tokenizer_dir).decode
     )
 
@@ -163,7 +163,6 @@ def run_demo(
     out.print(
         f"\nTrain with: shard.loader.make_train_dataset([{str(shards_dir)!r}], batch_size=32)"
     )
-    del view, shards_rrd
 
 
 def _tokenizer_line(summary: dict) -> str:
