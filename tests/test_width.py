@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
+from umi_ingest.tag_pattern import MarkerPattern
 from umi_ingest.video import H264Passthrough
 from umi_ingest.width import (
     MIN_DETECTION_RATE,
@@ -114,12 +115,34 @@ def test_widths_within_1mm_of_ground_truth(occluded, occluded_distances):
     assert np.ptp(s.width_m[s.visible][within]) > 0.03
 
 
-def test_tracking_crops_measure_as_the_roi_search_does(occluded, occluded_distances):
-    """Tracking (the default) finds the tags near where they were: same distances, lost and found
-    again around the occlusion, as a search of the whole ROI on every frame."""
+def test_tracking_crops_measure_as_the_roi_search_does(occluded):
+    """Tracking crops find the tags near where they were: same distances, lost and found again
+    around the occlusion, as a search of the whole ROI on every frame."""
     untracked, _ = measure_all(meter(occluded, track=False), occluded.frames)
-    assert np.array_equal(np.isnan(untracked), np.isnan(occluded_distances))
-    assert np.nanmax(np.abs(untracked - occluded_distances)) < 0.1 * MM
+    cropped, _ = measure_all(meter(occluded, follow=False), occluded.frames)
+    assert np.array_equal(np.isnan(untracked), np.isnan(cropped))
+    assert np.nanmax(np.abs(untracked - cropped)) < 0.1 * MM
+
+
+def test_following_without_the_detector_is_as_accurate_and_recovers(occluded, occluded_distances):
+    """Following (the default) skips the detector on most frames, measures as accurately as a
+    search of the ROI on every frame, and hands over to the detector around the occlusion."""
+    s = occluded
+    m = meter(s)
+    followed, _ = measure_all(m, s.frames)
+    assert np.array_equal(followed, occluded_distances, equal_nan=True)  # deterministic
+    assert m.frames_followed > 0.8 * len(s.frames)
+    untracked, _ = measure_all(meter(s, track=False), s.frames)
+    assert np.array_equal(np.isnan(untracked), np.isnan(followed))
+    cal, rng = s.grip["width_calibration"], (0, 0.088)
+
+    def rms_mm(d):
+        err = (widths_from_distances(s.t_ns, d, cal, rng).width_m - s.width_m)[s.visible]
+        return float(np.sqrt(np.nanmean(err**2))) / MM
+
+    assert rms_mm(followed) <= 1.1 * rms_mm(untracked)
+    # Two estimators with ~0.06 mm of error each: they agree within a few times that.
+    assert np.nanmax(np.abs(untracked - followed)) < 0.25 * MM
 
 
 def test_occlusion_beyond_bridge_is_invalid_and_lowers_detection_rate(occluded, occluded_distances):
@@ -225,11 +248,14 @@ def full_resolution(tmp_path_factory) -> Session:
 def test_downscaled_detection_keeps_accuracy_at_1440x1080(full_resolution):
     s = full_resolution
     results = {}
+    # follow=False: every frame goes through the detector, at the resolution under test.
     for name, options in (
-        ("full resolution", dict(max_detect_width_px=None, min_tag_px=None)),
-        ("downscaled (defaults)", {}),
+        ("full resolution", dict(max_detect_width_px=None, min_tag_px=None, follow=False)),
+        ("downscaled (defaults)", dict(follow=False)),
     ):
-        d, ms = measure_all(meter(s, **options), s.frames)
+        m = meter(s, **options)
+        d, ms = measure_all(m, s.frames)
+        results[name + " scale"] = m.detection_scale(s.frames[0].shape[1])
         r = widths_from_distances(s.t_ns, d, s.grip["width_calibration"], (0, 0.088))
         err = np.nan_to_num(np.abs(r.width_m - s.width_m), nan=np.inf)
         results[name] = (ms, err)
@@ -238,7 +264,8 @@ def test_downscaled_detection_keeps_accuracy_at_1440x1080(full_resolution):
             f"{100 * (err < 1 * MM).mean():.1f} % within 1 mm"
         )
         assert (err < 1 * MM).mean() >= 0.95, name
-    assert results["downscaled (defaults)"][0] < results["full resolution"][0]
+    assert results["full resolution scale"] == 1.0
+    assert results["downscaled (defaults) scale"] <= 0.25  # 154 px tags found at a quarter
 
 
 def test_roi_falls_back_to_full_frame(occluded):
@@ -351,3 +378,44 @@ def test_real_photos_downscaled_detection(name, tolerance_px):
     assert m.detection_scale(big.shape[1]) == 0.5, "detection must now run at half resolution"
     gold2 = {i: 2 * g + 0.5 for i, g in gold.items()}  # pixel centres under a 2x upscale
     _check_corners(m.detect(big), gold2, 2 * tolerance_px)
+
+
+def _dictionary(d) -> cv2.aruco.Dictionary:
+    return cv2.aruco.getPredefinedDictionary(d) if isinstance(d, int) else d
+
+
+@needs_photos
+@pytest.mark.parametrize(("name", "tolerance_px"), PHOTO_CASES)
+def test_marker_pattern_reads_real_photos(name, tolerance_px):
+    """The check that lets tracking skip the detector: every marker of the real photos reads as
+    its own id at its refined corners, never as another id nor turned by a quarter."""
+    image, dictionary, intrinsics, gold = _photo_case(name)
+    dictionary = _dictionary(dictionary)
+    ids = sorted(gold)
+    found = TagWidthMeter(intrinsics, ids[:2], 0.04, dictionary=dictionary, roi=None).detect(image)
+    assert sorted(found) == ids
+    for i, corners in found.items():
+        other = ids[0] if i != ids[0] else ids[1]
+        assert MarkerPattern(dictionary, i).matches(image, corners), i
+        assert not MarkerPattern(dictionary, other).matches(image, corners), (i, other)
+        assert not MarkerPattern(dictionary, i).matches(image, np.roll(corners, 1, axis=0)), i
+
+
+@needs_photos
+def test_following_a_real_photo_measures_as_the_detector_does():
+    """Real optics: the photo moved by (1.7, -0.8) px is followed (no detector) to the distance a
+    fresh detection gives; the smaller photos' markers (4.5-6 px cells) do not converge tightly
+    enough to be followed and go to the detector instead, with the detector's result."""
+    for name, expect_follow in (("gboriginal.png", True), ("singlemarkersoriginal.jpg", False)):
+        image, dictionary, intrinsics, gold = _photo_case(name)
+        largest = sorted(gold, key=lambda i: -np.ptp(gold[i][:, 0]))[:2]
+        shift = np.float32([[1, 0, 1.7], [0, 1, -0.8]])
+        moved = cv2.warpAffine(
+            image, shift, image.shape[::-1], flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        m = TagWidthMeter(intrinsics, largest, 0.04, dictionary=dictionary, roi=None)
+        m.measure(image)
+        followed = m.measure(moved)[0]
+        assert m.frames_followed == int(expect_follow), name
+        fresh = TagWidthMeter(intrinsics, largest, 0.04, dictionary=dictionary, roi=None)
+        assert followed == pytest.approx(fresh.measure(moved)[0], abs=0.1 * MM), name

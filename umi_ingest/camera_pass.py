@@ -11,16 +11,17 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from umi_ingest.clock import ClockAlignment, align_camera
 from umi_ingest.image_stats import ImageStats
 from umi_ingest.inputs import IngestError, SessionInputs
+from umi_ingest.pyramid import halve, halvings_to
 from umi_ingest.video import H264Passthrough
 from umi_ingest.width import TagWidthMeter
 
-WORK_WIDTH_PX = 320  # image statistics and motion need no more (at least this wide, < 2x wider)
+# Image statistics and motion need no more: the frame is halved while it stays at least this wide.
+WORK_WIDTH_PX = 320
 
 
 @dataclass
@@ -71,16 +72,7 @@ def analyse_camera(
     def measured() -> Iterator[np.ndarray]:
         for gray in _decode(video, errors):
             distances.append(meter.measure(gray)[0] if meter else float("nan"))
-            # A whole-number factor: OpenCV's area averaging has a fast path for it (a 4.5x one
-            # cost more than the tag detection at 1440x1080).
-            k = max(1, gray.shape[1] // WORK_WIDTH_PX)
-            small = (
-                gray
-                if k == 1
-                else cv2.resize(
-                    gray, (gray.shape[1] // k, gray.shape[0] // k), interpolation=cv2.INTER_AREA
-                )
-            )
+            small = halve(gray, halvings_to(gray.shape[1], WORK_WIDTH_PX))
             stats.add(small)
             if progress and len(distances) % 30 == 0:
                 progress(f"{side} camera", len(distances), total)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas import mcap_format as M
+from schemas.poses import pos_quat_xyzw_from_T
 from umi_ingest.mcap_writer import EpisodeWriter
 from umi_ingest.video import H264Passthrough, encode_jpeg
 
@@ -94,19 +95,24 @@ def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) ->
     t0 = int(grid_t[start])
     for side in arms:
         yield t0, 1, lambda w, s=side: w.add_calibration(s, t0, intrinsics[s])
+    # Positions and quaternions of the whole episode at once (see mcap_writer.Pose).
+    tracker = {s: pos_quat_xyzw_from_T(a.T_world_tracker[start:stop]) for s, a in arms.items()}
+    tcp = {s: pos_quat_xyzw_from_T(a.T_world_tcp[start:stop]) for s, a in arms.items()}
     for k in range(start, stop):
         t = int(grid_t[k])
 
         def write(w: EpisodeWriter, k=k, t=t) -> None:
             tf = {}
+            i = k - start
             for side, arm in arms.items():
-                tf[M.tracker_frame(side)] = (M.WORLD_FRAME, arm.T_world_tracker[k])
+                p, q = tracker[side]
+                tf[M.tracker_frame(side)] = (M.WORLD_FRAME, (p[i], q[i]))
                 if k == start:
                     tf[M.tcp_frame(side)] = (M.tracker_frame(side), arm.T_tracker_tcp)
                     tf[M.camera_frame(side)] = (M.tracker_frame(side), arm.T_tracker_camera)
             w.add_transforms(t, tf)
             for side, arm in arms.items():
-                w.add_tcp_pose(side, t, arm.T_world_tcp[k])
+                w.add_tcp_pose(side, t, (tcp[side][0][i], tcp[side][1][i]))
                 w.add_gripper_state(
                     side,
                     t,

@@ -87,13 +87,28 @@ def _stamp(msg, t_ns: int):
     return msg
 
 
-def _set_pose(position, orientation, T: np.ndarray) -> None:
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.isfinite(T).all():
-        raise ValueError(f"expected a finite 4x4 pose, got shape {T.shape}")
-    position.x, position.y, position.z = (float(v) for v in T[:3, 3])
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
-    orientation.x, orientation.y, orientation.z, orientation.w = (float(v) for v in q)
+# A pose as the writer takes it: a 4x4 ``T_parent_child``, or ``(position (3,), quaternion (4,)
+# x, y, z, w)`` converted beforehand (one scipy call for a whole episode's poses costs what a
+# few single ones do: ``schemas.poses.pos_quat_xyzw_from_T``).
+Pose = np.ndarray | tuple[np.ndarray, np.ndarray]
+
+
+def _set_pose(position, orientation, pose: Pose) -> None:
+    if isinstance(pose, tuple):
+        p, q = (np.asarray(v, dtype=np.float64) for v in pose)
+        if (
+            p.shape != (3,)
+            or q.shape != (4,)
+            or not (np.isfinite(p).all() and np.isfinite(q).all())
+        ):
+            raise ValueError(f"expected a finite position (3,) and quaternion (4,), got {p} {q}")
+    else:
+        T = np.asarray(pose, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError(f"expected a finite 4x4 pose, got shape {T.shape}")
+        p, q = T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
+    position.x, position.y, position.z = p.tolist()
+    orientation.x, orientation.y, orientation.z, orientation.w = q.tolist()
 
 
 class EpisodeWriter:
@@ -294,8 +309,8 @@ class EpisodeWriter:
         msg.P.extend([fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0])
         self._write(M.topic(side, "calibration"), msg, t_ns, frame=False)
 
-    def add_transforms(self, t_ns: int, transforms: Mapping[str, tuple[str, np.ndarray]]) -> None:
-        """One ``/tf`` message: ``{child_frame: (parent_frame, T_parent_child)}``."""
+    def add_transforms(self, t_ns: int, transforms: Mapping[str, tuple[str, Pose]]) -> None:
+        """One ``/tf`` message: ``{child_frame: (parent_frame, T_parent_child)}`` (see ``Pose``)."""
         msg = FrameTransforms()
         for child, (parent, T) in transforms.items():
             unknown = {child, parent} - set(M.FRAMES)
@@ -306,7 +321,7 @@ class EpisodeWriter:
             _set_pose(tf.translation, tf.rotation, T)
         self._write(M.TF_TOPIC, msg, t_ns)
 
-    def add_tcp_pose(self, side: str, t_ns: int, T_world_tcp: np.ndarray) -> None:
+    def add_tcp_pose(self, side: str, t_ns: int, T_world_tcp: Pose) -> None:
         msg = _stamp(PoseInFrame(frame_id=M.WORLD_FRAME), t_ns)
         _set_pose(msg.pose.position, msg.pose.orientation, T_world_tcp)
         self._write(M.topic(side, "tcp_pose"), msg, t_ns)

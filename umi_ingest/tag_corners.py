@@ -1,15 +1,19 @@
-"""Sub-pixel corners of an ArUco marker from its four outer edges (see :func:`refine_corners_by_edges`).
+"""Sub-pixel corners of ArUco markers from their four outer edges (see :func:`refine_corners_by_edges`).
 
 Pixels follow OpenCV: ``(u, v)`` centred at integer coordinates; corners in ArUco's order (TL, TR,
-BR, BL) as ``(4, 2)`` float arrays.
+BR, BL) as ``(4, 2)`` float arrays. Several markers are refined in one pass of array operations
+(:func:`refine_many_by_edges`): at a few dozen edge points per side, numpy's per-call cost is
+most of the work, so a gripper's two finger tags cost about what one does.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 
-__all__ = ["refine_corners_by_edges", "min_side"]
+__all__ = ["refine_corners_by_edges", "refine_many_by_edges", "refine_with_status", "min_side"]
 
 
 def min_side(corners: np.ndarray) -> float:
@@ -33,70 +37,121 @@ def refine_corners_by_edges(
     ``corners`` unchanged when an edge cannot be found or the result moves too far to be a
     refinement (``cells``: marker side in cells, border included).
     """
-    start = np.asarray(corners, dtype=np.float64).reshape(4, 2)
-    c, limit = start, 2.0
+    return refine_many_by_edges(gray, [corners], cells, passes)[0]
+
+
+def refine_many_by_edges(
+    gray: np.ndarray, corners: Sequence[np.ndarray], cells: int, passes: int = 2
+) -> list[np.ndarray]:
+    """:func:`refine_corners_by_edges` for several markers at once (the same result for each)."""
+    return list(refine_with_status(gray, corners, cells, passes)[0])
+
+
+def refine_with_status(
+    gray: np.ndarray,
+    corners: Sequence[np.ndarray],
+    cells: int,
+    passes: int = 2,
+    settle: float = 0.25,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(T, 4, 2)`` refined corners and, per marker, whether the refinement *converged*: a pass
+    found all four edges and moved the corners by less than a quarter of its window (so the
+    window was centred on the edges), and the result was kept. A marker that did not converge
+    may still have been moved (the last pass's result), or returned as given."""
+    start = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
+    c = start.copy()
+    limit = np.full(len(c), 2.0)
+    active = np.ones(len(c), dtype=bool)
+    converged = np.zeros(len(c), dtype=bool)
     for _ in range(passes):
-        refined, reach = _edge_pass(gray, c, cells)
-        if refined is None:
+        idx = np.flatnonzero(active)
+        if not idx.size:
             break
-        limit = max(limit, reach)
-        moved = float(np.abs(refined - c).max())
-        c = refined
-        if moved < 0.25 * reach:  # the window was centred closely enough on the edge
-            break
-    if np.abs(c - start).max() > limit:
-        return start
-    return c
+        refined, reach, ok = _edge_pass(gray, c[idx], cells)
+        active[idx[~ok]] = False  # no edge found: keep the previous pass's corners
+        idx, refined, reach = idx[ok], refined[ok], reach[ok]
+        limit[idx] = np.maximum(limit[idx], reach)
+        moved = np.abs(refined - c[idx]).max(axis=(1, 2))
+        c[idx] = refined
+        done = idx[moved < settle * reach]  # the window was centred closely enough
+        active[done] = False
+        converged[done] = True
+    too_far = np.abs(c - start).max(axis=(1, 2)) > limit
+    c[too_far] = start[too_far]
+    return c, converged & ~too_far
 
 
-def _edge_pass(gray: np.ndarray, c: np.ndarray, cells: int) -> tuple[np.ndarray | None, float]:
-    """One refinement pass: the new corners (None when an edge is not found) and the reach."""
-    sides = c[[1, 2, 3, 0]] - c
-    length = np.hypot(sides[:, 0], sides[:, 1])
-    shortest = float(length.min())
-    if shortest < 4:
-        return None, 0.0
-    reach = min(max(0.4 * shortest / cells, 1.0), 6.0)
-    m = int(min(max(shortest / 4, 6), 24))
+def _edge_pass(
+    gray: np.ndarray, c: np.ndarray, cells: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One refinement pass over ``(T, 4, 2)`` corners: new corners, reach and success, per marker.
+
+    Markers are grouped by their sampling grid (points per side, samples across the edge) so
+    each group is one remap and one set of array operations; finger tags share one grid.
+    """
+    sides = c[:, [1, 2, 3, 0]] - c
+    length = np.hypot(sides[..., 0], sides[..., 1])  # (T, 4)
+    shortest = length.min(axis=1)
+    reach = np.clip(0.4 * shortest / cells, 1.0, 6.0)
+    m = np.clip(shortest / 4, 6, 24).astype(int)
+    n = np.floor((2 * reach + 1e-9) / 0.5).astype(int) + 1  # len(arange(-reach, reach, 0.5))
+    out = np.full_like(c, np.nan)
+    ok = np.zeros(len(c), dtype=bool)
+    usable = shortest >= 4
+    reach = np.where(usable, reach, 0.0)
+    for key in {(int(mi), int(ni)) for mi, ni in zip(m[usable], n[usable], strict=True)}:
+        g = np.flatnonzero(usable & (m == key[0]) & (n == key[1]))
+        out[g], ok[g] = _edge_pass_grid(gray, c[g], sides[g], length[g], reach[g], *key)
+    return out, reach, ok
+
+
+def _edge_pass_grid(gray, c, sides, length, reach, m: int, n: int):
+    """:func:`_edge_pass` for ``G`` markers sampled on one ``m`` x ``n`` grid per side."""
+    G = len(c)
     along = np.linspace(0.2, 0.8, m)
-    across = np.arange(-reach, reach + 1e-9, 0.5)
-    normal = sides[:, ::-1] * (-1.0, 1.0) / length[:, None]
-    base = (c[:, None, :] + along[:, None] * sides[:, None, :]).reshape(-1, 2)  # (4m, 2)
-    normals = np.repeat(normal, m, axis=0)
-    xy = (base[:, None, :] + across[:, None] * normals[:, None, :]).astype(np.float32)
+    across = -reach[:, None] + 0.5 * np.arange(n)  # (G, n)
+    normal = sides[..., ::-1] * (-1.0, 1.0) / length[..., None]  # (G, 4, 2)
+    base = c[:, :, None, :] + along[None, None, :, None] * sides[:, :, None, :]  # (G, 4, m, 2)
+    xy = base[:, :, :, None, :] + across[:, None, None, :, None] * normal[:, :, None, None, :]
+    xy = xy.reshape(G * 4 * m, n, 2).astype(np.float32)
     profile = cv2.remap(
         gray, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
     )
-    grad = np.diff(profile.astype(np.float64), axis=1)
+    grad = np.diff(profile.astype(np.float64), axis=1)  # (G*4*m, n-1)
     grad *= np.sign(grad.sum(axis=1, keepdims=True))  # either polarity (inverted markers)
     # Dropping weak gradients keeps noise from pulling the centroid to the window's middle.
-    weight = grad * (grad > 0.25 * grad.max(axis=1, keepdims=True))
-    total = weight.sum(axis=1)
-    ok = total > 0
-    offset = (weight @ (across[1:] - 0.25)) / np.where(ok, total, 1.0)
-    points = (base + offset[:, None] * normals).reshape(4, m, 2)
-    ok = ok.reshape(4, m)
-    if (ok.sum(axis=1) < m // 2).any():
-        return None, reach
-    lines = _fit_lines(points, ok)
-    r = np.abs(np.einsum("sk,smk->sm", lines[:, :2], points) + lines[:, 2:])
-    rms = np.sqrt((r**2 * ok).sum(axis=1, keepdims=True) / ok.sum(axis=1, keepdims=True))
-    keep = ok & (r <= np.maximum(2.5 * rms, 0.3))
-    if (keep.sum(axis=1) < m // 2).any():
-        return None, reach
-    lines = _fit_lines(points, keep)
-    # Corner k is where side k - 1 meets side k: the cross product of the two lines.
-    a, b = lines[[3, 0, 1, 2]], lines
-    w = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    if (np.abs(w) < 1e-9).any():
-        return None, reach
-    out = np.stack(
-        [a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]], 1
-    )
-    out /= w[:, None]
-    if not np.isfinite(out).all():
-        return None, reach
-    return out, reach
+    weight = (grad * (grad > 0.25 * grad.max(axis=1, keepdims=True))).reshape(G, 4, m, n - 1)
+    total = weight.sum(axis=3)
+    found = total > 0
+    mid = across[:, 1:] - 0.25  # centre of each difference
+    offset = np.einsum("gsmk,gk->gsm", weight, mid) / np.where(found, total, 1.0)
+    points = base + offset[..., None] * normal[:, :, None, :]
+    ok = (found.sum(axis=2) >= m // 2).all(axis=1)
+    found = found & ok[:, None, None]  # a failed marker's lines are computed, then discarded
+    flat = points.reshape(G * 4, m, 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        lines = _fit_lines(flat, found.reshape(G * 4, m))
+        r = np.abs(np.einsum("sk,smk->sm", lines[:, :2], flat) + lines[:, 2:]).reshape(G, 4, m)
+        rms = np.sqrt((r**2 * found).sum(axis=2, keepdims=True) / found.sum(axis=2, keepdims=True))
+        keep = found & (r <= np.maximum(2.5 * rms, 0.3))
+        ok &= (keep.sum(axis=2) >= m // 2).all(axis=1)
+        lines = _fit_lines(flat, (keep & ok[:, None, None]).reshape(G * 4, m)).reshape(G, 4, 3)
+        # Corner k is where side k - 1 meets side k: the cross product of the two lines.
+        a, b = lines[:, [3, 0, 1, 2]], lines
+        w = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+        ok &= (np.abs(w) >= 1e-9).all(axis=1)
+        out = (
+            np.stack(
+                [
+                    a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                    a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                ],
+                axis=-1,
+            )
+            / np.where(np.abs(w) >= 1e-9, w, 1.0)[..., None]
+        )
+    ok &= np.isfinite(out).all(axis=(1, 2))
+    return out, ok
 
 
 def _fit_lines(points: np.ndarray, mask: np.ndarray) -> np.ndarray:

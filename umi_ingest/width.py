@@ -28,7 +28,14 @@ import cv2
 import numpy as np
 
 from schemas.mcap_format import GripperState
-from umi_ingest.tag_corners import min_side, refine_corners_by_edges
+from umi_ingest.pyramid import halve
+from umi_ingest.tag_corners import (
+    min_side,
+    refine_corners_by_edges,
+    refine_many_by_edges,
+    refine_with_status,
+)
+from umi_ingest.tag_pattern import MarkerPattern
 
 __all__ = [
     "SOURCE_FINGER_TAGS",
@@ -89,7 +96,10 @@ class TagWidthMeter:
     hardly changes; at 1440x1080 the simulator's 154 px tags are found at a quarter of the
     resolution). With ``track``, a frame first looks for both tags in crops around where they were
     in the previous frame (``track_margin`` tag sides around each), and searches the ROI only when
-    that misses one; so ``measure`` reports only this gripper's tags while it tracks. Accuracy
+    that misses one; so ``measure`` reports only this gripper's tags while it tracks. With
+    ``follow`` (and ``refine="edges"``), a frame first skips the detector altogether: both tags'
+    edges are re-fitted from where they were and kept when the fit converges and each marker's
+    cells read as its id (``tag_pattern``); see :meth:`_follow`. Accuracy
     does not depend on that scale: corners are always refined on the full-resolution image
     (``refine``: ``"edges"``, see :func:`refine_corners_by_edges`; ``"subpix"``,
     ``cv2.cornerSubPix``; ``"none"``). The detector is stateful only through that scale
@@ -113,6 +123,7 @@ class TagWidthMeter:
         detector_parameters: cv2.aruco.DetectorParameters | None = None,
         track: bool = True,
         track_margin: float = DEFAULT_TRACK_MARGIN,
+        follow: bool = True,
     ):
         if refine not in REFINE_METHODS:
             raise ValueError(f"refine must be one of {REFINE_METHODS}, got {refine!r}")
@@ -149,7 +160,10 @@ class TagWidthMeter:
         self.tag_side_px: float | None = None  # smaller tag's side, full resolution, last seen
         self.track = track
         self.track_margin = track_margin
+        self.follow = follow and track
         self._last: dict[int, np.ndarray] = {}  # both tags' corners in the previous frame
+        self._before: dict[int, np.ndarray] = {}  # ... and in the frame before, when tracked
+        self.frames_followed = 0  # frames whose tags were re-fitted without the detector
         self.gate = None
         if width_calibration is not None:
             lo, hi = sorted(
@@ -166,7 +180,20 @@ class TagWidthMeter:
             # Sub-pixel corners on the detection image; full-resolution refinement follows.
             params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
         self._detector = cv2.aruco.ArucoDetector(dictionary, params)
+        self._track_detector = self._detector
+        if detector_parameters is None:
+            # The tracking mosaic holds tags min_tag_px..2*min_tag_px wide (see _halvings), a
+            # cell or two per threshold window of 3 and 13 px; ArUco's third default window (23
+            # px) costs half the call there and merges candidates on so small a canvas (on the
+            # benchmark's frames it found 860 of 926 tags against 922 without it).
+            track = cv2.aruco.DetectorParameters()
+            track.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            track.adaptiveThreshWinSizeMax = 13
+            self._track_detector = cv2.aruco.ArucoDetector(dictionary, track)
         self._cells = int(dictionary.markerSize) + 2 * int(params.markerBorderBits)
+        self._patterns = {
+            t: MarkerPattern(dictionary, t, int(params.markerBorderBits)) for t in self.tag_ids
+        }
         h = 0.5 * self.tag_size_m
         # IPPE_SQUARE's required order, which is ArUco's corner order (TL, TR, BR, BL).
         self._object_points = np.array(
@@ -190,16 +217,50 @@ class TagWidthMeter:
                 f"image is {gray.shape[1]}x{gray.shape[0]}, the intrinsics are for "
                 f"{self.width}x{self.height}"
             )
+        followed = self._follow(gray)
+        if followed:
+            self._before, self._last = self._last, followed
+            self.frames_followed += 1
+            return dict(followed)
         found = self._detect_around_last(gray)
         if not found:
             found = self._detect_in(gray, self._roi_box(gray.shape))
         if self.full_frame_fallback and self.roi is not None:
             if not all(t in found for t in self.tag_ids):
                 found = {**found, **self._detect_in(gray, (0, 0, gray.shape[1], gray.shape[0]))}
-        refined = {i: self._refine(gray, c) for i, c in found.items()}
+        refined = self._refine_all(gray, found)
         both = all(t in refined for t in self.tag_ids)
-        self._last = {t: refined[t] for t in self.tag_ids} if both and self.track else {}
+        last = {t: refined[t] for t in self.tag_ids} if both and self.track else {}
+        self._before, self._last = (self._last if last else {}), last
         return refined
+
+    def _follow(self, gray: np.ndarray) -> dict[int, np.ndarray]:
+        """Both tags re-fitted from where they were, without the detector, else ``{}``.
+
+        Each tag's edges are fitted from its previous corners moved on by their last motion
+        (fingers move smoothly), and kept only when the fit converged and the marker's cells
+        read as its id (``tag_pattern``); otherwise the frame goes to the detector. Converged
+        means the last of up to three passes moved the corners by under 5 % of its window: with
+        the detector's looser stop (a quarter), where the start lies still shows in the result
+        (up to 0.14 mm of tag distance at 480x360 against the detector's start; 0.12 mm, within
+        the two searches' own scatter, at 5 %). Skipping the detector halves the cost of a frame
+        (0.6 against 1.1 ms at 1440x1080, benchmark frames).
+        """
+        if not (self.follow and self._last) or self.refine != "edges":
+            return {}
+        starts = []
+        for t in self.tag_ids:
+            c, before = self._last[t], self._before.get(t)
+            starts.append(c if before is None else 2.0 * c - before)
+        if min(min_side(c) for c in starts) / self._cells < MIN_EDGE_CELL_PX:
+            return {}
+        refined, converged = refine_with_status(gray, starts, self._cells, passes=3, settle=0.05)
+        if not converged.all():
+            return {}
+        out = dict(zip(self.tag_ids, refined, strict=True))
+        if not all(self._patterns[t].matches(gray, c) for t, c in out.items()):
+            return {}
+        return out
 
     def _detect_around_last(self, gray: np.ndarray) -> dict[int, np.ndarray]:
         """Both tags from crops around where they were in the previous frame, else ``{}``.
@@ -209,7 +270,8 @@ class TagWidthMeter:
         """
         if not self._last:
             return {}
-        step = 1 << self._halvings(0)
+        k = self._halvings(0)
+        step = 1 << k
         tiles, origins = [], []
         for t in self.tag_ids:
             corners = self._last[t]
@@ -220,12 +282,7 @@ class TagWidthMeter:
             x1, y1 = x0 + (x1 - x0) // step * step, y0 + (y1 - y0) // step * step
             if x1 <= x0 or y1 <= y0:
                 return {}
-            tile = gray[y0:y1, x0:x1]
-            if step > 1:
-                tile = cv2.resize(
-                    tile, ((x1 - x0) // step, (y1 - y0) // step), interpolation=cv2.INTER_AREA
-                )
-            tiles.append(tile)
+            tiles.append(halve(gray[y0:y1, x0:x1], k))
             origins.append((x0, y0))
         # Both crops side by side in one image: one detector call costs about as much as one
         # small crop, whatever its size (fixed costs dominate at this size).
@@ -237,7 +294,7 @@ class TagWidthMeter:
             canvas[: tile.shape[0], x : x + tile.shape[1]] = tile
             offsets.append(x)
             x += tile.shape[1] + gap
-        corners_found, ids, _ = self._detector.detectMarkers(canvas)
+        corners_found, ids, _ = self._track_detector.detectMarkers(canvas)
         if ids is None:
             return {}
         found: dict[int, np.ndarray] = {}
@@ -277,12 +334,7 @@ class TagWidthMeter:
         # Powers of two only: 2x2 box averaging is exact, cheap, and keeps pixel centres aligned.
         step = 1 << k
         x1, y1 = x0 + (x1 - x0) // step * step, y0 + (y1 - y0) // step * step
-        crop = gray[y0:y1, x0:x1]
-        for _ in range(k):
-            crop = cv2.resize(
-                crop, (crop.shape[1] // 2, crop.shape[0] // 2), interpolation=cv2.INTER_AREA
-            )
-        corners, ids, _ = self._detector.detectMarkers(crop)
+        corners, ids, _ = self._detector.detectMarkers(halve(gray[y0:y1, x0:x1], k))
         if ids is None:
             return {}
         out = {}
@@ -291,6 +343,19 @@ class TagWidthMeter:
             c = (c.reshape(4, 2).astype(np.float64) + 0.5) * step - 0.5
             out[int(i)] = c + (x0, y0)
         return out
+
+    def _refine_all(self, gray: np.ndarray, found: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """Every marker refined; those large enough for edges in one batch."""
+        by_edges = [
+            i
+            for i, c in found.items()
+            if self.refine == "edges" and min_side(c) / self._cells >= MIN_EDGE_CELL_PX
+        ]
+        out = {i: self._refine(gray, c) for i, c in found.items() if i not in by_edges}
+        if by_edges:
+            batch = refine_many_by_edges(gray, [found[i] for i in by_edges], self._cells)
+            out.update(zip(by_edges, batch, strict=True))
+        return {i: out[i] for i in found}
 
     def _refine(self, gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
         cell_px = min_side(corners) / self._cells
