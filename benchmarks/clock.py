@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))
 
 from schemas.raw_logs import read_timestamps_csv  # noqa: E402
 from umi_ingest import clock  # noqa: E402
+from umi_ingest.clock.session import MAX_MOTION_FRAMES  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 
 # Seeds over the simulator's task families (fold, press, wipe, tidy, shake and pour), offsets over
@@ -60,7 +61,7 @@ def session_for(cache: Path, seed: int, offset_ms: float, minutes: float, res: t
     return path
 
 
-def measure_camera(session: Path, name: str) -> dict:
+def measure_camera(session: Path, name: str, max_frames: int) -> dict:
     truth = json.loads((session / "ground_truth" / "truth.json").read_text())["clock"][name]
     doc = json.loads((session / "session.json").read_text())
     cam = next(c for c in doc["cameras"] if c["name"] == name)
@@ -85,7 +86,7 @@ def measure_camera(session: Path, name: str) -> dict:
     cv2.setNumThreads(threads)
 
     start = time.perf_counter()
-    al = clock.align_session(session, name, frames=frames)
+    al = clock.align_session(session, name, frames=frames, max_frames=max_frames)
     align_s = time.perf_counter() - start
     est = al.estimate
     err_ms = al.offset_ms - truth["offset_ms"]
@@ -164,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--minutes", type=float, default=0.5)
     parser.add_argument("--cases", default=DEFAULT_CASES, help="seed:offset_ms,...")
     parser.add_argument("--cache", type=Path, help="keep simulated sessions here")
+    parser.add_argument(
+        "--max-frames",
+        type=int,
+        default=MAX_MOTION_FRAMES,
+        help="image motion on at most this many frames (ingest's default)",
+    )
     args = parser.parse_args(argv)
     w, h = (int(v) for v in args.resolution.lower().split("x"))
     res = (w, h)
@@ -175,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         for seed, offset_ms in parse_cases(args.cases):
             session = session_for(cache, seed, offset_ms, args.minutes, res)
             for name in ("right_camera", "left_camera"):
-                rows.append(measure_camera(session, name))
+                rows.append(measure_camera(session, name, args.max_frames))
                 print(
                     f"  {session.name} {name}: err {rows[-1]['err_ms']:+.2f} ms, "
                     f"confidence {rows[-1]['confidence']:.2f}",
@@ -189,6 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         "resolution": list(res),
         "minutes": args.minutes,
         "cases": args.cases,
+        "max_frames": args.max_frames,
         "target_abs_err_ms": TARGET_MS,
         "confident_threshold": CONFIDENT,
         "summary": summary,

@@ -1,9 +1,10 @@
 """Ingest benchmark: speed against the decode floor, and pose accuracy against simple baselines.
 
-    python benchmarks/ingest.py --json out.json [--minutes 1] [--resolution 1440x1080]
+    python benchmarks/ingest.py --json out.json [--minutes 1] [--resolution 1440x1080] [--repeat 3]
 
 On one simulated two-camera session, measured in the same run (these machines are noisy):
-- ``decode_floor_ratio``: ingest wall time / wall time of only decoding the same videos once;
+- ``decode_floor_ratio``: ingest wall time / wall time of only decoding the same videos once
+  (the fastest of ``--repeat`` alternating runs of each);
 - ``realtime_factor``: recorded seconds / ingest wall seconds;
 - ``pos_rmse_mm`` / ``rot_err_deg``: TCP pose error at the episode frames against ground truth,
   for ``interp`` (linear + SLERP between trusted samples), ``kf_forward`` (a forward-only filterpy
@@ -81,6 +82,7 @@ def main() -> None:
     ap.add_argument("--resolution", default="1440x1080")
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--workdir", type=Path, default=None, help="keep the session here (reused)")
+    ap.add_argument("--repeat", type=int, default=3, help="ingest runs timed (the fastest counts)")
     args = ap.parse_args()
     # A session too short for a whole task clip has no episode to score.
     w, h = (int(v) for v in args.resolution.split("x"))
@@ -91,14 +93,19 @@ def main() -> None:
         simulate(session, SimConfig(seed=args.seed, minutes=args.minutes, resolution=(w, h)))
     truth = json.loads((session / "ground_truth" / "truth.json").read_text())
 
-    t_decode = decode_only(session)
+    # Decode and ingest alternate, each timed --repeat times (the floor once more, so that it
+    # is measured on both sides of every ingest); each side keeps its fastest run, as timeit
+    # does: a slower run measures the machine's other tenants, not the code.
     out = work / "episodes"
-    shutil.rmtree(out, ignore_errors=True)
-    t0 = time.perf_counter()
-    (outcome,) = ingest_many([session], out, IngestOptions())
-    t_ingest = time.perf_counter() - t0
-    t_decode_again = decode_only(session)  # the floor measured on both sides of the ingest
-    floor = min(t_decode, t_decode_again)
+    decode_s = [decode_only(session)]
+    ingest_s = []
+    for _ in range(args.repeat):
+        shutil.rmtree(out, ignore_errors=True)
+        t0 = time.perf_counter()
+        (outcome,) = ingest_many([session], out, IngestOptions())
+        ingest_s.append(time.perf_counter() - t0)
+        decode_s.append(decode_only(session))
+    t_ingest, floor = min(ingest_s), min(decode_s)
 
     inputs = read_inputs(session)
     t_ref, T_ref, ok_ref, _ = clean_samples(inputs.logs["static_reference"])
@@ -139,6 +146,8 @@ def main() -> None:
             "frames_written": outcome.frames_written,
             "ingest_s": t_ingest,
             "decode_only_s": floor,
+            "ingest_runs_s": ingest_s,
+            "decode_runs_s": decode_s,
             "decode_floor_ratio": t_ingest / floor,
             "realtime_factor": recorded_s / t_ingest,
             "offset_err_ms": est - truth["clock"]["right_camera"]["offset_ms"],

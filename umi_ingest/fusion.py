@@ -34,9 +34,9 @@ from schemas.poses import is_rotation, make_T
 from umi_ingest.fusion_clean import CleanReport, clean_samples
 from umi_ingest.fusion_config import FusionConfig, Reject
 from umi_ingest.fusion_extrinsics import GripperPoses, apply_extrinsics, gripper_poses
-from umi_ingest.fusion_gate import gate_samples
+from umi_ingest.fusion_gate import GateResult, gate_samples
 from umi_ingest.fusion_reference import ReferenceReport, WorldFrame, world_from_reference
-from umi_ingest.fusion_smooth import smooth_track
+from umi_ingest.fusion_smooth import SmoothedTrack, smooth_track
 
 __all__ = [
     "FusionConfig",
@@ -46,6 +46,8 @@ __all__ = [
     "FusedTrack",
     "clean_samples",
     "fuse_tracker",
+    "fuse_samples",
+    "FusedSamples",
     "world_from_reference",
     "WorldFrame",
     "ReferenceReport",
@@ -131,11 +133,29 @@ def fuse_tracker(
 
     ``t_ns`` must strictly increase (use :func:`clean_samples`); ``T_universe_tracker`` ``(N, 4,
     4)``; ``trusted`` ``(N,)``. Samples that are not finite rigid transforms count as untrusted.
+    The same as ``fuse_samples(...).at(query_t_ns)``.
+    """
+    return fuse_samples(t_ns, T_universe_tracker, trusted, max_gap_s=max_gap_s, config=config).at(
+        query_t_ns
+    )
+
+
+def fuse_samples(
+    t_ns: np.ndarray,
+    T_universe_tracker: np.ndarray,
+    trusted: np.ndarray,
+    *,
+    max_gap_s: float = 0.1,
+    config: FusionConfig = FusionConfig(),
+) -> FusedSamples:
+    """The part of :func:`fuse_tracker` that needs no query times: gating and smoothing.
+
+    Ingest runs it while the cameras are still being decoded (the frame times wait on the clock
+    estimate), and evaluates the result at the frames afterwards (:meth:`FusedSamples.at`).
     """
     t_ns = np.asarray(t_ns, dtype=np.int64)
     T = np.asarray(T_universe_tracker, dtype=np.float64)
-    query_t_ns = np.asarray(query_t_ns, dtype=np.int64)
-    n, m = len(t_ns), len(query_t_ns)
+    n = len(t_ns)
     if T.shape != (n, 4, 4) or np.shape(trusted) != (n,):
         raise ValueError(f"expected T (N, 4, 4) and trusted (N,) for N={n} stamps")
     if n > 1 and not (np.diff(t_ns) > 0).all():
@@ -152,54 +172,71 @@ def fuse_tracker(
         quat[trusted] = Rotation.from_matrix(T[trusted, :3, :3]).as_quat()
     pos = np.where(trusted[:, None], T[:, :3, 3], 0.0)
     gate = gate_samples(t, pos, quat, trusted, max_gap_s, config)
+    smoothed = [smooth_track(tr, config.q_pos, config.q_rot) for tr in gate.tracks]
+    return FusedSamples(t_ns=t_ns, t0_ns=t0, trusted=trusted, gate=gate, smoothed=smoothed)
 
-    out_T = np.full((m, 4, 4), np.nan)
-    pos_cov = np.full((m, 3, 3), np.nan)
-    rot_cov = np.full((m, 3, 3), np.nan)
-    track_of = np.full(m, -1, dtype=np.int64)
-    tq = (query_t_ns - t0) * 1e-9
-    tracks = []
-    for k, tr in enumerate(gate.tracks):
-        smoothed = smooth_track(tr, config.q_pos, config.q_rot)
-        t_start, t_end = t_ns[tr.index[0]], t_ns[tr.index[-1]]
-        inside = np.flatnonzero((query_t_ns >= t_start) & (query_t_ns <= t_end))
-        if len(inside):
-            p, R, var_p, var_r = smoothed.at(tq[inside])
-            out_T[inside] = make_T(R.as_matrix(), p)
-            pos_cov[inside] = var_p[:, None, None] * np.eye(3)
-            rot_cov[inside] = var_r[:, None, None] * np.eye(3)
-            track_of[inside] = k
-        tracks.append(
-            {
-                "t_start_ns": int(t_start),
-                "t_end_ns": int(t_end),
-                "n_samples": len(tr),
-                "start": tr.start,
-                "end": tr.end,
-            }
+
+@dataclass(frozen=True, eq=False)
+class FusedSamples:
+    """One tracker's gated and smoothed tracks (:func:`fuse_samples`), to evaluate at any times."""
+
+    t_ns: np.ndarray
+    t0_ns: int
+    trusted: np.ndarray
+    gate: GateResult
+    smoothed: list[SmoothedTrack]
+
+    def at(self, query_t_ns: np.ndarray) -> FusedTrack:
+        """The fused pose at ``query_t_ns`` (any order); see :class:`FusedTrack`."""
+        t_ns, gate = self.t_ns, self.gate
+        query_t_ns = np.asarray(query_t_ns, dtype=np.int64)
+        n, m = len(t_ns), len(query_t_ns)
+        out_T = np.full((m, 4, 4), np.nan)
+        pos_cov = np.full((m, 3, 3), np.nan)
+        rot_cov = np.full((m, 3, 3), np.nan)
+        track_of = np.full(m, -1, dtype=np.int64)
+        tq = (query_t_ns - self.t0_ns) * 1e-9
+        tracks = []
+        for k, (tr, smoothed) in enumerate(zip(gate.tracks, self.smoothed, strict=True)):
+            t_start, t_end = t_ns[tr.index[0]], t_ns[tr.index[-1]]
+            inside = np.flatnonzero((query_t_ns >= t_start) & (query_t_ns <= t_end))
+            if len(inside):
+                p, R, var_p, var_r = smoothed.at(tq[inside])
+                out_T[inside] = make_T(R.as_matrix(), p)
+                pos_cov[inside] = var_p[:, None, None] * np.eye(3)
+                rot_cov[inside] = var_r[:, None, None] * np.eye(3)
+                track_of[inside] = k
+            tracks.append(
+                {
+                    "t_start_ns": int(t_start),
+                    "t_end_ns": int(t_end),
+                    "n_samples": len(tr),
+                    "start": tr.start,
+                    "end": tr.end,
+                }
+            )
+        accepted = gate.reason == 0
+        valid = track_of >= 0
+        report = FusionReport(
+            n_samples=n,
+            n_trusted=int(self.trusted.sum()),
+            n_accepted=int(accepted.sum()),
+            rejected={f.name: int((gate.reason & f).astype(bool).sum()) for f in Reject},
+            n_tracks=len(tracks),
+            n_switches=gate.n_switches,
+            n_dropped_tracks=gate.n_dropped_tracks,
+            tracks=tracks,
+            n_queries=m,
+            n_valid=int(valid.sum()),
         )
-    accepted = gate.reason == 0
-    valid = track_of >= 0
-    report = FusionReport(
-        n_samples=n,
-        n_trusted=int(trusted.sum()),
-        n_accepted=int(accepted.sum()),
-        rejected={f.name: int((gate.reason & f).astype(bool).sum()) for f in Reject},
-        n_tracks=len(tracks),
-        n_switches=gate.n_switches,
-        n_dropped_tracks=gate.n_dropped_tracks,
-        tracks=tracks,
-        n_queries=m,
-        n_valid=int(valid.sum()),
-    )
-    return FusedTrack(
-        query_t_ns=query_t_ns,
-        T=out_T,
-        valid=valid,
-        pos_cov=pos_cov,
-        rot_cov=rot_cov,
-        gap_ms=_gap_ms(t_ns[accepted], query_t_ns),
-        track=track_of,
-        reason=gate.reason,
-        report=report,
-    )
+        return FusedTrack(
+            query_t_ns=query_t_ns,
+            T=out_T,
+            valid=valid,
+            pos_cov=pos_cov,
+            rot_cov=rot_cov,
+            gap_ms=_gap_ms(t_ns[accepted], query_t_ns),
+            track=track_of,
+            reason=gate.reason,
+            report=report,
+        )

@@ -26,8 +26,9 @@ class ImageStats:
     _prev: np.ndarray | None = None
 
     def add(self, gray_small: np.ndarray) -> None:
-        # OpenCV's reductions: one pass each in C, where numpy's var makes temporaries.
-        _, std = cv2.meanStdDev(cv2.Laplacian(gray_small, cv2.CV_32F))
+        # OpenCV's reductions: one pass each in C, where numpy's var makes temporaries. An 8-bit
+        # image's Laplacian fits int16 exactly, and int16 is the cheaper one to write.
+        _, std = cv2.meanStdDev(cv2.Laplacian(gray_small, cv2.CV_16S))
         self.sharpness.append(float(std[0, 0]) ** 2)
         self.brightness.append(cv2.mean(gray_small)[0])
         if self._prev is None or self._prev.shape != gray_small.shape:

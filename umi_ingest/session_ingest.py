@@ -23,7 +23,7 @@ from umi_ingest.camera_pass import CameraAnalysis, analyse_camera
 from umi_ingest.episode_out import ArmTrack, CameraStream, write_episode
 from umi_ingest.episodes import plan_episodes
 from umi_ingest.frames import UsableFrames, pair_frames, usable_frames
-from umi_ingest.fusion import clean_samples, fuse_tracker
+from umi_ingest.fusion import clean_samples, fuse_samples
 from umi_ingest.fusion_extrinsics import gripper_poses
 from umi_ingest.fusion_reference import world_from_reference
 from umi_ingest.inputs import OutputError, SessionInputs
@@ -75,12 +75,32 @@ def _events(inputs: SessionInputs) -> list[tuple[int, str]]:
     ]
 
 
-def _arm(inputs, side, grid_t, world, analysis, video_index, options) -> tuple[ArmTrack, dict]:
-    role = f"{side}_gripper"
-    t, T, trusted, clean = clean_samples(inputs.logs[role])
+def _world(inputs: SessionInputs):
+    """``(WorldFrame or None, its report)`` from the static reference, when there is one."""
+    if "static_reference" not in inputs.logs:
+        return None, None
+    t, T, trusted, _ = clean_samples(inputs.logs["static_reference"])
+    return world_from_reference((t, T, trusted))
+
+
+def _tracker_samples(inputs: SessionInputs, side: str, world, options):
+    """One gripper tracker's log cleaned, moved into the world and fused (no frame times yet)."""
+    t, T, trusted, clean = clean_samples(inputs.logs[f"{side}_gripper"])
     if world is not None:
         T = world.to_world(t, T)
-    fused = fuse_tracker(t, T, trusted, grid_t, max_gap_s=options.max_pose_gap_s)
+    fused = fuse_samples(t, T, trusted, max_gap_s=options.max_pose_gap_s)
+    return t, trusted, clean, fused
+
+
+def _trackers(inputs: SessionInputs, options):
+    world, ref_report = _world(inputs)
+    return world, ref_report, {s: _tracker_samples(inputs, s, world, options) for s in inputs.sides}
+
+
+def _arm(inputs, side, grid_t, samples, analysis, video_index, options) -> tuple[ArmTrack, dict]:
+    role = f"{side}_gripper"
+    t, trusted, clean, fused_samples = samples
+    fused = fused_samples.at(grid_t)
     ext = inputs.trackers[role]["extrinsics"]
     T_tracker_tcp = np.asarray(ext["T_tracker_tcp"], dtype=np.float64)
     T_tracker_camera = np.asarray(ext["T_tracker_camera"], dtype=np.float64)
@@ -139,11 +159,15 @@ def ingest_session(
     analysis: dict[str, CameraAnalysis] = {}
     usable: dict[str, UsableFrames] = {}
     # One thread per camera: decoding and OpenCV release the GIL, so the two passes overlap.
-    with ThreadPoolExecutor(len(sides)) as pool:
+    # The trackers' fusion needs no frame times until its last step: it runs beside them, in
+    # the time the decoders leave a core idle, instead of after them.
+    with ThreadPoolExecutor(len(sides) + 1) as pool:
         passes = {
             s: pool.submit(analyse_camera, inputs, s, options.offset_ms, progress) for s in sides
         }
+        trackers = pool.submit(_trackers, inputs, options)
         analysed = {s: f.result() for s, f in passes.items()}
+        world, ref_report, samples = trackers.result()
     for side in sides:
         a = analysed[side]
         analysis[side] = a
@@ -167,10 +191,7 @@ def ingest_session(
     grid_rows = np.flatnonzero(keep)
     grid_t = grid.t_ns[grid_rows]
 
-    world, ref_report = (None, None)
     if "static_reference" in inputs.logs:
-        t, T, trusted, _ = clean_samples(inputs.logs["static_reference"])
-        world, ref_report = world_from_reference((t, T, trusted))
         result.fusion["static_reference"] = ref_report.as_dict() if ref_report else None
         if world is None:
             result.notes.append("static reference never trusted: world = OpenVR universe")
@@ -183,7 +204,7 @@ def ingest_session(
         rows = partner[side][grid_rows]
         video_index[side] = usable[side].video_index[rows]
         arms[side], result.fusion[f"{side}_gripper"] = _arm(
-            inputs, side, grid_t, world, analysis[side], video_index[side], options
+            inputs, side, grid_t, samples[side], analysis[side], video_index[side], options
         )
     valid = np.logical_and.reduce([a.pose_valid & a.width_valid for a in arms.values()])
     plan = plan_episodes(grid_t, valid, _events(inputs), options.min_episode_frames)

@@ -8,6 +8,7 @@ most of the work, so a gripper's two finger tags cost about what one does.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 
 import cv2
@@ -108,15 +109,17 @@ def _edge_pass(
 def _edge_pass_grid(gray, c, sides, length, reach, m: int, n: int):
     """:func:`_edge_pass` for ``G`` markers sampled on one ``m`` x ``n`` grid per side."""
     G = len(c)
-    along = np.linspace(0.2, 0.8, m)
+    along = _along(m)
     across = -reach[:, None] + 0.5 * np.arange(n)  # (G, n)
     normal = sides[..., ::-1] * (-1.0, 1.0) / length[..., None]  # (G, 4, 2)
     base = c[:, :, None, :] + along[None, None, :, None] * sides[:, :, None, :]  # (G, 4, m, 2)
-    xy = base[:, :, :, None, :] + across[:, None, None, :, None] * normal[:, :, None, None, :]
-    xy = xy.reshape(G * 4 * m, n, 2).astype(np.float32)
-    profile = cv2.remap(
-        gray, xy[..., 0], xy[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
-    )
+    # One contiguous float32 map per axis (OpenCV would copy strided ones).
+    step = across[:, None, None, :]
+    maps = [
+        (base[..., k, None] + step * normal[:, :, None, None, k]).astype(np.float32).reshape(-1, n)
+        for k in (0, 1)
+    ]
+    profile = cv2.remap(gray, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     grad = np.diff(profile.astype(np.float64), axis=1)  # (G*4*m, n-1)
     grad *= np.sign(grad.sum(axis=1, keepdims=True))  # either polarity (inverted markers)
     # Dropping weak gradients keeps noise from pulling the centroid to the window's middle.
@@ -154,13 +157,20 @@ def _edge_pass_grid(gray, c, sides, length, reach, m: int, n: int):
     return out, ok
 
 
+@functools.cache
+def _along(m: int) -> np.ndarray:
+    """Where edge points sit along a side: its middle 60 %, ``m`` of them."""
+    return np.linspace(0.2, 0.8, m)
+
+
 def _fit_lines(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(S, 3) total-least-squares lines ``a x + b y + c = 0`` (unit normal) through masked points."""
     w = mask.astype(np.float64)
     mean = np.einsum("sm,smk->sk", w, points) / w.sum(axis=1, keepdims=True)
     d = points - mean[:, None, :]
-    dx, dy = d[..., 0], d[..., 1]
-    sxx, syy, sxy = (w * dx * dx).sum(1), (w * dy * dy).sum(1), (w * dx * dy).sum(1)
-    theta = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of largest spread
-    normal = np.stack([-np.sin(theta), np.cos(theta)], axis=1)
-    return np.concatenate([normal, -(normal * mean).sum(axis=1, keepdims=True)], axis=1)
+    cov = np.einsum("sm,smi,smj->sij", w, d, d)  # weighted scatter (S, 2, 2)
+    theta = 0.5 * np.arctan2(2 * cov[:, 0, 1], cov[:, 0, 0] - cov[:, 1, 1])  # largest spread
+    out = np.empty((len(points), 3))
+    out[:, 0], out[:, 1] = -np.sin(theta), np.cos(theta)
+    out[:, 2] = -(out[:, 0] * mean[:, 0] + out[:, 1] * mean[:, 1])
+    return out

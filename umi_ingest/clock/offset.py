@@ -211,7 +211,32 @@ class _Scorer:
         return num / den if den > 0 else 0.0
 
     def curve(self, lags_ns: np.ndarray, w: np.ndarray | None = None) -> np.ndarray:
-        return np.array([self.score(lag, w) for lag in lags_ns])
+        """:meth:`score` at every lag: the tracker evaluated at all of them in one call, and the
+        smoothing one sparse product for all (the search scores a few hundred lags per camera,
+        which one at a time cost more than the image motion of the frames)."""
+        lags_ns = np.asarray(lags_ns, dtype=np.float64)
+        w = self.w if w is None else w
+        sw = w.sum()
+        if sw <= 0 or not len(lags_ns):
+            return np.zeros(len(lags_ns))
+        S, camera = self._operator(w)
+        c = camera - (w @ camera) / sw
+        cc = float(np.sum(w[:, None] * c * c))
+        n = len(self.a)
+        out = []
+        for part in np.array_split(lags_ns, max(1, len(lags_ns) // 64)):
+            f, valid = self.tracker_at(
+                (self.a[None, :] - part[:, None]).ravel(), (self.b[None, :] - part[:, None]).ravel()
+            )
+            B = np.where(valid[:, None], np.nan_to_num(f), 0.0).reshape(len(part), n, -1)
+            k = B.shape[2]
+            B = (S @ B.transpose(1, 0, 2).reshape(n, -1)).reshape(n, len(part), k)
+            B = B - np.einsum("n,nlk->lk", w, B)[None] / sw
+            num = np.einsum("n,nk,nlk->l", w, c, B)
+            bb = np.einsum("n,nlk,nlk->l", w, B, B)
+            den = np.sqrt(cc * bb)
+            out.append(np.where(den > 0, num / np.where(den > 0, den, 1.0), 0.0))
+        return np.concatenate(out)
 
     def motion_rms(self, lag_ns: float) -> float:
         """RMS of the smoothed tracker features over the usable samples."""

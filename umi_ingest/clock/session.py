@@ -27,8 +27,10 @@ SOURCE_ESTIMATED = "estimated"
 SOURCE_SESSION_JSON = "session.json"
 SOURCE_ARGUMENT = "--offset-ms"
 # Image motion (optical flow) is measured on at most this many frames, the windows where the
-# tracker moves most: 30 s at 30 Hz, as much as benchmarks/clock.py validates the estimate on.
-MAX_MOTION_FRAMES = 900
+# tracker moves most: 20 s at 30 Hz. benchmarks/clock.py --minutes 1 (7 seeds x 2 cameras):
+# max |error| 0.91 ms, median 0.31 ms, none confidently wrong; 900 frames gave 0.42 / 0.26 ms
+# for half as much optical flow again (in a one-minute session, a third of ingest's own work).
+MAX_MOTION_FRAMES = 600
 
 
 def select_motion_frames(
