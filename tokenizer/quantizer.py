@@ -61,7 +61,7 @@ class CodeSearch:
     memory; ties go to the lowest index, as ``argmax`` does.
     """
 
-    BLOCK = 2048
+    BLOCK = 512  # 2 MB of similarities at K = 1024: 1.3x the chunks/s of 2048 rows (8 MB)
 
     def __init__(self, codes: torch.Tensor):
         self.codes_t = codes.detach().float().t().contiguous()  # (c, K)
