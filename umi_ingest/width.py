@@ -205,7 +205,9 @@ class TagWidthMeter:
     def detect(self, gray: np.ndarray) -> dict[int, np.ndarray]:
         """All markers found, as ``{id: (4, 2) float corners}`` in full-image pixels, refined.
 
-        Searches the ROI first and, when it lacks one of this gripper's tags, the full frame.
+        While tracking: the two tags followed without the detector (:meth:`_follow`), else found
+        in crops around their last corners. Otherwise, or when that misses: the ROI, then, when
+        it lacks one of this gripper's tags, the full frame.
         """
         if gray.ndim != 2 or gray.dtype != np.uint8:
             raise ValueError(
