@@ -56,8 +56,8 @@ def refine_with_status(
     settle: float = 0.25,
 ) -> tuple[np.ndarray, np.ndarray]:
     """``(T, 4, 2)`` refined corners and, per marker, whether the refinement *converged*: a pass
-    found all four edges and moved the corners by less than a quarter of its window (so the
-    window was centred on the edges), and the result was kept. A marker that did not converge
+    found all four edges and moved the corners by less than ``settle`` of its window (a quarter
+    by default: the window was centred on the edges), and the result was kept. A marker that did not converge
     may still have been moved (the last pass's result), or returned as given."""
     start = np.asarray(corners, dtype=np.float64).reshape(-1, 4, 2)
     c = start.copy()

@@ -248,13 +248,13 @@ class TagWidthMeter:
         the two searches' own scatter, at 5 %). Skipping the detector halves the cost of a frame
         (0.6 against 1.1 ms at 1440x1080, benchmark frames).
         """
-        if not (self.follow and self._last) or self.refine != "edges":
+        if not (self.follow and self._last):
             return {}
         starts = []
         for t in self.tag_ids:
             c, before = self._last[t], self._before.get(t)
             starts.append(c if before is None else 2.0 * c - before)
-        if min(min_side(c) for c in starts) / self._cells < MIN_EDGE_CELL_PX:
+        if not all(self._by_edges(c) for c in starts):
             return {}
         refined, converged = refine_with_status(gray, starts, self._cells, passes=3, settle=0.05)
         if not converged.all():
@@ -348,21 +348,19 @@ class TagWidthMeter:
 
     def _refine_all(self, gray: np.ndarray, found: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """Every marker refined; those large enough for edges in one batch."""
-        by_edges = [
-            i
-            for i, c in found.items()
-            if self.refine == "edges" and min_side(c) / self._cells >= MIN_EDGE_CELL_PX
-        ]
-        out = {i: self._refine(gray, c) for i, c in found.items() if i not in by_edges}
+        by_edges = [i for i, c in found.items() if self._by_edges(c)]
+        out = {i: self._refine_corners(gray, c) for i, c in found.items() if i not in by_edges}
         if by_edges:
             batch = refine_many_by_edges(gray, [found[i] for i in by_edges], self._cells)
             out.update(zip(by_edges, batch, strict=True))
         return {i: out[i] for i in found}
 
-    def _refine(self, gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
-        cell_px = min_side(corners) / self._cells
-        if self.refine == "edges" and cell_px >= MIN_EDGE_CELL_PX:
-            return refine_corners_by_edges(gray, corners, self._cells)
+    def _by_edges(self, corners: np.ndarray) -> bool:
+        """Whether a marker this size is refined by its edges (see ``MIN_EDGE_CELL_PX``)."""
+        return self.refine == "edges" and min_side(corners) / self._cells >= MIN_EDGE_CELL_PX
+
+    def _refine_corners(self, gray: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """A marker not refined by its edges: ``cornerSubPix``, or as detected (``"none"``)."""
         if self.refine in ("edges", "subpix"):
             pts = corners.astype(np.float32).reshape(-1, 1, 2)
             # Well inside the marker's border cell, so the window sees one corner only.
