@@ -5,13 +5,15 @@
 
 ``--data motion`` (default): many minutes of the simulator's task scripts and motion model sampled
 at 30 Hz without rendering video (``benchmarks/tokenizer_motion.py``; tens of thousands of chunks in
-seconds), every clip an episode. ``--data episodes``: simulated sessions rendered and ingested (the
-real pipeline path; slow, few chunks), cached under ``--work``. Seeds and tasks unlike the tests';
-split by episode (never by chunk); the RVQ tokenizer is trained on the training episodes and every
-method is scored on the held-out ones. Speed: encode + decode of the same held-out batch for RVQ and
-FAST (scale 10) at each of ``--threads``. Prints the rate-distortion table and
-writes the JSON (``equal_error_token_ratio``, ``min_codebook_utilization``, ``rvq_decode_failures``,
-``chunks_per_s`` and the rest) and a PNG (matplotlib, Agg).
+seconds), every clip an episode, with the fused poses' and widths' noise measured on ingested
+sessions (the script's own poses are exact, which no recording is). ``--data episodes``: simulated
+sessions rendered and ingested (the real pipeline path; slow, few chunks), cached under ``--work``.
+Seeds and tasks unlike the tests'; split by episode (never by chunk); the RVQ tokenizer is trained
+on the training episodes and every method is scored on the held-out ones. Speed: encode + decode of
+the same held-out batch for RVQ and FAST (scale 10) at each of ``--threads``. Prints the
+rate-distortion table and writes the JSON (``equal_error_token_ratio``, also by depth prefix,
+``min_codebook_utilization``, ``rvq_decode_failures``, ``chunks_per_s`` and the rest) and a PNG
+(matplotlib, Agg).
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ def main() -> None:
     ap.add_argument("--threads", default="1,2", help="torch threads for the timings, e.g. 1,2")
     ap.add_argument("--data", choices=("motion", "episodes"), default="motion")
     ap.add_argument("--batch", type=int, default=512, help="training batch size")
+    ap.add_argument("--lr", type=float, default=TrainConfig.lr, help="peak learning rate")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     steps = args.steps or (300 if args.quick else 1500)
@@ -120,10 +123,10 @@ def main() -> None:
         batch_size=args.batch,
         checkpoint_every=0,
         threads=args.train_threads,
-        lr=3e-3,
+        lr=args.lr,
         warmup_steps=min(100, steps // 10),
     )
-    run_dir = args.work / f"rvq-{args.data}-{steps}-{args.batch}"
+    run_dir = args.work / f"rvq-{args.data}-{steps}-{args.batch}-{args.lr:g}"
     result = train(data, run_dir, train_cfg=tcfg, resume=True)
     train_s = time.perf_counter() - t0
     tok = Tokenizer.load(result.ckpt_dir)
@@ -207,6 +210,10 @@ def main() -> None:
     t_rot = crossing_tokens([(t, r) for t, _, r in fast_curve], full["rot_rad_mean"])
     ratio = None if t_pos is None else t_pos / full["tokens"]
     ratio_rot = None if t_rot is None else t_rot / full["tokens"]
+    by_depth = []  # the same ratio at every depth prefix (None: off FAST's measured curve)
+    for p in rvq["prefixes"]:
+        t = crossing_tokens([(t, e) for t, e, _ in fast_curve], p["pos_mm_mean"])
+        by_depth.append(None if t is None else round(t / p["tokens"], 3))
 
     print(f"\n{'method':8} {'param':10} {'tokens':>7} {'bits':>7} {'pos mm':>8} {'p95':>8} "
           f"{'rot rad':>8} {'grip mm':>8} {'fail':>5}")  # fmt: skip
@@ -221,6 +228,7 @@ def main() -> None:
     print(f"\nRVQ levels utilisation (held-out): {util}")
     print(f"perplexity: {[round(lv['perplexity']) for lv in rvq['levels']]}")
     print(f"equal-error token ratio (position): {ratio}; (rotation): {ratio_rot}")
+    print(f"position ratio by depth prefix: {by_depth}")
     for th, sp in speed.items():
         print(
             f"{th} thread(s), batch {len(bench)}: RVQ encode+decode {sp['rvq']:.0f} chunks/s; "
@@ -231,6 +239,7 @@ def main() -> None:
     report = {
         "equal_error_token_ratio": ratio,
         "equal_error_token_ratio_rotation": ratio_rot,
+        "equal_error_token_ratio_by_depth": by_depth,
         "min_codebook_utilization": rvq["min_utilization"],
         "min_codebook_utilization_train": rvq_train["min_utilization"],
         "rvq_decode_failures": rvq["decode_failures"],

@@ -8,8 +8,14 @@ what ingest turns into an episode) becomes an episode, and every frame whose 24 
 inside the clip becomes an RDT2 chunk (``schemas.actions.action_chunks``). Poses are in the table
 frame; chunks are relative to the current pose, so the world frame does not matter.
 
-``tracking_noise_m`` adds white noise to positions (the ingested poses carry a little; the script's
-own ~1 mm sway is always there).
+The script's poses are exact: more than half of its chunks turn by exactly 0 deg, which no recording
+does. What shards hold are ingest's fused poses, so white noise is added to every pose
+(``TRACKING_NOISE_M`` per axis on positions, ``TRACKING_NOISE_RAD`` per axis on orientations) and
+every gripper width (``WIDTH_NOISE_M``; the finger tags' width is measured per frame), set to match
+chunks of rendered and ingested sessions (seeds 201-203, 1916 chunks): the turn at step 24 has a
+median of 0.07-0.09 deg there (0.084-0.087 here), the median step-to-step second difference of
+position 0.75-0.87 mm (0.74-0.89 here) and the median width step 25-28 um (27 here; none of the
+ingested chunks holds a constant width; three quarters of the exact ones do).
 """
 
 from __future__ import annotations
@@ -20,6 +26,21 @@ from schemas.actions import CHUNK_STEPS, action_chunks
 from tokenizer.sources import ChunkSet, split_episodes, stats_document
 
 FPS = 30.0
+TRACKING_NOISE_M = 0.18e-3
+TRACKING_NOISE_RAD = 6e-4
+WIDTH_NOISE_M = 25e-6
+
+
+def tracked(T_world_tcp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Exact poses ``(N, 4, 4)`` with the fused poses' white noise (see the module docstring)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(T_world_tcp, dtype=np.float64)
+    n = len(out)
+    out[:, :3, 3] += rng.normal(0.0, TRACKING_NOISE_M, (n, 3))
+    turn = Rotation.from_rotvec(rng.normal(0.0, TRACKING_NOISE_RAD, (n, 3))).as_matrix()
+    out[:, :3, :3] = out[:, :3, :3] @ turn
+    return out
 
 
 def session_clips(seed: int, task_id: str, minutes: float) -> list[tuple[str, np.ndarray]]:
@@ -33,6 +54,7 @@ def session_clips(seed: int, task_id: str, minutes: float) -> list[tuple[str, np
     placed = _place_objects(np.random.default_rng(seed), list(brief.objects), (1.2, 0.8))
     positions = {o.name: o.centre.copy() for o in placed}
     script = make_script(brief, positions, minutes * 60.0, rngs["task"])
+    noise = np.random.default_rng([seed, 7])
     out = []
     for i, clip in enumerate(script.clips):
         t = np.arange(clip.t_start_s, clip.t_end_s, 1.0 / FPS)
@@ -40,6 +62,9 @@ def session_clips(seed: int, task_id: str, minutes: float) -> list[tuple[str, np
             continue
         T_r, w_r = script.right.sample(t)
         T_l, w_l = script.left.sample(t)
+        T_r, T_l = tracked(T_r, noise), tracked(T_l, noise)
+        w_r = w_r + noise.normal(0.0, WIDTH_NOISE_M, len(w_r))
+        w_l = w_l + noise.normal(0.0, WIDTH_NOISE_M, len(w_l))
         starts = np.arange(len(t) - CHUNK_STEPS)
         out.append((f"sim{seed}-{task_id}-clip{i:03d}", action_chunks(T_r, w_r, T_l, w_l, starts)))
     return out

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from test_tokenizer_helpers import synthetic_chunks, tiny_config, write_shards
 from typer.testing import CliRunner
 
@@ -114,7 +115,7 @@ def test_ema_and_dead_code_restart_revive_a_collapsed_codebook():
     torch.manual_seed(0)
     q = VectorQuantizer(8, QuantizerConfig(codebook_size=32, code_dim=4, dead_after_steps=3))
     with torch.no_grad():
-        q.codebook.copy_(l2norm(torch.ones(32, 4)))  # every code the same: collapsed
+        q.codebook.copy_(l2norm(torch.ones_like(q.codebook)))  # every code the same: collapsed
         q.embed_avg.copy_(q.codebook)
         q.initted.fill_(True)
     q.train()
@@ -129,7 +130,7 @@ def test_ema_and_dead_code_restart_revive_a_collapsed_codebook():
 
 
 def test_ema_moves_codes_to_their_cluster():
-    q = VectorQuantizer(4, QuantizerConfig(codebook_size=2, code_dim=4, decay=0.9))
+    q = VectorQuantizer(4, QuantizerConfig(codebook_size=2, code_dim=4, decay=0.9, anchor=0.0))
     with torch.no_grad():
         q.project_in.weight.copy_(torch.eye(4))
         q.project_in.bias.zero_()
@@ -279,3 +280,75 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert r.exit_code == 2 and "no such file" in " ".join(r.output.split())
     r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])
     assert r.exit_code == 2 and "not a tokenizer checkpoint" in " ".join(r.output.split())
+
+
+def test_anchor_quantises_a_small_residual_as_small():
+    """Without the anchor, two vectors along one direction get one code (cosine); with it, the
+    direction of (v, anchor) tells their lengths apart, so the output follows the length."""
+    torch.manual_seed(0)
+    outs = {}
+    for anchor in (0.0, 1.0):
+        q = VectorQuantizer(4, QuantizerConfig(codebook_size=64, code_dim=4, anchor=anchor))
+        with torch.no_grad():
+            q.project_in.weight.copy_(torch.eye(4))
+            q.project_in.bias.zero_()
+        data = torch.randn(4096, 4) * torch.rand(4096, 1) * 2  # every length from 0 to ~4
+        q.init_from(q.embed(data))
+        q.eval()
+        direction = l2norm(torch.tensor([[1.0, 0.5, -0.3, 0.2]]))
+        lengths = torch.tensor([[0.1], [0.5], [1.5]])
+        idx, out = q.quantize(direction * lengths)
+        outs[anchor] = (idx, out)
+    assert outs[0.0][0].unique().numel() == 1  # one code whatever the length
+    idx, _ = outs[1.0]
+    assert idx.unique().numel() == 3  # three lengths, three codes
+    # Decoded through the identity-like code space: the anchored codes keep the lengths' order.
+    codes = F.embedding(idx, q.codebook)
+    lengths_back = codes[:, :4].norm(dim=-1) / codes[:, 4]  # gnomonic: |v| / anchor
+    assert bool((lengths_back[1:] > lengths_back[:-1]).all())
+    assert float(lengths_back[-1] / lengths_back[0]) > 5  # coarse with 64 codes; asked 15x
+
+
+def test_quantizer_dropout_decodes_chunks_from_depth_prefixes():
+    from tokenizer.rvq import ResidualVQ
+
+    torch.manual_seed(0)
+    rvq = ResidualVQ(8, 4, QuantizerConfig(codebook_size=16, code_dim=4, dropout=1.0))
+    z = torch.randn(256, 3, 8)
+    rvq.init_from(z)
+    rvq.train()
+    out, idx, _, _ = rvq(z, update=False)
+    prefixes = torch.stack([rvq.decode(idx, depth=d) for d in range(1, 5)])  # (4, B, 3, 8)
+    match = (prefixes - out[None]).abs().amax(dim=(2, 3)) < 1e-5  # (4, B)
+    assert bool(match.any(dim=0).all())  # every chunk is one prefix, the same for its latents
+    used = match.float().argmax(dim=0)
+    assert used.unique().numel() == 4  # and all four prefix lengths occur
+    rvq.eval()
+    out_eval, _, _, _ = rvq(z, update=False)
+    assert torch.allclose(out_eval, prefixes[-1], atol=1e-5)  # no dropout outside training
+
+
+def test_rarely_used_codes_are_restarted():
+    torch.manual_seed(0)
+    for rare, expect_restarts in ((0.0, False), (0.2, True)):
+        q = VectorQuantizer(4, QuantizerConfig(codebook_size=8, code_dim=4, rare_fraction=rare))
+        data = torch.randn(512, 4)
+        q.init_from(q.embed(data))
+        with torch.no_grad():
+            q.cluster_size.fill_(10.0)
+            q.cluster_size[3] = 0.5  # used, but far under an even share (10)
+        q.train()
+        q(data[:64])
+        assert (q.restarts > 0) == expect_restarts
+
+
+def test_checkpoint_of_an_older_format_is_refused(trained, tmp_path):
+    import shutil
+
+    ckpt = tmp_path / "old"
+    shutil.copytree(trained[0], ckpt)
+    doc = json.loads((ckpt / "config.json").read_text())
+    doc["format_version"] = "1.0"
+    (ckpt / "config.json").write_text(json.dumps(doc))
+    with pytest.raises(CheckpointError, match="format_version '1.0'"):
+        Tokenizer.load(ckpt)

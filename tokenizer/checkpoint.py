@@ -56,7 +56,8 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
 FORMAT = "umi-rvq-action-tokenizer"
-FORMAT_VERSION = "1.0"
+# 2.0: standardisation per step and dim, anchored codes (1.0 checkpoints do not load: retrain).
+FORMAT_VERSION = "2.0"
 
 
 class CheckpointError(ValueError):

@@ -76,10 +76,12 @@ def train(
         typer.Argument(help="A shard folder (shard-*.tar + stats.json) or episode .mcap files."),
     ],
     out_dir: Annotated[Path, typer.Option("--out", help="Checkpoint folder (created or resumed).")],
-    steps: Annotated[int, typer.Option(min=1, help="Total optimiser steps.")] = 3000,
-    batch_size: Annotated[int, typer.Option(min=1, help="Chunks per step (per rank).")] = 256,
-    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = 2e-3,
-    warmup_steps: Annotated[int, typer.Option(min=0)] = 100,
+    steps: Annotated[int, typer.Option(min=1, help="Total optimiser steps.")] = TrainConfig.steps,
+    batch_size: Annotated[
+        int, typer.Option(min=1, help="Chunks per step (per rank).")
+    ] = TrainConfig.batch_size,
+    lr: Annotated[float, typer.Option(help="Peak AdamW learning rate.")] = TrainConfig.lr,
+    warmup_steps: Annotated[int, typer.Option(min=0)] = TrainConfig.warmup_steps,
     val_fraction: Annotated[
         float, typer.Option(help="Episodes held out (episode sources; shards use their split).")
     ] = 0.1,

@@ -51,9 +51,9 @@ class GroupConfig:
 
 def default_groups() -> tuple[GroupConfig, ...]:
     return (
-        GroupConfig("position", POS_DIMS, depth=6, loss="mse", channels=(8, 16, 16, 32)),
-        GroupConfig("rotation", ROT_DIMS, depth=2, loss="geodesic", channels=(8, 16, 16, 32)),
-        GroupConfig("gripper", GRIPPER_DIMS, depth=1, loss="mse", channels=(4, 8, 8, 16)),
+        GroupConfig("position", POS_DIMS, depth=6, loss="mse", channels=(16, 32, 32, 64)),
+        GroupConfig("rotation", ROT_DIMS, depth=2, loss="geodesic", channels=(16, 32, 32, 64)),
+        GroupConfig("gripper", GRIPPER_DIMS, depth=1, loss="mse", channels=(8, 16, 16, 32)),
     )
 
 
@@ -65,8 +65,14 @@ class QuantizerConfig:
     code_dim: int = 8  # low-dimensional factorised codes (projected in and out of the latent)
     decay: float = 0.99  # EMA decay of code statistics
     dead_after_steps: int = 64  # a code unused for this many training steps is restarted
+    # ... and so is one whose EMA usage falls under this fraction of an even share (0: off)
+    rare_fraction: float = 0.25
     commitment: float = 0.25
     kmeans_iters: int = 10  # spherical k-means iterations of the data initialisation
+    # A constant coordinate appended before normalising (0: none), so that a code's direction
+    # also tells the projected vector's length (VectorQuantizer.embed).
+    anchor: float = 1.0
+    dropout: float = 0.5  # probability that a training chunk decodes from a random depth prefix
 
 
 @dataclass(frozen=True)
@@ -123,8 +129,8 @@ class ModelConfig:
 @dataclass(frozen=True)
 class TrainConfig:
     steps: int = 3000
-    batch_size: int = 256
-    lr: float = 2e-3
+    batch_size: int = 512
+    lr: float = 1e-2
     weight_decay: float = 1e-4
     warmup_steps: int = 100
     min_lr_ratio: float = 0.05  # cosine decays to lr * min_lr_ratio

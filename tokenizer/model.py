@@ -46,7 +46,8 @@ class ActionRVQ(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.groups = nn.ModuleList(
-            GroupVQVAE(g, cfg.latent_dim, cfg.num_downsamples, cfg.quantizer) for g in cfg.groups
+            GroupVQVAE(g, cfg.latent_dim, cfg.num_downsamples, cfg.quantizer, cfg.chunk_steps)
+            for g in cfg.groups
         )
         for g in cfg.groups:
             self.register_buffer(f"dims_{g.name}", torch.tensor(g.dims), persistent=False)

@@ -7,6 +7,17 @@ to the latent with its own learned output projection, so the level's output has 
 and a residual stack of such levels can shrink the residual (vector-quantize-pytorch's cosine
 ResidualVQ returns unit-norm codes at every level and cannot).
 
+A learned scale per level is not enough: a residual's length varies from chunk to chunk, and a
+pure direction code gives every chunk the same length. With ``anchor`` > 0 the projected vector
+``v`` gets a constant coordinate before normalising, and the direction of ``(v, anchor)`` tells
+``|v|`` too (a gnomonic projection): the search stays cosine on unit vectors, but a level can
+quantise a small residual as small (1.5k-step benchmark runs: position 5.1 -> 4.7 mm, rotation
+0.0046 -> 0.0032 rad).
+
+Restarts: a code unused for ``dead_after_steps`` steps moves onto an encoding of the batch, and so
+(with ``rare_fraction``) does one whose EMA usage falls under that fraction of an even share, so
+that usage, measured on held-out data, stays near even.
+
 Gradients: straight-through from the decoder to the encoder; the commitment loss
 ``beta * |z - sg(c)|^2`` pulls normalised encodings towards their codes.
 
@@ -81,6 +92,8 @@ class VectorQuantizer(nn.Module):
         self.cfg = cfg
         k, c = cfg.codebook_size, cfg.code_dim
         self.project_in = nn.Linear(dim, c)
+        if cfg.anchor > 0:
+            c += 1  # the constant coordinate
         self.project_out = nn.Linear(c, dim)
         self.register_buffer("codebook", l2norm(torch.randn(k, c)))
         self.register_buffer("embed_avg", self.codebook.clone())
@@ -114,13 +127,21 @@ class VectorQuantizer(nn.Module):
     def quantize(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Inference: ``(idx (...,), output (..., dim))`` of latents ``z`` (..., dim)."""
         search, out = self.inference_tables()
-        e = self.project_in(z)  # the argmax of cosine needs no normalised query
+        e = self.embed(z)  # the argmax of cosine needs no normalised query
         idx = search(e.reshape(-1, e.shape[-1])).reshape(e.shape[:-1])
         return idx, F.embedding(idx, out)
 
-    def encode_codes(self, z: torch.Tensor) -> torch.Tensor:
-        """Normalised factorised encodings ``(..., code_dim)`` of latents ``z`` (..., dim)."""
-        return l2norm(self.project_in(z))
+    def embed(self, z: torch.Tensor) -> torch.Tensor:
+        """Factorised encodings of latents ``z`` (..., dim), before normalisation.
+
+        With ``anchor`` a constant coordinate is appended: the direction of ``(v, anchor)`` tells
+        ``v``'s length as well as its direction, so that a level can quantise a small residual
+        as small; without it every code of a level has the same length in code space.
+        """
+        e = self.project_in(z)
+        if self.cfg.anchor > 0:
+            e = torch.cat([e, e.new_full((*e.shape[:-1], 1), self.cfg.anchor)], dim=-1)
+        return e
 
     def indices(self, e: torch.Tensor) -> torch.Tensor:
         return (e @ self.codebook.t()).argmax(dim=-1)
@@ -133,7 +154,7 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def init_from(self, e: torch.Tensor, generator=None) -> None:
-        """Codebook from data: spherical k-means of normalised encodings ``e`` (n, code_dim)."""
+        """Codebook from data: spherical k-means of normalised encodings ``e`` (n, c)."""
         e = l2norm(e.reshape(-1, e.shape[-1]).float())
         if D.rank() == 0:
             centroids = spherical_kmeans(e, self.codebook_size, self.cfg.kmeans_iters, generator)
@@ -173,6 +194,9 @@ class VectorQuantizer(nn.Module):
     def restart_dead(self, e: torch.Tensor) -> int:
         """Move codes unused for ``dead_after_steps`` steps onto encodings of the current batch."""
         dead = self.steps_unused >= self.cfg.dead_after_steps
+        if self.cfg.rare_fraction > 0:
+            share = self.cluster_size.sum() / self.codebook_size
+            dead |= self.cluster_size < self.cfg.rare_fraction * share
         n_dead = int(dead.sum())  # the same on every rank: it comes from reduced counts
         if n_dead == 0:
             return 0
@@ -195,7 +219,7 @@ class VectorQuantizer(nn.Module):
         ``update`` defaults to ``self.training``: EMA and restarts run only when training.
         """
         update = self.training if update is None else update
-        e = self.encode_codes(z)
+        e = l2norm(self.embed(z))
         if update and not bool(self.initted):
             self.init_from(e.detach())
         idx = self.indices(e.detach())

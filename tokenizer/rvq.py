@@ -19,6 +19,7 @@ __all__ = ["ResidualVQ"]
 class ResidualVQ(nn.Module):
     def __init__(self, dim: int, depth: int, cfg: QuantizerConfig):
         super().__init__()
+        self.dropout = cfg.dropout
         self.levels = nn.ModuleList(VectorQuantizer(dim, cfg) for _ in range(depth))
 
     @property
@@ -31,9 +32,17 @@ class ResidualVQ(nn.Module):
         out = torch.zeros_like(z)
         idx, counts = [], []
         commit = z.new_zeros(())
-        for level in self.levels:
+        keep = None
+        if self.training and self.dropout > 0 and self.depth > 1:
+            # Quantizer dropout (SoundStream): some chunks decode from a random prefix of levels,
+            # so that every prefix is a reconstruction and each level refines the one before.
+            b = z.shape[0]
+            prefix = torch.randint(1, self.depth + 1, (b,), device=z.device)
+            full = torch.rand(b, device=z.device) >= self.dropout
+            keep = torch.where(full, self.depth, prefix).view(b, *([1] * (z.ndim - 1)))
+        for li, level in enumerate(self.levels):
             q, i, c, n = level(residual, update=update)
-            out = out + q
+            out = out + (q if keep is None else q * (keep > li))
             residual = residual - q.detach()
             idx.append(i)
             commit = commit + c
@@ -45,7 +54,7 @@ class ResidualVQ(nn.Module):
         """Initialise every level from data, level by level on the residual left so far."""
         residual = z
         for level in self.levels:
-            level.init_from(level.project_in(residual))
+            level.init_from(level.embed(residual))
             q, _, _, _ = level(residual, update=False)
             residual = residual - q
 

@@ -50,7 +50,12 @@ class Decoder(nn.Module):
 
 class GroupVQVAE(nn.Module):
     def __init__(
-        self, group: GroupConfig, latent_dim: int, num_downsamples: int, qcfg: QuantizerConfig
+        self,
+        group: GroupConfig,
+        latent_dim: int,
+        num_downsamples: int,
+        qcfg: QuantizerConfig,
+        chunk_steps: int,
     ):
         super().__init__()
         self.group = group
@@ -59,10 +64,11 @@ class GroupVQVAE(nn.Module):
         self.encoder = Encoder(dim, widths, latent_dim)
         self.rvq = ResidualVQ(latent_dim, group.depth, qcfg)
         self.decoder = Decoder(dim, widths, latent_dim)
-        # Per-dim standardisation inside the model, set from data by init_from_data: rot6d values
-        # sit near 0 / 1 with small spread, and the network learns much faster on unit scale.
-        self.register_buffer("shift", torch.zeros(dim))
-        self.register_buffer("scale", torch.ones(dim))
+        # Standardisation per step and dim inside the model, set from data by init_from_data:
+        # rot6d values sit near 0 / 1 with small spread, and a relative pose grows along the
+        # chunk (step 1 is near 0); the network learns much faster on unit scale everywhere.
+        self.register_buffer("shift", torch.zeros(chunk_steps, dim))
+        self.register_buffer("scale", torch.ones(chunk_steps, dim))
         for m in self.modules():
             if isinstance(m, nn.Linear):  # keeps activations at unit scale through the stack
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
@@ -71,9 +77,8 @@ class GroupVQVAE(nn.Module):
     @torch.no_grad()
     def init_from_data(self, x: torch.Tensor) -> None:
         """Standardisation from (normalised) group inputs ``x`` (B, T, dims)."""
-        flat = x.reshape(-1, x.shape[-1])
-        self.shift.copy_(flat.mean(0))
-        self.scale.copy_(flat.std(0).clamp(min=1e-3))
+        self.shift.copy_(x.mean(0))
+        self.scale.copy_(x.std(0).clamp(min=1e-3))
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
         return self.encoder((x - self.shift) / self.scale)
