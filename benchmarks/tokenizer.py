@@ -205,15 +205,15 @@ def main() -> None:
             }
         )
 
-    full = rvq["prefixes"][-1]
-    t_pos = crossing_tokens([(t, e) for t, e, _ in fast_curve], full["pos_mm_mean"])
-    t_rot = crossing_tokens([(t, r) for t, _, r in fast_curve], full["rot_rad_mean"])
-    ratio = None if t_pos is None else t_pos / full["tokens"]
-    ratio_rot = None if t_rot is None else t_rot / full["tokens"]
-    by_depth = []  # the same ratio at every depth prefix (None: off FAST's measured curve)
+    by_depth = []  # FAST's tokens / RVQ's at every depth prefix (None: off FAST's measured curve)
     for p in rvq["prefixes"]:
         t = crossing_tokens([(t, e) for t, e, _ in fast_curve], p["pos_mm_mean"])
-        by_depth.append(None if t is None else round(t / p["tokens"], 3))
+        by_depth.append(None if t is None else t / p["tokens"])
+    full = rvq["prefixes"][-1]
+    ratio = by_depth[-1]
+    t_rot = crossing_tokens([(t, r) for t, _, r in fast_curve], full["rot_rad_mean"])
+    ratio_rot = None if t_rot is None else t_rot / full["tokens"]
+    by_depth = [None if r is None else round(r, 3) for r in by_depth]
 
     print(f"\n{'method':8} {'param':10} {'tokens':>7} {'bits':>7} {'pos mm':>8} {'p95':>8} "
           f"{'rot rad':>8} {'grip mm':>8} {'fail':>5}")  # fmt: skip

@@ -192,7 +192,8 @@ class VectorQuantizer(nn.Module):
 
     @torch.no_grad()
     def restart_dead(self, e: torch.Tensor) -> int:
-        """Move codes unused for ``dead_after_steps`` steps onto encodings of the current batch."""
+        """Move dead codes (unused for ``dead_after_steps`` steps, or rarer than ``rare_fraction``
+        of an even share) onto encodings of the current batch."""
         dead = self.steps_unused >= self.cfg.dead_after_steps
         if self.cfg.rare_fraction > 0:
             share = self.cluster_size.sum() / self.codebook_size
