@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 from test_tokenizer_helpers import synthetic_chunks, tiny_config, write_shards
 from typer.testing import CliRunner
 
@@ -87,14 +86,14 @@ def test_round_trip_error_bounded_on_training_data(trained, chunks):
     err = chunk_errors(chunks, recon)
     mean_chunk = np.broadcast_to(chunks.mean(axis=0), chunks.shape).copy()
     base = chunk_errors(chunks, mean_chunk)
-    # The tiny 300-step model must beat "always predict the mean chunk" (measured: position
-    # 0.53x, rotation 0.77x, gripper 0.17x of the mean predictor's error).
-    assert err["pos_mm"].mean() < 0.7 * base["pos_mm"].mean()
-    assert err["grip_mm"].mean() < 0.3 * base["grip_mm"].mean()
-    assert err["rot_rad"].mean() < 0.9 * base["rot_rad"].mean()
-    # Deeper prefixes refine position: 1 level is worse than all 6.
+    # The tiny 300-step model must beat "always predict the mean chunk" by far (measured:
+    # position 0.014x, rotation 0.16x, gripper 0.075x of the mean predictor's error).
+    assert err["pos_mm"].mean() < 0.05 * base["pos_mm"].mean()
+    assert err["grip_mm"].mean() < 0.2 * base["grip_mm"].mean()
+    assert err["rot_rad"].mean() < 0.35 * base["rot_rad"].mean()
+    # Deeper prefixes refine position: 1 level is far worse than all 6 (measured 19x).
     shallow = chunk_errors(chunks, tok.decode(tok.encode(chunks), depth=1))
-    assert shallow["pos_mm"].mean() > err["pos_mm"].mean()
+    assert shallow["pos_mm"].mean() > 5 * err["pos_mm"].mean()
     # Decoded rot6d columns are orthonormal (valid actions).
     r6 = recon[..., 3:9].astype(np.float64)
     assert np.allclose(np.linalg.norm(r6[..., :3], axis=-1), 1, atol=1e-4)
@@ -130,21 +129,21 @@ def test_ema_and_dead_code_restart_revive_a_collapsed_codebook():
 
 
 def test_ema_moves_codes_to_their_cluster():
-    q = VectorQuantizer(4, QuantizerConfig(codebook_size=2, code_dim=4, decay=0.9, anchor=0.0))
+    q = VectorQuantizer(4, QuantizerConfig(codebook_size=2, code_dim=4, decay=0.9))
+    centres = torch.tensor([[0.3, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, -0.2]])
     with torch.no_grad():
         q.project_in.weight.copy_(torch.eye(4))
         q.project_in.bias.zero_()
-        q.codebook.copy_(l2norm(torch.tensor([[1.0, 0.2, 0, 0], [0, 0, 1.0, 0.3]])))
+        start = torch.tensor([[0.2, 0.1, 0, 0, 1.0], [0, 0, 0.1, -0.1, 1.0]])  # (point, anchor)
+        q.codebook.copy_(l2norm(start))
         q.embed_avg.copy_(q.codebook)
         q.initted.fill_(True)
-    target = l2norm(torch.tensor([1.0, 0.0, 0.0, 0.0]))
-    x = target + 0.01 * torch.randn(64, 4)
-    x[32:] = torch.tensor([0.0, 0.0, 0.0, 1.0]) + 0.01 * torch.randn(32, 4)
+    x = torch.cat([centres[0] + 0.01 * torch.randn(64, 4), centres[1] + 0.01 * torch.randn(32, 4)])
     q.train()
     for _ in range(60):
         q(x)
-    assert float(q.codebook[0] @ target) > 0.999
-    assert float(q.codebook[1] @ l2norm(torch.tensor([0.0, 0, 0, 1]))) > 0.999
+    # A code's point (inverse gnomonic) is where the level decodes it: on its cluster's centre.
+    assert torch.allclose(q.points(q.codebook), centres, atol=0.01)
 
 
 def test_save_reload_gives_identical_tokens(trained, chunks, tmp_path):
@@ -226,14 +225,29 @@ def test_bad_inputs_get_clear_errors(trained, chunks):
         tok.decode(np.zeros((2, 27), np.float32))
 
 
-def test_rvq_forward_gradients_reach_the_encoder():
-    model = ActionRVQ(tiny_config())
+def test_gradients_reach_what_learns():
+    """Default: the encoder is the fixed linear path and only the decoders learn by gradient;
+    with ``train_encoder`` or without the linear path, gradients reach the encoder CNN."""
+    import dataclasses
+
     x = torch.randn(8, 24, 20)
-    model.init_codebooks(x)
-    model.train()
-    model(x).loss.backward()
-    enc = model.groups[0].encoder.net[0].proj.weight.grad
-    assert enc is not None and float(enc.abs().sum()) > 0
+    for linear, train_encoder in ((True, False), (True, True), (False, True)):
+        cfg = dataclasses.replace(tiny_config(), linear_path=linear, train_encoder=train_encoder)
+        model = ActionRVQ(cfg)
+        model.init_codebooks(x)
+        model.train()
+        model(x).loss.backward()
+        gm = model.groups[0]
+        dec = gm.decoder.net[-1].proj.weight.grad
+        assert dec is not None and float(dec.abs().sum()) > 0
+        if not train_encoder:
+            assert gm.encoder is None
+            assert all(p.grad is None for p in gm.rvq.parameters())
+            continue
+        # The CNN's output layer (zero at the start with the linear path) gets a gradient.
+        enc = gm.encoder.net[-1 if linear else 0]
+        enc = enc.weight.grad if linear else enc.proj.weight.grad
+        assert enc is not None and float(enc.abs().sum()) > 0
 
 
 def test_episodes_source(sim_episodes):
@@ -276,37 +290,73 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert checkpoint_sha256(tmp_path / "exp") == checkpoint_sha256(ck)
     assert "| 0..17 | position |" in (tmp_path / "exp" / "README.md").read_text()
     assert not (tmp_path / "exp" / "optimizer.safetensors").exists()
+    mc = tmp_path / "model.json"
+    mc.write_text(json.dumps({"train_encoder": True, "quantizer": {"codebook_size": 64}}))
+    base = ["train", str(shards), "--steps", "2", "--batch-size", "16", "--threads", "1"]
+    r = runner.invoke(app, [*base, "--out", str(tmp_path / "ck2"), "--model-config", str(mc)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads((tmp_path / "ck2" / "config.json").read_text())
+    assert doc["model"]["train_encoder"] and doc["model"]["quantizer"]["codebook_size"] == 64
+    mc.write_text(json.dumps({"latent_dims": 8}))
+    r = runner.invoke(app, [*base, "--out", str(tmp_path / "ck3"), "--model-config", str(mc)])
+    assert r.exit_code == 2 and "not a model config" in r.output and "latent_dims" in r.output
     r = runner.invoke(app, ["train", str(tmp_path / "nope"), "--out", str(ck)])
     assert r.exit_code == 2 and "no such file" in " ".join(r.output.split())
     r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])
     assert r.exit_code == 2 and "not a tokenizer checkpoint" in " ".join(r.output.split())
 
 
-def test_anchor_quantises_a_small_residual_as_small():
-    """Without the anchor, two vectors along one direction get one code (cosine); with it, the
-    direction of (v, anchor) tells their lengths apart, so the output follows the length."""
+def test_anchored_codes_quantise_a_small_residual_as_small():
+    """The direction of (v, anchor) tells v's length: three lengths along one direction get
+    three codes, decoded to three lengths in the same order (a pure cosine code could not)."""
     torch.manual_seed(0)
-    outs = {}
-    for anchor in (0.0, 1.0):
-        q = VectorQuantizer(4, QuantizerConfig(codebook_size=64, code_dim=4, anchor=anchor))
-        with torch.no_grad():
-            q.project_in.weight.copy_(torch.eye(4))
-            q.project_in.bias.zero_()
-        data = torch.randn(4096, 4) * torch.rand(4096, 1) * 2  # every length from 0 to ~4
-        q.init_from(q.embed(data))
-        q.eval()
-        direction = l2norm(torch.tensor([[1.0, 0.5, -0.3, 0.2]]))
-        lengths = torch.tensor([[0.1], [0.5], [1.5]])
-        idx, out = q.quantize(direction * lengths)
-        outs[anchor] = (idx, out)
-    assert outs[0.0][0].unique().numel() == 1  # one code whatever the length
-    idx, _ = outs[1.0]
-    assert idx.unique().numel() == 3  # three lengths, three codes
-    # Decoded through the identity-like code space: the anchored codes keep the lengths' order.
-    codes = F.embedding(idx, q.codebook)
-    lengths_back = codes[:, :4].norm(dim=-1) / codes[:, 4]  # gnomonic: |v| / anchor
-    assert bool((lengths_back[1:] > lengths_back[:-1]).all())
-    assert float(lengths_back[-1] / lengths_back[0]) > 5  # coarse with 64 codes; asked 15x
+    q = VectorQuantizer(2, QuantizerConfig(codebook_size=64, code_dim=2))
+    data = l2norm(torch.randn(4096, 2)) * torch.rand(4096, 1) * 4  # every length from 0 to 4
+    q.init_from(data)
+    q.eval()
+    direction = l2norm(torch.tensor([[1.0, 0.5]]))
+    lengths = torch.tensor([[0.3], [1.5], [3.5]])
+    idx, out = q.quantize(direction * lengths)
+    assert idx.unique().numel() == 3
+    back = out.norm(dim=-1)
+    assert bool((back[1:] > back[:-1]).all())
+    assert float(back[-1] / back[0]) > 5  # asked 11.7x; coarse with 64 codes
+
+
+def test_residual_levels_shrink_what_they_quantise():
+    """Each level estimates its own input, so the residual falls level by level."""
+    from tokenizer.rvq import ResidualVQ
+
+    torch.manual_seed(0)
+    z = torch.randn(2048, 3, 8) * torch.linspace(2.0, 0.2, 8)  # unequal variances, like PCs
+    rvq = ResidualVQ(8, 4, QuantizerConfig(codebook_size=64, code_dim=8))
+    rvq.init_from(z)
+    rvq.eval()
+    idx = rvq.encode(z)
+    with torch.no_grad():
+        err = [float((z - rvq.decode(idx, depth=d)).square().sum(-1).mean()) for d in range(1, 5)]
+    total = float(z.square().sum(-1).mean())
+    assert err[0] < 0.4 * total
+    assert all(b < 0.6 * a for a, b in zip(err, err[1:], strict=False)), err
+
+
+def test_linear_path_is_an_isometry_and_exact_at_full_rank():
+    """At initialisation (CNN corrections zero) the gripper group's 48 inputs fill its 3 x 16
+    latents: the round trip is exact, and a latent-space change is the same change of output."""
+    from tokenizer.vqvae import GroupVQVAE
+
+    torch.manual_seed(0)
+    cfg = tiny_config()
+    gm = GroupVQVAE(cfg.groups[2], 16, 3, cfg.quantizer, 24, linear=True, encoder_fixed=True)
+    x = torch.randn(512, 24, 2).cumsum(1) * 0.1 + torch.rand(512, 1, 2)
+    gm.init_from_data(x)
+    z = gm._in(x)
+    assert z.shape == (512, 3, 16)
+    assert torch.allclose(gm._out(z), x, atol=1e-4)
+    dz = torch.randn_like(z) * 0.01
+    moved = (gm._out(z + dz) - gm._out(z)).flatten(1).norm(dim=1)
+    assert torch.allclose(moved, dz.flatten(1).norm(dim=1), rtol=1e-3)
+    assert gm.encoder is None and not any(p.requires_grad for p in gm.rvq.parameters())
 
 
 def test_quantizer_dropout_decodes_chunks_from_depth_prefixes():
@@ -333,7 +383,7 @@ def test_rarely_used_codes_are_restarted():
     for rare, expect_restarts in ((0.0, False), (0.2, True)):
         q = VectorQuantizer(4, QuantizerConfig(codebook_size=8, code_dim=4, rare_fraction=rare))
         data = torch.randn(512, 4)
-        q.init_from(q.embed(data))
+        q.init_from(data)
         with torch.no_grad():
             q.cluster_size.fill_(10.0)
             q.cluster_size[3] = 0.5  # used, but far under an even share (10)
@@ -352,3 +402,19 @@ def test_checkpoint_of_an_older_format_is_refused(trained, tmp_path):
     (ckpt / "config.json").write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="format_version '1.0'"):
         Tokenizer.load(ckpt)
+
+
+def test_code_search_is_exact_argmax_with_lowest_index_ties():
+    from tokenizer.quantizer import CodeSearch
+
+    torch.manual_seed(0)
+    codes = l2norm(torch.randn(1024, 9))
+    e = torch.randn(5000, 9)  # more rows than a block
+    assert torch.equal(CodeSearch(codes)(e), (e @ codes.t()).argmax(dim=1))
+    dup = codes.clone()
+    dup[700] = dup[5]  # codes 5 and 700 tie for every query; 40 and 41 share a group
+    dup[41] = dup[40]
+    got = CodeSearch(dup)(torch.stack([dup[5], dup[40]]))
+    assert got.tolist() == [5, 40]
+    odd = l2norm(torch.randn(100, 9))  # K not a multiple of the group: plain argmax
+    assert torch.equal(CodeSearch(odd)(e), (e @ odd.t()).argmax(dim=1))

@@ -56,8 +56,9 @@ CONFIG_FILE = "config.json"
 MODEL_FILE = "model.safetensors"
 OPTIMIZER_FILE = "optimizer.safetensors"
 FORMAT = "umi-rvq-action-tokenizer"
-# 2.0: standardisation per step and dim, anchored codes (1.0 checkpoints do not load: retrain).
-FORMAT_VERSION = "2.0"
+# 2.0: standardisation per step and dim, anchored codes. 3.0: gnomonic code points with a gain
+# per level, the linear path (older checkpoints do not load: retrain).
+FORMAT_VERSION = "3.0"
 
 
 class CheckpointError(ValueError):

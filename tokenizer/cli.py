@@ -95,9 +95,24 @@ def train(
         bool,
         typer.Option("--resume/--restart", help="Resume a checkpoint in --out, or start over."),
     ] = True,
+    model_config: Annotated[
+        Path | None,
+        typer.Option(
+            help="A JSON file of ModelConfig fields to change from RDT2's layout, e.g. "
+            '{"train_encoder": true} or {"quantizer": {"codebook_size": 512}}.',
+        ),
+    ] = None,
 ) -> None:
     """Train (or resume) the tokenizer; [bold]torchrun --nproc-per-node N[/] runs it with DDP."""
+    from tokenizer.config import model_config_from_dict
     from tokenizer.train import train as run_train
+
+    mcfg = None
+    if model_config is not None:
+        try:
+            mcfg = model_config_from_dict(json.loads(Path(model_config).read_text()))
+        except (OSError, json.JSONDecodeError, TypeError, ConfigMismatchError) as exc:
+            _fail(f"{model_config}: not a model config ({exc})")
 
     tcfg = TrainConfig(
         steps=steps,
@@ -124,7 +139,9 @@ def train(
             bar.update(task, completed=step, total=total, info=info)
 
         try:
-            result = run_train(source, out_dir, train_cfg=tcfg, progress=progress, resume=resume)
+            result = run_train(
+                source, out_dir, mcfg, train_cfg=tcfg, progress=progress, resume=resume
+            )
         except USER_ERRORS as exc:
             _fail(str(exc))
     if result.resumed_from:

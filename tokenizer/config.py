@@ -69,10 +69,13 @@ class QuantizerConfig:
     rare_fraction: float = 0.25
     commitment: float = 0.25
     kmeans_iters: int = 10  # spherical k-means iterations of the data initialisation
-    # A constant coordinate appended before normalising (0: none), so that a code's direction
-    # also tells the projected vector's length (VectorQuantizer.embed).
+    # The constant coordinate appended before normalising (> 0), so that a code's direction
+    # also tells the projected vector's length (VectorQuantizer.embed, gnomonic points).
     anchor: float = 1.0
-    dropout: float = 0.5  # probability that a training chunk decodes from a random depth prefix
+    # Probability that a training chunk decodes from a random depth prefix (SoundStream). Off by
+    # default: a decoder trained on prefixes serves the full depth worse (1.5k-step runs with the
+    # linear path: position at depth 6 0.68 mm with 0.5, 0.60 mm with 0; depth 1 7.5 vs 7.6 mm).
+    dropout: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,16 @@ class ModelConfig:
     rotation_loss_weight: float = 1.0
     position_loss_weight: float = 1.0
     gripper_loss_weight: float = 1.0
+    # A fixed linear path through every group: the encoder adds the chunk's principal
+    # components (set from data, dealt out in turn to the latents) to the CNN's output and the
+    # decoder adds them back, so that the CNNs learn only corrections (GroupVQVAE).
+    linear_path: bool = True
+    # With a linear path, whether the encoder CNN and the levels' projections also learn by
+    # gradient (False: they keep their data initialisation; codebooks learn by EMA and the
+    # decoder by gradient). Straight-through gradients through six levels moved latents that
+    # the codebooks quantise finely: 1.5k-step runs, position at depth 6 0.60 mm with False,
+    # 1.34 mm with True (benchmark motion, lr 3e-3). Without a linear path everything learns.
+    train_encoder: bool = False
 
     def __post_init__(self) -> None:
         down = 2**self.num_downsamples
@@ -135,7 +148,10 @@ class TrainConfig:
     warmup_steps: int = 100
     min_lr_ratio: float = 0.05  # cosine decays to lr * min_lr_ratio
     grad_clip: float = 1.0
-    init_chunks: int = 8192  # chunks whose encodings initialise the codebooks
+    # Chunks whose encodings initialise the codebooks (k-means): 1,024 codes in up to 9 dims
+    # need many points per code (on fixed principal-component latents, depth 6: 1.24 mm from
+    # 80k latents, 1.44 mm from 8k).
+    init_chunks: int = 32768
     val_fraction: float = 0.1  # episodes held out for the end-of-training evaluation
     checkpoint_every: int = 500
     seed: int = 0

@@ -27,7 +27,8 @@ class ModelOutput:
     recon: torch.Tensor  # (B, T, D) normalised
     tokens: torch.Tensor  # (B, num_tokens) int64
     loss: torch.Tensor
-    losses: dict[str, torch.Tensor]  # per group reconstruction loss, and "commit"
+    # Per group reconstruction loss; "commit": the levels' own losses and the commitment.
+    losses: dict[str, torch.Tensor]
     counts: list[torch.Tensor | None]  # per level (token-layout level order), code counts
 
 
@@ -46,7 +47,15 @@ class ActionRVQ(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.groups = nn.ModuleList(
-            GroupVQVAE(g, cfg.latent_dim, cfg.num_downsamples, cfg.quantizer, cfg.chunk_steps)
+            GroupVQVAE(
+                g,
+                cfg.latent_dim,
+                cfg.num_downsamples,
+                cfg.quantizer,
+                cfg.chunk_steps,
+                linear=cfg.linear_path,
+                encoder_fixed=cfg.linear_path and not cfg.train_encoder,
+            )
             for g in cfg.groups
         )
         for g in cfg.groups:
@@ -68,7 +77,7 @@ class ActionRVQ(nn.Module):
             "position": self.cfg.position_loss_weight,
             "gripper": self.cfg.gripper_loss_weight,
         }.get(gm.group.name, 1.0)
-        return F.mse_loss(recon, target), weight
+        return F.mse_loss(recon, target) * gm.mse_scale, weight
 
     def forward(self, x: torch.Tensor, update: bool | None = None) -> ModelOutput:
         recon = torch.zeros_like(x)

@@ -1,29 +1,29 @@
 """One vector-quantiser level: factorised cosine codes, EMA updates, data init, dead-code restart.
 
-The latent is projected to ``code_dim`` dims and l2-normalised; its nearest code is the one of
-highest cosine similarity. Codes live on the unit sphere and move only by EMA of the (normalised)
-vectors assigned to them, never by gradient (no codebook loss). The chosen code is projected back
-to the latent with its own learned output projection, so the level's output has a learned scale
-and a residual stack of such levels can shrink the residual (vector-quantize-pytorch's cosine
-ResidualVQ returns unit-norm codes at every level and cannot).
+The level's input ``z`` (its residual) is projected to ``code_dim`` dims, ``v = gain *
+project_in(z)``, and given a constant last coordinate ``anchor``; its code is the unit vector of
+highest cosine similarity to ``(v, anchor)``. A code ``u`` stands for the point ``anchor *
+u[:-1] / u[-1]`` (the inverse of that gnomonic projection), and the level's output is
+``project_out(point / gain)``. So the search is cosine on unit vectors, as RDT2's recipe asks,
+while a code keeps a length as well as a direction: a small residual is quantised as small, and
+near the pole (``RADIUS``) angles are close to Euclidean distances, so that the EMA's spherical
+k-means is close to k-means of the residuals themselves.
 
-A learned scale per level is not enough: a residual's length varies from chunk to chunk, and a
-pure direction code gives every chunk the same length. With ``anchor`` > 0 the projected vector
-``v`` gets a constant coordinate before normalising, and the direction of ``(v, anchor)`` tells
-``|v|`` too (a gnomonic projection): the search stays cosine on unit vectors, but a level can
-quantise a small residual as small (1.5k-step benchmark runs: position 5.1 -> 4.7 mm, rotation
-0.0046 -> 0.0032 rad).
+``init_from`` sets ``project_in`` to the top principal directions of the level's input (and
+``project_out`` to its inverse), then the codebook by spherical k-means. Codes move only by EMA of
+the normalised vectors assigned to them, never by gradient. The projections learn (when they are
+not fixed: ``ModelConfig.train_encoder``) from the level's own loss ``|out - sg(z)|^2``, through a
+straight-through estimator in the projected space: each level estimates its input, so the residual
+shrinks level by level (an earlier design trained ``project_out`` only through the decoder, and its
+levels' outputs did not approximate their inputs: residual norms stayed flat across levels).
 
 Restarts: a code unused for ``dead_after_steps`` steps moves onto an encoding of the batch, and so
 (with ``rare_fraction``) does one whose EMA usage falls under that fraction of an even share, so
 that usage, measured on held-out data, stays near even.
 
-Gradients: straight-through from the decoder to the encoder; the commitment loss
-``beta * |z - sg(c)|^2`` pulls normalised encodings towards their codes.
-
 Inference (``eval()``) uses :class:`CodeSearch` (a blocked exact search: a whole ``(N, 1024)``
-similarity matrix is memory-bound) and a cached table of every code's output projection, so that
-decoding is a gather; both are rebuilt whenever the codebook or the projection changes.
+similarity matrix is memory-bound) and a cached table of every code's output, so that decoding is
+a gather; both are rebuilt whenever the codebook, the gain or the projection changes.
 """
 
 from __future__ import annotations
@@ -69,47 +69,84 @@ class CodeSearch:
 
     ``argmax(e @ codes.T)`` for blocks of queries, so that the ``(block, K)`` similarity matrix
     stays in cache instead of a fresh ``(N, K)`` one being written to (and page-faulted into)
-    memory; ties go to the lowest index, as ``argmax`` does.
+    memory. The argmax is taken in two stages, the best of every group of ``GROUP`` codes and
+    then the best group, because torch's CPU argmax over a row is several times slower than its
+    max (0.74 against 1.71 ms for 3072 x 1024 similarities); ties still go to the lowest index.
     """
 
-    BLOCK = 512  # 2 MB of similarities at K = 1024: 1.3x the chunks/s of 2048 rows (8 MB)
+    BLOCK = 2048
+    GROUP = 32
 
     def __init__(self, codes: torch.Tensor):
         self.codes_t = codes.detach().float().t().contiguous()  # (c, K)
+
+    def _argmax(self, sim: torch.Tensor) -> torch.Tensor:
+        n, k = sim.shape
+        if k % self.GROUP:
+            return sim.argmax(dim=1)
+        groups = sim.view(n, k // self.GROUP, self.GROUP)
+        best = groups.amax(dim=2).argmax(dim=1)
+        inner = groups[torch.arange(n, device=sim.device), best].argmax(dim=1)
+        return best * self.GROUP + inner
 
     def __call__(self, e: torch.Tensor) -> torch.Tensor:
         """Indices ``(N,)`` of the nearest codes to vectors ``e`` (N, c) (norms do not matter)."""
         n = e.shape[0]
         out = torch.empty(n, dtype=torch.int64, device=e.device)
         for s in range(0, n, self.BLOCK):
-            torch.argmax(e[s : s + self.BLOCK] @ self.codes_t, dim=1, out=out[s : s + self.BLOCK])
+            out[s : s + self.BLOCK] = self._argmax(e[s : s + self.BLOCK] @ self.codes_t)
         return out
 
 
 class VectorQuantizer(nn.Module):
+    """One level: ``project_in`` to ``code_dim`` dims, anchored cosine search, gnomonic output.
+
+    A code ``u`` is a unit vector in ``code_dim + 1`` dims whose last coordinate is positive; it
+    stands for the point ``anchor * u[:-1] / u[-1]`` of the projected space (the inverse of the
+    gnomonic projection that :meth:`embed` and normalising make). The level's output is
+    ``project_out`` of that point, trained to equal the level's input, so a level removes what
+    it can of its residual and the next one quantises what is left.
+    """
+
+    MIN_POLE = 1e-3  # a code's last coordinate is clamped here: points stay finite
+    # RMS length of projected vectors at initialisation, in units of ``anchor``: small enough
+    # that codes sit near the pole, where angles are close to Euclidean distances (0.3 vs 1.0:
+    # 1.43 vs 1.61 mm at depth 6 on fixed principal-component latents)
+    RADIUS = 0.3
+
     def __init__(self, dim: int, cfg: QuantizerConfig):
         super().__init__()
+        if cfg.anchor <= 0:
+            raise ValueError("QuantizerConfig.anchor must be > 0 (codes are gnomonic points)")
         self.cfg = cfg
         k, c = cfg.codebook_size, cfg.code_dim
         self.project_in = nn.Linear(dim, c)
-        if cfg.anchor > 0:
-            c += 1  # the constant coordinate
         self.project_out = nn.Linear(c, dim)
-        self.register_buffer("codebook", l2norm(torch.randn(k, c)))
+        self.register_buffer("codebook", l2norm(torch.randn(k, c + 1).abs()))
         self.register_buffer("embed_avg", self.codebook.clone())
         self.register_buffer("cluster_size", torch.ones(k))
         self.register_buffer("steps_unused", torch.zeros(k, dtype=torch.int64))
         self.register_buffer("initted", torch.tensor(False))
+        # Projected space = gain * project_in(z): the gain, set at initialisation, gives codes
+        # their scale, so that the projections' weights stay near unit scale (AdamW steps are
+        # absolute: weights of 0.01 would be changed by a third at every step).
+        self.register_buffer("gain", torch.ones(()))
         self.restarts = 0  # codes restarted since construction (for progress reports)
 
     @property
     def codebook_size(self) -> int:
         return self.cfg.codebook_size
 
+    def _project_in(self, z: torch.Tensor) -> torch.Tensor:
+        return self.gain * self.project_in(z)
+
+    def _project_out(self, point: torch.Tensor) -> torch.Tensor:
+        return self.project_out(point / self.gain)
+
     def _cache_key(self) -> tuple:
         return tuple(
             (t.data_ptr(), t._version)
-            for t in (self.codebook, self.project_out.weight, self.project_out.bias)
+            for t in (self.codebook, self.gain, self.project_out.weight, self.project_out.bias)
         )
 
     def inference_tables(self) -> tuple[CodeSearch, torch.Tensor]:
@@ -118,7 +155,7 @@ class VectorQuantizer(nn.Module):
         cache = getattr(self, "_tables", None)
         if cache is None or cache[0] != key:
             with torch.no_grad():
-                out = self.project_out(self.codebook).detach()
+                out = self._project_out(self.points(self.codebook)).detach()
             cache = (key, CodeSearch(self.codebook), out)
             self._tables = cache
         return cache[1], cache[2]
@@ -132,16 +169,19 @@ class VectorQuantizer(nn.Module):
         return idx, F.embedding(idx, out)
 
     def embed(self, z: torch.Tensor) -> torch.Tensor:
-        """Factorised encodings of latents ``z`` (..., dim), before normalisation.
+        """``(project_in(z), anchor)`` (..., code_dim + 1): its direction is what is searched.
 
-        With ``anchor`` a constant coordinate is appended: the direction of ``(v, anchor)`` tells
-        ``v``'s length as well as its direction, so that a level can quantise a small residual
-        as small; without it every code of a level has the same length in code space.
+        The constant coordinate makes the direction tell ``project_in(z)``'s length as well as
+        its direction, so that cosine search can quantise a small residual as small.
         """
-        e = self.project_in(z)
-        if self.cfg.anchor > 0:
-            e = torch.cat([e, e.new_full((*e.shape[:-1], 1), self.cfg.anchor)], dim=-1)
-        return e
+        return self._anchored(self._project_in(z))
+
+    def _anchored(self, v: torch.Tensor) -> torch.Tensor:
+        return torch.cat([v, v.new_full((*v.shape[:-1], 1), self.cfg.anchor)], dim=-1)
+
+    def points(self, codes: torch.Tensor) -> torch.Tensor:
+        """The projected-space points ``(..., code_dim)`` of unit codes (inverse gnomonic)."""
+        return self.cfg.anchor * codes[..., :-1] / codes[..., -1:].clamp(min=self.MIN_POLE)
 
     def indices(self, e: torch.Tensor) -> torch.Tensor:
         return (e @ self.codebook.t()).argmax(dim=-1)
@@ -150,12 +190,31 @@ class VectorQuantizer(nn.Module):
         """Latent-space output ``(..., dim)`` of code indices."""
         if not self.training and not torch.is_grad_enabled():
             return F.embedding(idx, self.inference_tables()[1])
-        return self.project_out(F.embedding(idx, self.codebook))
+        return self._project_out(self.points(F.embedding(idx, self.codebook)))
 
     @torch.no_grad()
-    def init_from(self, e: torch.Tensor, generator=None) -> None:
-        """Codebook from data: spherical k-means of normalised encodings ``e`` (n, c)."""
-        e = l2norm(e.reshape(-1, e.shape[-1]).float())
+    def init_from(self, z: torch.Tensor, generator=None) -> None:
+        """Projections and codebook from latents ``z`` (..., dim) that this level will quantise.
+
+        ``project_in`` starts as the top ``code_dim`` principal directions of ``z`` (with a
+        ``gain`` that gives projected vectors an RMS length of ``RADIUS * anchor``) and
+        ``project_out`` as its inverse; the codebook is a spherical k-means of the normalised
+        embeddings.
+        """
+        z = z.reshape(-1, z.shape[-1]).double()
+        mean = z.mean(0)
+        _, vecs = torch.linalg.eigh((z - mean).T @ (z - mean) / len(z))
+        c = self.cfg.code_dim
+        top = vecs.flip(1)[:, :c]
+        if top.shape[1] < c:  # more code dims than latent dims: the rest start unused
+            top = torch.cat([top, top.new_zeros(top.shape[0], c - top.shape[1])], dim=1)
+        rms = ((z - mean) @ top).square().sum(1).mean().sqrt().clamp(min=1e-12)
+        self.gain.copy_(self.RADIUS * self.cfg.anchor / rms)
+        self.project_in.weight.copy_(top.T.float())
+        self.project_in.bias.copy_((-top.T @ mean).float())
+        self.project_out.weight.copy_(top.float())
+        self.project_out.bias.copy_(mean.float())
+        e = l2norm(self.embed(z.float()))
         if D.rank() == 0:
             centroids = spherical_kmeans(e, self.codebook_size, self.cfg.kmeans_iters, generator)
         else:
@@ -213,19 +272,23 @@ class VectorQuantizer(nn.Module):
         return n_dead
 
     def forward(self, z: torch.Tensor, update: bool | None = None):
-        """Quantise latents ``z`` (..., dim).
+        """Quantise latents ``z`` (..., dim), this level's input (its residual).
 
-        Returns ``(out, idx, commit_loss, counts)``: ``out`` in latent space with a
-        straight-through gradient, ``idx`` (...,) int64, ``counts`` per code (None without update).
-        ``update`` defaults to ``self.training``: EMA and restarts run only when training.
+        Returns ``(out, idx, loss, counts)``: ``out`` (..., dim) estimates ``z``; ``loss`` is
+        ``|out - sg(z)|^2``, which trains both projections (``project_in`` through a
+        straight-through estimator in the projected space) and nothing upstream; ``idx`` (...,)
+        int64; ``counts`` per code (None without update). ``update`` defaults to
+        ``self.training``: EMA and restarts run only when training.
         """
         update = self.training if update is None else update
-        e = l2norm(self.embed(z))
+        z = z.detach()
         if update and not bool(self.initted):
-            self.init_from(e.detach())
+            self.init_from(z)
+        v = self._project_in(z)
+        e = l2norm(self._anchored(v))
         idx = self.indices(e.detach())
-        codes = F.embedding(idx, self.codebook)
-        commit = self.cfg.commitment * F.mse_loss(e, codes, reduction="mean")
+        point = self.points(F.embedding(idx, self.codebook))
+        out = self._project_out(v + (point - v).detach())
+        loss = F.mse_loss(out, z)
         counts = self.ema_update(e.detach(), idx) if update else None
-        e_st = e + (codes - e).detach()
-        return self.project_out(e_st), idx, commit, counts
+        return out, idx, loss, counts

@@ -1,13 +1,16 @@
 """Residual quantisation: a stack of independent :class:`VectorQuantizer` levels.
 
-Level ``l`` quantises what levels ``< l`` left over, ``r_{l+1} = r_l - q_l``; each level has its own
-codebook and projections. The residual passed down is detached (each level's straight-through
-gradient reaches the encoder on its own), as in SoundStream / EnCodec.
+Level ``l`` quantises what levels ``< l`` left over, ``r_{l+1} = r_l - q_l``, and its output is
+trained to estimate its own input (``|q_l - sg(r_l)|^2``), so that the residual shrinks level by
+level. The chain of residuals is detached: no level's loss reaches the encoder. The encoder gets
+the straight-through gradient of the sum of the kept levels (``z + sg(sum - z)``) and the
+commitment ``beta * |z - sg(sum)|^2``.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from tokenizer.config import QuantizerConfig
@@ -20,6 +23,7 @@ class ResidualVQ(nn.Module):
     def __init__(self, dim: int, depth: int, cfg: QuantizerConfig):
         super().__init__()
         self.dropout = cfg.dropout
+        self.commitment = cfg.commitment
         self.levels = nn.ModuleList(VectorQuantizer(dim, cfg) for _ in range(depth))
 
     @property
@@ -27,11 +31,16 @@ class ResidualVQ(nn.Module):
         return len(self.levels)
 
     def forward(self, z: torch.Tensor, update: bool | None = None):
-        """``z`` (..., dim) -> ``(quantized, idx (..., depth), commit_loss, [counts per level])``."""
-        residual = z
-        out = torch.zeros_like(z)
+        """``z`` (..., dim) -> ``(quantized, idx (..., depth), aux_loss, [counts per level])``.
+
+        ``quantized`` carries a straight-through gradient to ``z``; ``aux_loss`` is the levels'
+        own losses plus the commitment ``beta * |z - sg(sum of all levels)|^2``.
+        """
+        residual = z.detach()
+        total = torch.zeros_like(z)
+        kept = torch.zeros_like(z)
         idx, counts = [], []
-        commit = z.new_zeros(())
+        aux = z.new_zeros(())
         keep = None
         if self.training and self.dropout > 0 and self.depth > 1:
             # Quantizer dropout (SoundStream): some chunks decode from a random prefix of levels,
@@ -41,20 +50,23 @@ class ResidualVQ(nn.Module):
             full = torch.rand(b, device=z.device) >= self.dropout
             keep = torch.where(full, self.depth, prefix).view(b, *([1] * (z.ndim - 1)))
         for li, level in enumerate(self.levels):
-            q, i, c, n = level(residual, update=update)
-            out = out + (q if keep is None else q * (keep > li))
-            residual = residual - q.detach()
+            q, i, loss, n = level(residual, update=update)
+            q = q.detach()
+            total = total + q
+            kept = kept + (q if keep is None else q * (keep > li))
+            residual = residual - q
             idx.append(i)
-            commit = commit + c
+            aux = aux + loss
             counts.append(n)
-        return out, torch.stack(idx, dim=-1), commit, counts
+        aux = aux + self.commitment * F.mse_loss(z, total)
+        return z + (kept - z).detach(), torch.stack(idx, dim=-1), aux, counts
 
     @torch.no_grad()
     def init_from(self, z: torch.Tensor) -> None:
         """Initialise every level from data, level by level on the residual left so far."""
         residual = z
         for level in self.levels:
-            level.init_from(level.embed(residual))
+            level.init_from(residual)
             q, _, _, _ = level(residual, update=False)
             residual = residual - q
 

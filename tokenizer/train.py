@@ -136,6 +136,8 @@ def train(
 
     decay, no_decay = [], []
     for name, p in model.named_parameters():
+        if not p.requires_grad:  # fixed at their data initialisation (ModelConfig.train_encoder)
+            continue
         (no_decay if p.ndim < 2 or name.endswith("bias") else decay).append(p)
     opt = torch.optim.AdamW(
         [

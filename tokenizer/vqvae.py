@@ -1,8 +1,19 @@
-"""One group's VQ-VAE: a 1D temporal CNN encoder, residual quantisation, the mirror decoder.
+"""One group's VQ-VAE: an encoder, residual quantisation, the mirror decoder.
 
-The encoder halves time ``num_downsamples`` times with stride-2 convolutions (24 steps -> 3
+The CNN encoder halves time ``num_downsamples`` times with stride-2 convolutions (24 steps -> 3
 latents by default); the decoder mirrors it with stride-2 transposed (sub-pixel) convolutions.
 Channels-last throughout: ``(batch, time, channels)`` (:mod:`tokenizer.layers`).
+
+With the linear path (``ModelConfig.linear_path``, the default), the latents are first the
+chunk's principal components: the top ``num_latents * latent_dim`` directions of the centred,
+flattened chunks, dealt out in turn (component ``j`` to latent ``j mod num_latents``), so that every
+latent holds a share of the large and of the small components and its codes cost the same. The
+decoder adds the same (orthonormal) map back, so an error in latent space is the same error in the
+output: the levels' k-means then minimise the reconstruction error itself. Whole chunks and not
+per-latent time blocks: a smooth motion's steps are correlated across blocks (on the benchmark's
+motion, depth 6 with fixed components and k-means levels: 0.57 mm for whole chunks, 1.07 mm for
+8-step blocks). The CNNs add learned corrections (zero at the start). By default
+(``train_encoder`` False) the encoder is the linear path alone and only the decoder's CNN learns.
 """
 
 from __future__ import annotations
@@ -56,14 +67,23 @@ class GroupVQVAE(nn.Module):
         num_downsamples: int,
         qcfg: QuantizerConfig,
         chunk_steps: int,
+        linear: bool = False,
+        encoder_fixed: bool = False,
     ):
         super().__init__()
         self.group = group
         dim = len(group.dims)
         widths = group.widths(num_downsamples)
-        self.encoder = Encoder(dim, widths, latent_dim)
+        if encoder_fixed and not linear:
+            raise ValueError("a fixed encoder needs the linear path (it is the whole encoder)")
+        # Fixed: the linear path is the whole encoder and the levels keep their projections.
+        self.encoder = None if encoder_fixed else Encoder(dim, widths, latent_dim)
         self.rvq = ResidualVQ(latent_dim, group.depth, qcfg)
         self.decoder = Decoder(dim, widths, latent_dim)
+        self.linear = linear
+        if linear:  # (chunk_steps * dims, num_latents, latent_dim): see init_from_data
+            n = chunk_steps // 2**num_downsamples
+            self.register_buffer("lin", torch.zeros(chunk_steps * dim, n, latent_dim))
         # Standardisation per step and dim inside the model, set from data by init_from_data:
         # rot6d values sit near 0 / 1 with small spread, and a relative pose grows along the
         # chunk (step 1 is near 0); the network learns much faster on unit scale everywhere.
@@ -73,18 +93,48 @@ class GroupVQVAE(nn.Module):
             if isinstance(m, nn.Linear):  # keeps activations at unit scale through the stack
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
                 nn.init.zeros_(m.bias)
+        # 1 / the group's mean variance: an MSE in these units is a fraction of the variance, so
+        # that the commitment weight means the same next to every group's reconstruction loss.
+        self.register_buffer("mse_scale", torch.ones(()))
+        if linear:  # the networks start as the (fixed) linear path's corrections: zero
+            heads = [self.decoder.net[-1].proj] + ([self.encoder.net[-1]] if self.encoder else [])
+            for head in heads:
+                nn.init.zeros_(head.weight)
+        if encoder_fixed:
+            self.rvq.requires_grad_(False)
 
     @torch.no_grad()
     def init_from_data(self, x: torch.Tensor) -> None:
         """Standardisation from (normalised) group inputs ``x`` (B, T, dims)."""
         self.shift.copy_(x.mean(0))
         self.scale.copy_(x.std(0).clamp(min=1e-3))
+        self.mse_scale.copy_(1.0 / x.var(0).mean().clamp(min=1e-12))
+        if self.linear:
+            # Principal components of whole chunks (centred, in the group's input units, so
+            # that a latent-space error is the same output error), dealt out in turn to the
+            # latents: every latent gets a share of the large and of the small components.
+            xc = (x - self.shift).reshape(len(x), -1).double()
+            _, vecs = torch.linalg.eigh(xc.T @ xc / len(xc))
+            n, latent = self.lin.shape[1:]
+            top = vecs.flip(1)[:, : n * latent]
+            top = torch.cat([top, top.new_zeros(top.shape[0], n * latent - top.shape[1])], 1)
+            self.lin.copy_(top.reshape(-1, latent, n).transpose(1, 2).float())
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
-        return self.encoder((x - self.shift) / self.scale)
+        z = 0.0 if self.encoder is None else self.encoder((x - self.shift) / self.scale)
+        if self.linear:
+            # In float64: float32 sums of 144 or 288 products round differently for one row
+            # than for a batch, and the deepest levels' codes are fine enough to flip on that
+            # (tokens must not depend on how chunks are batched).
+            xc = (x - self.shift).flatten(1).double()
+            z = z + torch.einsum("bf,fnl->bnl", xc, self.lin.double()).to(x.dtype)
+        return z
 
     def _out(self, zq: torch.Tensor) -> torch.Tensor:
-        return self.decoder(zq) * self.scale + self.shift
+        y = self.decoder(zq) * self.scale + self.shift
+        if self.linear:
+            y = y + torch.einsum("bnl,fnl->bf", zq, self.lin).reshape(y.shape)
+        return y
 
     def forward(self, x: torch.Tensor, update: bool | None = None):
         """``x`` (B, T, dims) -> ``(recon, idx (B, n, depth), commit, counts per level)``."""
