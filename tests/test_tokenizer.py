@@ -342,21 +342,30 @@ def test_residual_levels_shrink_what_they_quantise():
 
 def test_linear_path_is_an_isometry_and_exact_at_full_rank():
     """At initialisation (CNN corrections zero) the gripper group's 48 inputs fill its 3 x 16
-    latents: the round trip is exact, and a latent-space change is the same change of output."""
+    latents: the round trip is exact, and a latent-space change is the same change of output;
+    with "block" components a latent sees only its own 8 steps."""
+    import dataclasses
+
     from tokenizer.vqvae import GroupVQVAE
 
     torch.manual_seed(0)
     cfg = tiny_config()
-    gm = GroupVQVAE(cfg.groups[2], 16, 3, cfg.quantizer, 24, linear=True, encoder_fixed=True)
     x = torch.randn(512, 24, 2).cumsum(1) * 0.1 + torch.rand(512, 1, 2)
-    gm.init_from_data(x)
-    z = gm._in(x)
-    assert z.shape == (512, 3, 16)
-    assert torch.allclose(gm._out(z), x, atol=1e-4)
-    dz = torch.randn_like(z) * 0.01
-    moved = (gm._out(z + dz) - gm._out(z)).flatten(1).norm(dim=1)
-    assert torch.allclose(moved, dz.flatten(1).norm(dim=1), rtol=1e-3)
-    assert gm.encoder is None and not any(p.requires_grad for p in gm.rvq.parameters())
+    for kind in ("chunk", "block"):
+        group = dataclasses.replace(cfg.groups[2], linear=kind)
+        gm = GroupVQVAE(group, 16, 3, cfg.quantizer, 24, linear=True, encoder_fixed=True)
+        gm.init_from_data(x)
+        z = gm._in(x)
+        assert z.shape == (512, 3, 16)
+        assert torch.allclose(gm._out(z), x, atol=1e-4)
+        dz = torch.randn_like(z) * 0.01
+        moved = (gm._out(z + dz) - gm._out(z)).flatten(1).norm(dim=1)
+        assert torch.allclose(moved, dz.flatten(1).norm(dim=1), rtol=1e-3)
+        assert gm.encoder is None and not any(p.requires_grad for p in gm.rvq.parameters())
+        bumped = x.clone()
+        bumped[:, :8] += 0.05
+        changed = (gm._in(bumped) - z).abs().amax(dim=(0, 2)) > 1e-4  # per latent
+        assert changed.tolist() == ([True, True, True] if kind == "chunk" else [True, False, False])
 
 
 def test_quantizer_dropout_decodes_chunks_from_depth_prefixes():
@@ -408,13 +417,26 @@ def test_code_search_is_exact_argmax_with_lowest_index_ties():
     from tokenizer.quantizer import CodeSearch
 
     torch.manual_seed(0)
-    codes = l2norm(torch.randn(1024, 9))
-    e = torch.randn(5000, 9)  # more rows than a block
-    assert torch.equal(CodeSearch(codes)(e), (e @ codes.t()).argmax(dim=1))
+    for k in (1024, 100):  # 100: not a multiple of the two-stage argmax's group
+        codes = l2norm(torch.randn(k, 9))
+        e = torch.randn(5000, 9)  # more rows than a block
+        sim = e.double() @ codes.double().t()
+        got = sim.gather(1, CodeSearch(codes)(e)[:, None])[:, 0]
+        assert torch.allclose(got, sim.amax(dim=1), rtol=0, atol=1e-6)
     dup = codes.clone()
-    dup[700] = dup[5]  # codes 5 and 700 tie for every query; 40 and 41 share a group
+    dup[70] = dup[5]  # codes 5 and 70 tie for every query; 40 and 41 share a group
     dup[41] = dup[40]
-    got = CodeSearch(dup)(torch.stack([dup[5], dup[40]]))
-    assert got.tolist() == [5, 40]
-    odd = l2norm(torch.randn(100, 9))  # K not a multiple of the group: plain argmax
-    assert torch.equal(CodeSearch(odd)(e), (e @ odd.t()).argmax(dim=1))
+    assert CodeSearch(dup)(torch.stack([dup[5], dup[40]])).tolist() == [5, 40]
+
+
+def test_code_search_tells_apart_codes_near_the_pole():
+    """Anchored codes of small residuals sit near (0, ..., 0, 1), where their cosines differ by
+    less than float32 resolves around 1; the search still finds the nearest."""
+    from tokenizer.quantizer import CodeSearch
+
+    points = torch.tensor([[1e-4, 0.0], [1.2e-4, 0.0], [0.0, 1e-4]])  # gnomonic points
+    codes = l2norm(torch.cat([points, torch.ones(3, 1)], dim=1))
+    queries = torch.tensor([[1.15e-4, 0.0, 1.0], [0.9e-4, 0.0, 1.0], [0.0, 1.1e-4, 1.0]])
+    naive = (l2norm(queries) @ codes.t()).argmax(dim=1)
+    assert naive[0] != 1  # float32 cosines cannot tell 1 from 0 (the test's premise)
+    assert CodeSearch(codes)(queries).tolist() == [1, 0, 2]

@@ -44,6 +44,9 @@ class GroupConfig:
     # (num_downsamples + 1 entries); the decoder mirrors them. Empty: ``hidden`` everywhere.
     # Narrow at full resolution, wide near the latent: that is where the FLOPs are cheap.
     channels: tuple[int, ...] = ()
+    # The linear path's components (ModelConfig.linear_path; vqvae.linear_basis): "chunk" (of
+    # whole chunks, dealt out to the latents) or "block" (of each latent's own time block).
+    linear: str = "chunk"
 
     def widths(self, num_downsamples: int) -> tuple[int, ...]:
         return self.channels or (self.hidden,) * (num_downsamples + 1)
@@ -53,7 +56,9 @@ def default_groups() -> tuple[GroupConfig, ...]:
     return (
         GroupConfig("position", POS_DIMS, depth=6, loss="mse", channels=(16, 32, 32, 64)),
         GroupConfig("rotation", ROT_DIMS, depth=2, loss="geodesic", channels=(16, 32, 32, 64)),
-        GroupConfig("gripper", GRIPPER_DIMS, depth=1, loss="mse", channels=(8, 16, 16, 32)),
+        GroupConfig(
+            "gripper", GRIPPER_DIMS, depth=1, loss="mse", channels=(8, 16, 16, 32), linear="block"
+        ),
     )
 
 
@@ -116,6 +121,8 @@ class ModelConfig:
                 raise ConfigMismatchError(
                     f"group {g.name!r}: channels needs {self.num_downsamples + 1} positive widths"
                 )
+            if g.linear not in ("chunk", "block"):
+                raise ConfigMismatchError(f"group {g.name!r}: linear must be 'chunk' or 'block'")
             if g.depth < 1:
                 raise ConfigMismatchError(f"group {g.name!r}: depth must be >= 1")
             seen.extend(g.dims)

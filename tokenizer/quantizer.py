@@ -42,6 +42,27 @@ def l2norm(x: torch.Tensor) -> torch.Tensor:
     return F.normalize(x, dim=-1, eps=1e-8)
 
 
+def pole_table(codes: torch.Tensor) -> torch.Tensor:
+    """``(c + 1, K)`` table of unit ``codes`` (K, c + 1) that ranks them as cosine does.
+
+    ``pole_query(e) @ pole_table(u) = e . u - e[-1]`` (for unit ``u``: ``1 - u[-1] =
+    |u[:-1]|^2 / (1 + u[-1])``), and ``e[-1]`` is the same for every code, so the argmax is the
+    cosine nearest neighbour. The common term is removed in closed form, before any rounding:
+    near the pole, where anchored codes live, the cosines of distinct codes differ by less than
+    float32 resolves around 1 (1 - cos < 1e-7 for codes that small residuals need apart), the tie
+    goes to the lowest index every time, and the other code is never used (in a 1.5k-step run,
+    148 of the gripper's 1,024 codes, every one within 1e-7 of another).
+    """
+    head, last = codes[:, :-1], codes[:, -1:]
+    beta = head.square().sum(dim=1, keepdim=True) / (1 + last).clamp(min=1e-12)
+    return torch.cat([head, beta], dim=1).t().contiguous()
+
+
+def pole_query(e: torch.Tensor) -> torch.Tensor:
+    """Queries ``(..., c + 1)`` for :func:`pole_table` (any length, any last coordinate)."""
+    return torch.cat([e[..., :-1], -e[..., -1:]], dim=-1)
+
+
 def spherical_kmeans(x: torch.Tensor, k: int, iters: int, generator=None) -> torch.Tensor:
     """``k`` unit centroids of unit vectors ``x`` (n, d); fewer points than ``k`` are resampled."""
     n = x.shape[0]
@@ -56,7 +77,7 @@ def spherical_kmeans(x: torch.Tensor, k: int, iters: int, generator=None) -> tor
         ).to(x.device)
         centroids = l2norm(centroids)
     for _ in range(iters):
-        assign = (x @ centroids.t()).argmax(dim=-1)
+        assign = (pole_query(x) @ pole_table(centroids)).argmax(dim=-1)
         sums = torch.zeros_like(centroids).index_add_(0, assign, x)
         counts = torch.bincount(assign, minlength=k)
         # An empty cluster keeps its centroid (it is a data point or a jittered copy of one).
@@ -67,18 +88,19 @@ def spherical_kmeans(x: torch.Tensor, k: int, iters: int, generator=None) -> tor
 class CodeSearch:
     """Exact cosine nearest neighbour among unit ``codes`` (K, c), in row blocks.
 
-    ``argmax(e @ codes.T)`` for blocks of queries, so that the ``(block, K)`` similarity matrix
-    stays in cache instead of a fresh ``(N, K)`` one being written to (and page-faulted into)
-    memory. The argmax is taken in two stages, the best of every group of ``GROUP`` codes and
-    then the best group, because torch's CPU argmax over a row is several times slower than its
-    max (0.74 against 1.71 ms for 3072 x 1024 similarities); ties still go to the lowest index.
+    ``argmax(e @ codes.T)`` (computed as :func:`pole_table` does) for blocks of queries, so
+    that the ``(block, K)`` similarity matrix stays in cache instead of a fresh ``(N, K)`` one
+    being written to (and page-faulted into) memory. The argmax is taken in two stages, the
+    best of every group of ``GROUP`` codes and then the best group, because torch's CPU argmax
+    over a row is several times slower than its max (0.74 against 1.71 ms for 3072 x 1024
+    similarities); ties still go to the lowest index.
     """
 
     BLOCK = 2048
     GROUP = 32
 
     def __init__(self, codes: torch.Tensor):
-        self.codes_t = codes.detach().float().t().contiguous()  # (c, K)
+        self.table = pole_table(codes.detach().float())  # (c + 1, K)
 
     def _argmax(self, sim: torch.Tensor) -> torch.Tensor:
         n, k = sim.shape
@@ -94,7 +116,7 @@ class CodeSearch:
         n = e.shape[0]
         out = torch.empty(n, dtype=torch.int64, device=e.device)
         for s in range(0, n, self.BLOCK):
-            out[s : s + self.BLOCK] = self._argmax(e[s : s + self.BLOCK] @ self.codes_t)
+            out[s : s + self.BLOCK] = self._argmax(pole_query(e[s : s + self.BLOCK]) @ self.table)
         return out
 
 
@@ -184,7 +206,7 @@ class VectorQuantizer(nn.Module):
         return self.cfg.anchor * codes[..., :-1] / codes[..., -1:].clamp(min=self.MIN_POLE)
 
     def indices(self, e: torch.Tensor) -> torch.Tensor:
-        return (e @ self.codebook.t()).argmax(dim=-1)
+        return (pole_query(e) @ pole_table(self.codebook)).argmax(dim=-1)
 
     def decode_indices(self, idx: torch.Tensor) -> torch.Tensor:
         """Latent-space output ``(..., dim)`` of code indices."""

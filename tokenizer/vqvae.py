@@ -4,16 +4,15 @@ The CNN encoder halves time ``num_downsamples`` times with stride-2 convolutions
 latents by default); the decoder mirrors it with stride-2 transposed (sub-pixel) convolutions.
 Channels-last throughout: ``(batch, time, channels)`` (:mod:`tokenizer.layers`).
 
-With the linear path (``ModelConfig.linear_path``, the default), the latents are first the
-chunk's principal components: the top ``num_latents * latent_dim`` directions of the centred,
-flattened chunks, dealt out in turn (component ``j`` to latent ``j mod num_latents``), so that every
-latent holds a share of the large and of the small components and its codes cost the same. The
-decoder adds the same (orthonormal) map back, so an error in latent space is the same error in the
-output: the levels' k-means then minimise the reconstruction error itself. Whole chunks and not
-per-latent time blocks: a smooth motion's steps are correlated across blocks (on the benchmark's
-motion, depth 6 with fixed components and k-means levels: 0.57 mm for whole chunks, 1.07 mm for
-8-step blocks). The CNNs add learned corrections (zero at the start). By default
-(``train_encoder`` False) the encoder is the linear path alone and only the decoder's CNN learns.
+With the linear path (``ModelConfig.linear_path``, the default), the latents are first a fixed
+orthonormal map of the chunk (:func:`linear_basis`, principal components set from data), and the
+decoder adds its transpose back, so an error in latent space is the same error in the output: the
+levels' k-means then minimise the reconstruction error itself. By default the components are of
+whole chunks, not of each latent's time block: a smooth motion's steps are correlated across blocks
+(on the benchmark's motion, depth 6 with fixed components and k-means levels: 0.57 mm for whole
+chunks, 1.07 mm for 8-step blocks); the gripper, which steps, uses blocks. The CNNs add learned
+corrections (zero at the start); by default (``train_encoder`` False) the encoder is the linear
+path alone and only the decoder's CNN learns.
 """
 
 from __future__ import annotations
@@ -25,7 +24,7 @@ from tokenizer.config import GroupConfig, QuantizerConfig
 from tokenizer.layers import DownConv, TimeConv, UpConv
 from tokenizer.rvq import ResidualVQ
 
-__all__ = ["Encoder", "Decoder", "GroupVQVAE"]
+__all__ = ["Encoder", "Decoder", "GroupVQVAE", "linear_basis"]
 
 
 class Encoder(nn.Module):
@@ -57,6 +56,33 @@ class Decoder(nn.Module):
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """``(B, n, latent_dim)`` -> ``(B, n * 2**k, out_dim)``."""
         return self.net(z)
+
+
+def linear_basis(xc: torch.Tensor, n: int, latent: int, kind: str) -> torch.Tensor:
+    """The linear path ``(T * dims, n, latent)`` of centred group inputs ``xc`` (B, T, dims).
+
+    Orthonormal columns, so that an error in latent space is the same error in the output.
+    ``"chunk"``: the top ``n * latent`` principal components of whole flattened chunks, dealt out
+    in turn (component ``j`` to latent ``j mod n``), so that every latent holds a share of the
+    large and of the small components and its codes cost the same. ``"block"``: latent ``b``
+    holds the top components of its own ``T / n`` steps only, which suits a signal that steps
+    rather than glides (the gripper: 0.14 against 0.31 mm at 1.5k steps).
+    """
+    xc = xc.reshape(len(xc), -1).double()
+    if kind == "chunk":
+        _, vecs = torch.linalg.eigh(xc.T @ xc / len(xc))
+        top = vecs.flip(1)[:, : n * latent]
+        flat = xc.new_zeros(len(top), latent * n)
+        flat[:, : top.shape[1]] = top  # column j = latent j mod n, coordinate j // n
+        return flat.view(len(top), latent, n).transpose(1, 2).float()
+    blocks = xc.reshape(len(xc), n, -1)
+    f = blocks.shape[-1]
+    out = xc.new_zeros(xc.shape[1], n, latent)
+    for b in range(n):
+        _, vecs = torch.linalg.eigh(blocks[:, b].T @ blocks[:, b] / len(xc))
+        k = min(latent, f)
+        out[b * f : (b + 1) * f, b, :k] = vecs.flip(1)[:, :k]
+    return out.float()
 
 
 class GroupVQVAE(nn.Module):
@@ -110,15 +136,7 @@ class GroupVQVAE(nn.Module):
         self.scale.copy_(x.std(0).clamp(min=1e-3))
         self.mse_scale.copy_(1.0 / x.var(0).mean().clamp(min=1e-12))
         if self.linear:
-            # Principal components of whole chunks (centred, in the group's input units, so
-            # that a latent-space error is the same output error), dealt out in turn to the
-            # latents: every latent gets a share of the large and of the small components.
-            xc = (x - self.shift).reshape(len(x), -1).double()
-            _, vecs = torch.linalg.eigh(xc.T @ xc / len(xc))
-            n, latent = self.lin.shape[1:]
-            top = vecs.flip(1)[:, : n * latent]
-            top = torch.cat([top, top.new_zeros(top.shape[0], n * latent - top.shape[1])], 1)
-            self.lin.copy_(top.reshape(-1, latent, n).transpose(1, 2).float())
+            self.lin.copy_(linear_basis(x - self.shift, *self.lin.shape[1:], self.group.linear))
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
         z = 0.0 if self.encoder is None else self.encoder((x - self.shift) / self.scale)
