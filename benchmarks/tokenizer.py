@@ -10,7 +10,9 @@ sessions (the script's own poses are exact, which no recording is). ``--data epi
 sessions rendered and ingested (the real pipeline path; slow, few chunks), cached under ``--work``.
 Seeds and tasks unlike the tests'; split by episode (never by chunk); the RVQ tokenizer is trained
 on the training episodes and every method is scored on the held-out ones. Speed: encode + decode of
-the same held-out batch for RVQ and FAST (scale 10) at each of ``--threads``. Prints the
+the same held-out batch for RVQ and FAST (scale 10) at each of ``--threads``. Real motion: both,
+trained on the simulator's motion, also encode chunks of the real VIVE recordings in
+``../shared/fixtures/vive_libsurvive`` (fused by ingest's fusion; JSON ``real``), where present. Prints the
 rate-distortion table and writes the JSON (``equal_error_token_ratio``, also by depth prefix,
 ``min_codebook_utilization``, ``rvq_decode_failures``, ``chunks_per_s`` and the rest) and a PNG
 (matplotlib, Agg).
@@ -39,6 +41,10 @@ from tokenizer.metrics import chunk_errors, summarize_errors  # noqa: E402
 from tokenizer.sources import load_episodes  # noqa: E402
 from tokenizer.train import train  # noqa: E402
 
+FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "vive_libsurvive"
+# Real VIVE motion (CONTRACTS-free: libsurvive's own pose solutions): a handheld tracker, and an
+# Index controller swung far faster than a gripper moves (outside the training motion on purpose).
+REAL = (("nan_crash_windows.rec.gz", "T20"), ("haagh-tracking.rec.gz", "replay_KN1"))
 SESSIONS = [(201, "B012"), (202, "C021"), (203, "D007"), (204, "F010"), (205, "B012")]
 TASKS = ("A038", "B012", "C021", "D007", "F010")
 
@@ -70,6 +76,34 @@ def episodes(work: Path, n: int, minutes: float) -> Path:
         if not marker.exists():
             ingest_many([sess], out, IngestOptions())
             marker.write_text("ok")
+    return out
+
+
+def real_chunks() -> dict[str, np.ndarray]:
+    """Right-arm chunks of real VIVE recordings, fused at 30 Hz frame times by ingest's fusion.
+
+    Every run of valid frames longer than a chunk gives chunks; the left arm is absent (the
+    identity, as in single-arm sessions) and the width constant. Empty without the fixtures.
+    """
+    from schemas.actions import CHUNK_STEPS, action_chunks
+    from umi_ingest.fusion import clean_samples, fuse_tracker
+    from umi_ingest.libsurvive import read_libsurvive
+
+    out = {}
+    for name, device in REAL:
+        path = FIXTURES / name
+        if not path.exists():
+            continue
+        t, T, trusted, _ = clean_samples(read_libsurvive(path)[device])
+        fused = fuse_tracker(t, T, trusted, np.arange(t[0], t[-1], 33_333_333))
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], fused.valid.astype(int), [0]])))
+        chunks = []
+        for a, b in zip(edges[::2], edges[1::2], strict=True):
+            if b - a > CHUNK_STEPS:
+                w = np.full(b - a, 0.05)
+                chunks.append(action_chunks(fused.T[a:b], w, None, None, np.arange(b - a - 24)))
+        if chunks:
+            out[f"{name}/{device}"] = np.concatenate(chunks).astype(np.float32)
     return out
 
 
@@ -150,6 +184,9 @@ def main() -> None:
     for p in rvq["prefixes"]:
         rows.append({"method": "rvq", "param": f"depth {p['depth']}", **p, "failures": 0})
 
+    real = real_chunks()
+    real_rvq = {k: evaluate_rvq(tok, c, arms=("right",), random_strings=0) for k, c in real.items()}
+    real_fast = {k: [] for k in real}  # (tokens, pos mm) per FAST scale, on the real chunks
     fast_curve = []
     fast_rows = []
     fast_cps = None
@@ -179,6 +216,12 @@ def main() -> None:
             "random_failure_rate": float(rand_failed.mean()),
         }
         fast_rows.append(row)
+        for k, c in real.items():
+            real_toks = fast.encode(c)
+            rec, bad = fast.decode(real_toks)
+            if (~bad).any():
+                e = chunk_errors(c[~bad], rec[~bad], arms=("right",))["pos_mm"].mean()
+                real_fast[k].append((float(np.mean([len(x) for x in real_toks])), float(e)))
         if errs:
             fast_curve.append((n_tok, errs["pos_mm_mean"], errs["rot_rad_mean"]))
         if scale == 10:  # the same batch as RVQ's timing
@@ -224,6 +267,24 @@ def main() -> None:
             f"{r.get('rot_rad_mean', float('nan')):8.4f} {r.get('grip_mm_mean', float('nan')):8.2f} "
             f"{r['failures']:5d}"
         )
+    real_report = {}
+    for k, rv in real_rvq.items():
+        by = [crossing_tokens(real_fast[k], p["pos_mm_mean"]) for p in rv["prefixes"]]
+        real_report[k] = {
+            "chunks": rv["num_chunks"],
+            "rvq_pos_mm_by_depth": [round(p["pos_mm_mean"], 3) for p in rv["prefixes"]],
+            "rvq_rot_rad": rv["prefixes"][-1]["rot_rad_mean"],
+            "fast_tokens_pos_mm": [(round(t, 1), round(e, 3)) for t, e in real_fast[k]],
+            "equal_error_token_ratio_by_depth": [
+                None if t is None else round(t / p["tokens"], 3)
+                for t, p in zip(by, rv["prefixes"], strict=True)
+            ],
+            "decode_failures": rv["decode_failures"],
+        }
+        print(f"\nreal {k} ({rv['num_chunks']} chunks, right arm): RVQ position mm by depth "
+              f"{real_report[k]['rvq_pos_mm_by_depth']}; FAST (tokens, mm) "
+              f"{real_report[k]['fast_tokens_pos_mm']}; ratio by depth "
+              f"{real_report[k]['equal_error_token_ratio_by_depth']}")  # fmt: skip
     util = [round(lv["utilization"], 3) for lv in rvq["levels"]]
     print(f"\nRVQ levels utilisation (held-out): {util}")
     print(f"perplexity: {[round(lv['perplexity']) for lv in rvq['levels']]}")
@@ -253,6 +314,7 @@ def main() -> None:
         "encode_s_per_chunk": enc_s / len(bench),
         "decode_s_per_chunk": dec_s / len(bench),
         "rvq_levels": rvq["levels"],
+        "real": real_report,
         "rvq_train_error": rvq_train["prefixes"][0],
         "rows": rows,
         "episodes": {"train": data.train_episodes, "val": data.val_episodes},

@@ -440,3 +440,39 @@ def test_code_search_tells_apart_codes_near_the_pole():
     naive = (l2norm(queries) @ codes.t()).argmax(dim=1)
     assert naive[0] != 1  # float32 cosines cannot tell 1 from 0 (the test's premise)
     assert CodeSearch(codes)(queries).tolist() == [1, 0, 2]
+
+
+def test_torchrun_ddp_reduces_codebook_statistics_across_ranks(tmp_path, chunks):
+    """Two CPU ranks (gloo) under torchrun: code counts are summed over ranks before the EMA, so
+    the saved EMA cluster sizes total twice one rank's assignments per step."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from safetensors.torch import load_file
+
+    umi = Path(sys.executable).parent / "umi"
+    if not umi.exists():
+        pytest.skip(f"{umi}: the umi entry point is not installed in this environment")
+    shards = write_shards(tmp_path / "shards", {"ep-a": chunks[:300], "ep-b": chunks[300:360]})
+    mc = tmp_path / "model.json"
+    # decay 0.5: the EMA forgets its start within the run; no restarts, which reset sizes.
+    q = {"codebook_size": 64, "decay": 0.5, "rare_fraction": 0.0, "dead_after_steps": 10**6}
+    mc.write_text(json.dumps({"quantizer": q}))
+    ck = tmp_path / "ck"
+    cmd = [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+        "--no-python", str(umi), "tokenizer", "train", str(shards), "--out", str(ck),
+        "--steps", "12", "--batch-size", "16", "--threads", "1", "--checkpoint-every", "0",
+        "--model-config", str(mc),
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "200"}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    state = load_file(str(ck / "model.safetensors"))
+    per_step = 2 * 16 * 3  # ranks x batch x latents
+    for name, sizes in state.items():
+        if name.endswith("cluster_size"):
+            assert abs(float(sizes.sum()) - per_step) < 1.0, (name, float(sizes.sum()))
+    assert Tokenizer.load(ck).encode(chunks[:4]).shape == (4, 27)

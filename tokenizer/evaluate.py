@@ -27,7 +27,7 @@ def level_usage(tok: Tokenizer, tokens: np.ndarray) -> list[dict]:
 
 def decode_failures(tok: Tokenizer, chunks: np.ndarray) -> int:
     """Decoded chunks that are not valid actions (non-finite values)."""
-    return int((~np.isfinite(chunks).reshape(len(chunks), -1).all(axis=1)).sum())
+    return int((~np.isfinite(chunks).all(axis=tuple(range(1, chunks.ndim)))).sum())
 
 
 def evaluate_rvq(
