@@ -284,7 +284,7 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert json.loads((tmp_path / "e.json").read_text())["num_chunks"] == 30  # val episode
     r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(ck)])
     assert r.exit_code == 0, r.output
-    assert "2 written" in r.output
+    assert "2 written" in r.output and "round trip: position p95" in r.output
     r = runner.invoke(app, ["export", str(ck), str(tmp_path / "exp")])
     assert r.exit_code == 0, r.output
     assert checkpoint_sha256(tmp_path / "exp") == checkpoint_sha256(ck)

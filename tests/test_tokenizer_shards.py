@@ -17,7 +17,8 @@ from schemas.shard_format import validate_sample
 from tokenizer import Tokenizer
 from tokenizer.config import TrainConfig
 from tokenizer.encode_shards import encode_shards
-from tokenizer.sources import SourceError, load_shards, load_source
+from tokenizer.metrics import chunk_errors
+from tokenizer.sources import SourceError, find_shards, load_shards, load_source
 from tokenizer.train import train
 
 torch.set_num_threads(1)
@@ -100,7 +101,32 @@ def test_encode_shards_adds_tokens_and_updates_manifest(setup, tmp_path):
             assert tokens.dtype == np.int16 and tokens.shape == (27,)
             assert np.array_equal(tokens, tok.encode(action))
             n += 1
+        # The round trip recorded per shard: each sample's mean position error, its worse arm.
+        actions = np.stack(
+            [
+                np.load(io.BytesIO(s["action.npy"]))
+                for s in wds.WebDataset(str(path), shardshuffle=False)
+            ]
+        )
+        err = chunk_errors(actions, tok.decode(tok.encode(actions)))["pos_mm"].mean(1).max(1)
+        rt = entry["round_trip_pos_mm"]
+        assert rt["mean"] == pytest.approx(err.mean()) and rt["max"] == pytest.approx(err.max())
+        assert rt["mean"] <= rt["p95"] <= rt["max"]
     assert n == 90
+    assert rep.heldout_pos_mm_p95 is not None and rep.worst_pos_mm_p95 is not None
+    assert rep.unlike_training == []  # the data the checkpoint was trained and validated on
+
+
+def test_encode_shards_reports_motion_unlike_the_training_data(setup, tmp_path):
+    root, _ = setup
+    chunks = synthetic_chunks(40, seed=9)
+    chunks[..., [0, 1, 2, 10, 11, 12]] *= 30  # 30x the motion: inside no trained distribution
+    shards = write_shards(tmp_path / "far", {"ep-far": chunks})
+    rep = encode_shards(shards, root / "ck1")
+    assert rep.unlike_training == [p.relative_to(shards).as_posix() for p in find_shards(shards)]
+    assert rep.worst_pos_mm_p95 > 3 * rep.heldout_pos_mm_p95
+    again = encode_shards(shards, root / "ck1")  # skipped shards keep their figures
+    assert again.written == [] and again.unlike_training == rep.unlike_training
 
 
 def test_encode_shards_is_idempotent_deterministic_and_replaces(setup, tmp_path):

@@ -194,7 +194,7 @@ def encode(
     name: Annotated[str | None, typer.Option(help="Tokenizer name for the manifest.")] = None,
 ) -> None:
     """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent)."""
-    from tokenizer.encode_shards import encode_shards
+    from tokenizer.encode_shards import UNLIKE_TRAINING_FACTOR, encode_shards
 
     with _bar() as bar:
         task = bar.add_task("tokenize", total=None, info="")
@@ -210,6 +210,19 @@ def encode(
         f"{rep.shards} shard(s): {len(rep.written)} written, {len(rep.skipped)} already tokenized "
         f"by this checkpoint; {rep.samples} samples; checkpoint {rep.checkpoint_sha256}"
     )
+    if rep.worst_pos_mm_p95 is not None:
+        held = "" if rep.heldout_pos_mm_p95 is None else f" (held-out {rep.heldout_pos_mm_p95:.2f})"
+        out.print(
+            f"round trip: position p95 {rep.worst_pos_mm_p95:.2f} mm in the worst shard{held}"
+        )
+    if rep.unlike_training:
+        console.print(
+            f"[bold yellow]warning:[/] {len(rep.unlike_training)} shard(s) reconstruct far worse "
+            f"than the checkpoint's held-out data (p95 over {UNLIKE_TRAINING_FACTOR:g}x), e.g. "
+            f"{rep.unlike_training[0]}: their motion is unlike what the tokenizer was trained on; "
+            "train it on such data (umi tokenizer train), see umi tokenizer eval",
+            highlight=False,
+        )
 
 
 @app.command()

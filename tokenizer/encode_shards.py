@@ -12,6 +12,13 @@ After each shard, ``manifest.json`` is rewritten atomically: that shard's ``byte
 ``tokenizer`` = ``{"name", "checkpoint_sha256", "num_tokens", "codebook_size"}``. Re-running with
 the same checkpoint skips shards that record it and still match their manifest hash; a shard
 tokenized by another checkpoint is rewritten.
+
+Every written shard's tokens are decoded again and compared with its actions: the manifest entry
+records ``round_trip_pos_mm`` (mean, p95, max over samples of each sample's mean position error,
+its worse arm), and the report compares the worst shard's p95 with the checkpoint's own held-out
+p95: a learned tokenizer fed motion unlike its training data reconstructs it badly, within its
+training bounds too (real handheld VIVE motion through a tokenizer trained on the simulator: 68 mm
+mean against 0.59 mm held-out).
 """
 
 from __future__ import annotations
@@ -37,11 +44,17 @@ from schemas.shard_format import (
 )
 from schemas.shard_tar import ShardTarWriter, iter_samples
 from tokenizer.api import Tokenizer
+from tokenizer.checkpoint import read_config
+from tokenizer.metrics import chunk_errors
 from tokenizer.sources import SourceError, find_shards, read_json_object
 
 __all__ = ["EncodeReport", "encode_shards", "rewrite_shard"]
 
 ProgressFn = Callable[[str, int, int], None]
+
+
+# Shards whose round-trip p95 exceeds the checkpoint's held-out p95 by this factor are reported.
+UNLIKE_TRAINING_FACTOR = 3.0
 
 
 @dataclass
@@ -51,6 +64,10 @@ class EncodeReport:
     skipped: list[str] = field(default_factory=list)
     samples: int = 0
     checkpoint_sha256: str = ""
+    worst_pos_mm_p95: float | None = None  # over every shard the manifest has a figure for
+    heldout_pos_mm_p95: float | None = None  # the checkpoint's own, from its training run
+    # Shards whose round-trip p95 exceeds UNLIKE_TRAINING_FACTOR x the held-out p95.
+    unlike_training: list[str] = field(default_factory=list)
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -59,8 +76,11 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def rewrite_shard(path: Path, tok: Tokenizer) -> int:
-    """Rewrite one shard with fresh tokens (via ``NAME.tar.tmp``); returns its sample count."""
+def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
+    """Rewrite one shard with fresh tokens (via ``NAME.tar.tmp``).
+
+    Returns each sample's round-trip position error (mm): the mean over steps, the worse arm.
+    """
     samples = []
     for sample in iter_samples(path):
         sample.pop(ACTION_TOKEN_EXT, None)  # replaced below
@@ -79,8 +99,11 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> int:
                 f"float32 {ACTION_SHAPE}"
             )
         samples.append((sample, a))
+    errors = np.zeros(len(samples))
     if samples:
-        tokens = tok.encode(np.stack([a for _, a in samples])).astype("<i2")
+        actions = np.stack([a for _, a in samples])
+        tokens = tok.encode(actions).astype("<i2")
+        errors = chunk_errors(actions, tok.decode(tokens))["pos_mm"].mean(axis=1).max(axis=1)
     else:
         tokens = np.empty((0, tok.num_tokens), "<i2")
     tmp = path.with_name(path.name + SHARD_TMP_SUFFIX)
@@ -96,7 +119,7 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> int:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    return len(samples)
+    return errors
 
 
 def _read_manifest(path: Path) -> dict:
@@ -104,6 +127,17 @@ def _read_manifest(path: Path) -> dict:
     if not isinstance(doc.get("shards"), list):
         raise SourceError(f"{path}: field 'shards' must be a list")
     return doc
+
+
+def _check_round_trip(report: EncodeReport, rel: str, entry: dict) -> None:
+    rt = entry.get("round_trip_pos_mm")
+    if not isinstance(rt, dict):
+        return
+    p95 = float(rt["p95"])
+    report.worst_pos_mm_p95 = max(p95, report.worst_pos_mm_p95 or 0.0)
+    limit = report.heldout_pos_mm_p95
+    if limit is not None and p95 > UNLIKE_TRAINING_FACTOR * limit:
+        report.unlike_training.append(rel)
 
 
 def encode_shards(
@@ -127,6 +161,9 @@ def encode_shards(
         if isinstance(e, dict) and "name" in e:
             entries[str(e["name"])] = e
     report = EncodeReport(shards=len(shards), checkpoint_sha256=ck)
+    val = read_config(ckpt_dir).get("metrics", {}).get("val") or {}
+    if val.get("prefixes"):
+        report.heldout_pos_mm_p95 = float(val["prefixes"][-1]["pos_mm_p95"])
     for i, path in enumerate(shards):
         rel = path.relative_to(shards_dir).as_posix()
         entry = entries.get(rel)
@@ -141,12 +178,21 @@ def encode_shards(
         ):
             report.skipped.append(rel)
             report.samples += int(entry.get("samples", 0))
+            _check_round_trip(report, rel, entry)
             continue
-        n = rewrite_shard(path, tok)
+        errors = rewrite_shard(path, tok)
+        n = len(errors)
         entry["samples"] = n
         entry["bytes"] = path.stat().st_size
         entry["sha256"] = sha256_file(path)
         entry["tokenizer_checkpoint_sha256"] = ck
+        if n:
+            entry["round_trip_pos_mm"] = {
+                "mean": float(errors.mean()),
+                "p95": float(np.percentile(errors, 95)),
+                "max": float(errors.max()),
+            }
+        _check_round_trip(report, rel, entry)
         report.samples += n
         report.written.append(rel)
         write_text_atomic(manifest_path, json.dumps(manifest, indent=2) + "\n")
