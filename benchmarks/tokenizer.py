@@ -12,8 +12,8 @@ Seeds and tasks unlike the tests'; split by episode (never by chunk); the RVQ to
 on the training episodes and every method is scored on the held-out ones. Speed: encode + decode of
 the same held-out batch for RVQ and FAST (scale 10) at each of ``--threads``. Real motion: both,
 trained on the simulator's motion, also encode chunks of the real VIVE recordings in
-``../shared/fixtures/vive_libsurvive`` (fused by ingest's fusion; JSON ``real``), where present. Prints the
-rate-distortion table and writes the JSON (``equal_error_token_ratio``, also by depth prefix,
+``../shared/fixtures/vive_libsurvive`` (fused by ingest's fusion; JSON ``real``), where present.
+Prints the rate-distortion table and writes the JSON (``equal_error_token_ratio``, also by depth prefix,
 ``min_codebook_utilization``, ``rvq_decode_failures``, ``chunks_per_s`` and the rest) and a PNG
 (matplotlib, Agg).
 """
@@ -101,7 +101,8 @@ def real_chunks() -> dict[str, np.ndarray]:
         for a, b in zip(edges[::2], edges[1::2], strict=True):
             if b - a > CHUNK_STEPS:
                 w = np.full(b - a, 0.05)
-                chunks.append(action_chunks(fused.T[a:b], w, None, None, np.arange(b - a - 24)))
+                starts = np.arange(b - a - CHUNK_STEPS)
+                chunks.append(action_chunks(fused.T[a:b], w, None, None, starts))
         if chunks:
             out[f"{name}/{device}"] = np.concatenate(chunks).astype(np.float32)
     return out

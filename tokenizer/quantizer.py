@@ -77,7 +77,7 @@ def spherical_kmeans(x: torch.Tensor, k: int, iters: int, generator=None) -> tor
         ).to(x.device)
         centroids = l2norm(centroids)
     for _ in range(iters):
-        assign = (pole_query(x) @ pole_table(centroids)).argmax(dim=-1)
+        assign = CodeSearch(centroids)(x)
         sums = torch.zeros_like(centroids).index_add_(0, assign, x)
         counts = torch.bincount(assign, minlength=k)
         # An empty cluster keeps its centroid (it is a data point or a jittered copy of one).
@@ -206,7 +206,7 @@ class VectorQuantizer(nn.Module):
         return self.cfg.anchor * codes[..., :-1] / codes[..., -1:].clamp(min=self.MIN_POLE)
 
     def indices(self, e: torch.Tensor) -> torch.Tensor:
-        return (pole_query(e) @ pole_table(self.codebook)).argmax(dim=-1)
+        return CodeSearch(self.codebook)(e.reshape(-1, e.shape[-1])).reshape(e.shape[:-1])
 
     def decode_indices(self, idx: torch.Tensor) -> torch.Tensor:
         """Latent-space output ``(..., dim)`` of code indices."""
