@@ -48,7 +48,7 @@ TARGETS = {"clip_iou": 0.9, "boundary_f1": 0.9, "primitive_acc": 0.9}
 
 def _session(data: Path, seed: int, task: str, faults=()) -> tuple[Path, Path]:
     from umi_ingest.run import ingest_many
-    from umi_ingest.session_ingest import IngestOptions
+    from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
     name = f"s{seed}_{task}" + "".join(f"_{f}" for f in faults)

@@ -5,7 +5,7 @@
 1. Simulates a session (``umi_sim``, the default glitches: outlier bursts, dropouts, duplicated
    and out-of-order rows) and fuses both gripper trackers three ways, each from the same cleaned
    samples: ``interp`` (linear + SLERP between trusted samples), ``kf_forward`` (a causal filterpy
-   Kalman filter with the same models and gate), ``ours`` (:func:`umi_ingest.fusion.fuse_tracker`).
+   Kalman filter with the same models and gate), ``ours`` (:func:`umi_ingest.fusion.fuse.fuse_tracker`).
    TCP poses (world frame from the static reference, extrinsics from session.json) are compared
    with ground truth at the true exposure times, on the frames all three call valid, so the
    clock-offset estimate is not part of this benchmark.
@@ -34,14 +34,14 @@ sys.path.insert(0, str(ROOT))
 
 from schemas.poses import invert_T  # noqa: E402
 from schemas.raw_logs import read_tracker_log  # noqa: E402
-from umi_ingest.fusion import (  # noqa: E402
+from umi_ingest.fusion.baselines import interpolate_poses, kf_forward  # noqa: E402
+from umi_ingest.fusion.fuse import (  # noqa: E402
     FusionConfig,
     Reject,
     clean_samples,
     fuse_tracker,
     world_from_reference,
 )
-from umi_ingest.fusion_baselines import interpolate_poses, kf_forward  # noqa: E402
 from umi_ingest.libsurvive import read_libsurvive  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 from umi_sim.trackers import NORMAL, OUTLIER  # noqa: E402

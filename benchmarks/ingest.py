@@ -33,12 +33,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.poses import T_from_pos_quat_xyzw  # noqa: E402
 from schemas.session import load_session  # noqa: E402
-from umi_ingest.fusion import clean_samples  # noqa: E402
-from umi_ingest.fusion_baselines import interpolate_poses, kf_forward  # noqa: E402
-from umi_ingest.fusion_reference import world_from_reference  # noqa: E402
+from umi_ingest.fusion.baselines import interpolate_poses, kf_forward  # noqa: E402
+from umi_ingest.fusion.fuse import clean_samples  # noqa: E402
+from umi_ingest.fusion.reference import world_from_reference  # noqa: E402
 from umi_ingest.inputs import read_inputs  # noqa: E402
 from umi_ingest.run import ingest_many  # noqa: E402
-from umi_ingest.session_ingest import IngestOptions  # noqa: E402
+from umi_ingest.session import IngestOptions  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 
 

@@ -127,7 +127,7 @@ def placed(seed: int, minutes: float) -> list[str]:
 
 def build(work: Path) -> dict[str, Path]:
     from umi_ingest.run import ingest_many
-    from umi_ingest.session_ingest import IngestOptions
+    from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
     out = {}

@@ -42,7 +42,7 @@ from shard.episode import encode_image  # noqa: E402
 from shard.loader import SampleDecoder, load_instructions, make_train_dataset, shard_urls  # noqa: E402
 from shard.run import ShardOptions, run_shard  # noqa: E402
 from umi_ingest.run import ingest_many  # noqa: E402
-from umi_ingest.session_ingest import IngestOptions  # noqa: E402
+from umi_ingest.session import IngestOptions  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 
 RSS_CHILD = """

@@ -63,7 +63,7 @@ def motion_data(n_sessions: int, minutes: float):
 
 def episodes(work: Path, n: int, minutes: float) -> Path:
     from umi_ingest.run import ingest_many
-    from umi_ingest.session_ingest import IngestOptions
+    from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
     out = work / "episodes"
@@ -86,7 +86,7 @@ def real_chunks() -> dict[str, np.ndarray]:
     identity, as in single-arm sessions) and the width constant. Empty without the fixtures.
     """
     from schemas.actions import CHUNK_STEPS, action_chunks
-    from umi_ingest.fusion import clean_samples, fuse_tracker
+    from umi_ingest.fusion.fuse import clean_samples, fuse_tracker
     from umi_ingest.libsurvive import read_libsurvive
 
     out = {}

@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from schemas.episode_read import read_episode  # noqa: E402
 from umi_ingest.run import ingest_many  # noqa: E402
-from umi_ingest.session_ingest import IngestOptions  # noqa: E402
+from umi_ingest.session import IngestOptions  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 from viewer.api import save_rrd  # noqa: E402
 from viewer.episode import read_extras  # noqa: E402

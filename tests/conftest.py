@@ -198,7 +198,7 @@ def sim_episodes(tmp_path_factory) -> tuple[Path, Path]:
     test must change. Ground truth is in ``session_dir / "ground_truth"``.
     """
     from umi_ingest.run import ingest_many
-    from umi_ingest.session_ingest import IngestOptions
+    from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
     root = tmp_path_factory.mktemp("sim_episodes")

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.raw_logs import read_tracker_log, write_tracker_log
 from schemas.session import calibration_hash, load_session, validate_session_dir
-from umi_ingest.calibrate import (
+from umi_ingest.calibration.calibrate import (
     ACCEPT_DEG,
     ACCEPT_MM,
     NOMINAL_R_CAMERA_TCP,

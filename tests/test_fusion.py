@@ -20,7 +20,9 @@ from scipy.spatial.transform import Rotation
 
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import TrackerLog, TrackingResult, read_tracker_log
-from umi_ingest.fusion import (
+from umi_ingest.fusion.baselines import interpolate_poses, kf_forward
+from umi_ingest.fusion.chain import initial_cov, predict_cov, update_cov
+from umi_ingest.fusion.fuse import (
     FusionConfig,
     Reject,
     apply_extrinsics,
@@ -29,11 +31,9 @@ from umi_ingest.fusion import (
     gripper_poses,
     world_from_reference,
 )
-from umi_ingest.fusion_baselines import interpolate_poses, kf_forward
-from umi_ingest.fusion_chain import initial_cov, predict_cov, update_cov
-from umi_ingest.fusion_gate import gate_samples
-from umi_ingest.fusion_orientation import qexp, qlog, qmul
-from umi_ingest.fusion_smooth import smooth_track, suffix_affine_scan
+from umi_ingest.fusion.gate import gate_samples
+from umi_ingest.fusion.orientation import qexp, qlog, qmul
+from umi_ingest.fusion.smooth import smooth_track, suffix_affine_scan
 from umi_ingest.libsurvive import read_libsurvive
 from umi_sim.session import SimConfig, simulate
 from umi_sim.trackers import NORMAL, OUTLIER

@@ -24,7 +24,7 @@ from umi.cli import app
 from umi_ingest.inputs import read_inputs
 from umi_ingest.privacy import WITHHELD, scrub_collector
 from umi_ingest.run import OutputError, ingest_many
-from umi_ingest.session_ingest import IngestOptions
+from umi_ingest.session import IngestOptions
 from umi_sim.session import SimConfig, simulate
 
 RERUN = str(Path(sys.executable).parent / "rerun")

@@ -1,5 +1,6 @@
-"""umi_ingest.video + umi_ingest.mcap_writer: a simulated camera passed through into an episode MCAP,
-read back, decoded, and checked by Rerun; atomic writes; JPEG mode; the re-encoding fallback."""
+"""umi_ingest.camera.video + umi_ingest.output.mcap_writer: a simulated camera passed through into
+an episode MCAP, read back, decoded, and checked by Rerun; atomic writes; JPEG mode;
+the re-encoding fallback."""
 
 from __future__ import annotations
 
@@ -18,8 +19,8 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import mcap_format as M
 from schemas.poses import invert_T
-from umi_ingest.mcap_writer import EpisodeWriter, tmp_path_for
-from umi_ingest.video import H264Passthrough, encode_jpeg, nal_unit_types
+from umi_ingest.camera.video import H264Passthrough, encode_jpeg, nal_unit_types
+from umi_ingest.output.mcap_writer import EpisodeWriter, tmp_path_for
 from umi_sim.session import SimConfig, simulate
 
 RERUN = Path(sys.executable).parent / "rerun"

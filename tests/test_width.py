@@ -1,4 +1,4 @@
-"""umi_ingest.width: finger-tag widths on simulated sessions and real ArUco photos; bridging,
+"""umi_ingest.width.measure: finger-tag widths on simulated sessions and real ArUco photos; bridging,
 calibration, encoder logs.
 
 The simulator is a test bed: its ground truth checks the geometry end to end, the real photos
@@ -16,9 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from umi_ingest.tag_pattern import MarkerPattern
-from umi_ingest.video import H264Passthrough
-from umi_ingest.width import (
+from umi_ingest.camera.video import H264Passthrough
+from umi_ingest.width.measure import (
     MIN_DETECTION_RATE,
     SOURCE_ENCODER,
     SOURCE_FINGER_TAGS,
@@ -26,6 +25,7 @@ from umi_ingest.width import (
     widths_from_distances,
     widths_from_encoder,
 )
+from umi_ingest.width.pattern import MarkerPattern
 from umi_sim.session import SimConfig, simulate
 
 PHOTOS = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "aruco_photos"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from rich.console import Console
 
-from umi.progress import progress_bar
+from schemas.cli import progress_bar
 
 STAGES = 7
 # A fixed key so that the demo's pseudonyms are stable; real datasets use their own secret.
@@ -26,9 +26,9 @@ def run_demo(
     import os
 
     from schemas.session import validate_session_dir
-    from umi.ingest_report import print_summary
+    from umi_ingest.report import print_summary
     from umi_ingest.run import ingest_many
-    from umi_ingest.session_ingest import IngestOptions
+    from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
     out_dir = Path(out_dir)

@@ -15,6 +15,22 @@ from typer.core import TyperGroup
 
 # name -> ("module:attribute", one-line summary), in pipeline order; umi.wiring joins two stages.
 STAGES: dict[str, tuple[str, str]] = {
+    "simulate": (
+        "umi_sim.cli:simulate_command",
+        "Write a simulated bimanual recording session (raw session format v1, with ground truth).",
+    ),
+    "validate": (
+        "umi_ingest.cli:validate_command",
+        "Check raw session folders against format v1, listing every problem.",
+    ),
+    "ingest": (
+        "umi_ingest.cli:ingest_command",
+        "Fuse camera frames and VIVE tracker poses into MCAP episodes and a QC catalog.",
+    ),
+    "calibrate": (
+        "umi_ingest.cli:calibrate_command",
+        "Tracker-to-camera and tracker-to-TCP extrinsics from a calibration recording.",
+    ),
     "annotate": (
         "annotate.cli:app",
         "Task clips, steps, human review, language augmentation and instruction de-duplication.",

@@ -22,7 +22,7 @@ from schemas.atomic import write_text_atomic
 from schemas.mcap_format import read_episode_info
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.privacy import scrub_collector
-from umi_ingest.session_ingest import IngestOptions, ingest_session
+from umi_ingest.session import IngestOptions, ingest_session
 
 
 def software_version() -> str:

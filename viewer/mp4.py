@@ -1,6 +1,6 @@
 """A raw session's camera MP4 as Rerun samples: H.264 packets as Annex B, or JPEG frames.
 
-The same technique as ingest's passthrough (``umi_ingest/video.py``, which a stage may not import):
+The same technique as ingest's passthrough (``umi_ingest/camera/video.py``, which a stage may not import):
 demux with PyAV and convert each packet from MP4's AVCC to Annex B with FFmpeg's
 ``h264_mp4toannexb`` bitstream filter, which also puts SPS/PPS in front of every IDR. Nothing is
 decoded. That is only right when decode order is display order (H.264 without B-frames); otherwise

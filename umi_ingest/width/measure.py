@@ -28,14 +28,14 @@ import cv2
 import numpy as np
 
 from schemas.mcap_format import GripperState
-from umi_ingest.pyramid import halve
-from umi_ingest.tag_corners import (
+from umi_ingest.camera.pyramid import halve
+from umi_ingest.width.corners import (
     min_side,
     refine_corners_by_edges,
     refine_many_by_edges,
     refine_with_status,
 )
-from umi_ingest.tag_pattern import MarkerPattern
+from umi_ingest.width.pattern import MarkerPattern
 
 __all__ = [
     "SOURCE_FINGER_TAGS",

@@ -1,5 +1,5 @@
 """The two baselines the fusion is measured against (``benchmarks/fusion.py``), in the fusion's
-conventions (:mod:`umi_ingest.fusion`).
+conventions (:mod:`umi_ingest.fusion.fuse`).
 
 - :func:`interpolate_poses`: what a naive pipeline does. Linear position and SLERP between the
   trusted samples that bracket each query, no outlier rejection; invalid beyond ``max_gap_s``.
@@ -17,7 +17,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import make_T
-from umi_ingest.fusion_config import FusionConfig
+from umi_ingest.fusion.config import FusionConfig
 
 __all__ = ["interpolate_poses", "kf_forward", "filterpy_chain"]
 

@@ -1,17 +1,17 @@
 """Pose fusion: one VIVE tracker's irregular, glitchy pose log -> its pose at every camera frame.
 
-Conventions (stated once for all ``fusion_*`` modules):
+Conventions (stated once for every module of :mod:`umi_ingest.fusion`):
 
 - Poses are ``T_parent_child`` 4x4 (``schemas.poses``); the fusion works in whatever fixed frame its
   samples are in (OpenVR's universe as logged, or the world after
-  :meth:`~umi_ingest.fusion_reference.WorldFrame.to_world`) and answers in that frame.
+  :meth:`~umi_ingest.fusion.reference.WorldFrame.to_world`) and answers in that frame.
 - Times are int64 nanoseconds on the host clock at the interface, float seconds inside.
 - Lengths metres, angles radians; quaternions scalar-last (scipy). Rotation covariances are in the
   tangent space of the parent frame (left perturbation ``R = Exp(delta) R_hat``), rad^2.
 
 The pipeline: :func:`clean_samples` sorts a log by time and settles duplicated stamps;
-:func:`fuse_tracker` gates samples (forward pass, :mod:`umi_ingest.fusion_gate`), smooths every track
-(backward pass, :mod:`umi_ingest.fusion_smooth`) and evaluates it at the query times; the static
+:func:`fuse_tracker` gates samples (forward pass, :mod:`umi_ingest.fusion.gate`), smooths every track
+(backward pass, :mod:`umi_ingest.fusion.smooth`) and evaluates it at the query times; the static
 reference defines the world (:func:`world_from_reference`); extrinsics turn tracker poses into TCP
 and camera poses (:func:`gripper_poses`). With a reference, fuse the samples in the world frame
 (``fuse_tracker(t, world.to_world(t, T), ...)``): a universe shift is then undone before the
@@ -31,12 +31,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import is_rotation, make_T
-from umi_ingest.fusion_clean import CleanReport, clean_samples
-from umi_ingest.fusion_config import FusionConfig, Reject
-from umi_ingest.fusion_extrinsics import GripperPoses, apply_extrinsics, gripper_poses
-from umi_ingest.fusion_gate import GateResult, gate_samples
-from umi_ingest.fusion_reference import ReferenceReport, WorldFrame, world_from_reference
-from umi_ingest.fusion_smooth import SmoothedTrack, smooth_track
+from umi_ingest.fusion.clean import CleanReport, clean_samples
+from umi_ingest.fusion.config import FusionConfig, Reject
+from umi_ingest.fusion.extrinsics import GripperPoses, apply_extrinsics, gripper_poses
+from umi_ingest.fusion.gate import GateResult, gate_samples
+from umi_ingest.fusion.reference import ReferenceReport, WorldFrame, world_from_reference
+from umi_ingest.fusion.smooth import SmoothedTrack, smooth_track
 
 __all__ = [
     "FusionConfig",

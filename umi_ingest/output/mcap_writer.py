@@ -10,7 +10,7 @@ Conventions, stated once:
   ``x, y, z, w``.
 - Frame ``k`` is the ``k``-th message on the frame camera's topic (the right camera's when the
   episode has one). Video messages written with ``decode_only=True`` (the lead-in from the
-  keyframe before the episode start, see :mod:`umi_ingest.video`, or a second camera's frames that
+  keyframe before the episode start, see :mod:`umi_ingest.camera.video`, or a second camera's frames that
   pairing dropped but the stream needs) are not frames: they are excluded from counts and checks,
   and their number is recorded as ``umi.session`` ``video_decode_only.{camera}``.
 - With ``strict`` (the default) closing checks the format's promise that every per-frame topic
@@ -45,7 +45,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
 from schemas.versioning import EPISODE_MCAP
-from umi_ingest.video import nal_unit_types
+from umi_ingest.camera.video import nal_unit_types
 
 __all__ = ["EpisodeWriter", "LOG_LEVELS", "best_compression", "tmp_path_for"]
 
@@ -256,7 +256,7 @@ class EpisodeWriter:
         self, side: str, t_ns: int, data: bytes, keyframe: bool, *, decode_only: bool = False
     ) -> None:
         """One H.264 Annex B access unit on ``/{side}_camera/video``; a stream must start at a
-        keyframe (carrying SPS/PPS, as :mod:`umi_ingest.video` delivers it)."""
+        keyframe (carrying SPS/PPS, as :mod:`umi_ingest.camera.video` delivers it)."""
         topic = M.topic(side, "video")
         self._one_camera_kind(side, "video")
         if topic not in self._started_video:

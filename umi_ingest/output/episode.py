@@ -20,8 +20,8 @@ import numpy as np
 
 from schemas import mcap_format as M
 from schemas.poses import pos_quat_xyzw_from_T
-from umi_ingest.mcap_writer import EpisodeWriter
-from umi_ingest.video import H264Passthrough, encode_jpeg
+from umi_ingest.camera.video import H264Passthrough, encode_jpeg
+from umi_ingest.output.mcap_writer import EpisodeWriter
 
 Event = tuple[int, int, Callable[[EpisodeWriter], None]]
 

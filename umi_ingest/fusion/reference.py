@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import TrackerLog
-from umi_ingest.fusion_clean import clean_samples
+from umi_ingest.fusion.clean import clean_samples
 
 __all__ = ["WorldFrame", "ReferenceReport", "world_from_reference", "robust_rotation_mean"]
 
@@ -102,7 +102,7 @@ def world_from_reference(
     inlier_rot_rad: float = math.radians(1.0),
 ) -> tuple[WorldFrame | None, ReferenceReport]:
     """The world frame from the static reference's log (a ``TrackerLog``, or ``(t_ns, T,
-    trusted)`` sorted as :func:`~umi_ingest.fusion.clean_samples` returns them).
+    trusted)`` sorted as :func:`~umi_ingest.fusion.clean.clean_samples` returns them).
 
     Thresholds: a still VIVE tracker jitters by tenths of a mm and hundredths of a degree, and its
     0.2 s median by far less, so a 2 mm / 0.2 deg step of the median is a move, never noise;

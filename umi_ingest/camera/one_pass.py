@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from umi_ingest.camera.image_stats import ImageStats
+from umi_ingest.camera.pyramid import halve, halvings_to
+from umi_ingest.camera.video import H264Passthrough
 from umi_ingest.clock import ClockAlignment, align_camera
-from umi_ingest.image_stats import ImageStats
 from umi_ingest.inputs import IngestError, SessionInputs
-from umi_ingest.pyramid import halve, halvings_to
-from umi_ingest.video import H264Passthrough
-from umi_ingest.width import TagWidthMeter
+from umi_ingest.width.measure import TagWidthMeter
 
 # Image statistics and motion need no more: the frame is halved while it stays at least this wide.
 WORK_WIDTH_PX = 320

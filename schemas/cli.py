@@ -1,4 +1,7 @@
-"""One rich progress bar per named task, driven by a ``(name, done, total)`` callback."""
+"""What every stage's command line shares.
+
+``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``.
+"""
 
 from __future__ import annotations
 

@@ -22,8 +22,8 @@ from scipy.spatial.transform import Rotation
 
 from schemas.charuco import CharucoSpec
 from schemas.poses import invert_T, make_T
-from umi_ingest.board import BoardView
-from umi_ingest.still import nearest_rotation, rotation_angle
+from umi_ingest.calibration.board import BoardView
+from umi_ingest.calibration.still import nearest_rotation, rotation_angle
 
 __all__ = ["HAND_EYE_METHODS", "HandEyeFit", "fit_hand_eye", "board_errors", "mean_pose"]
 

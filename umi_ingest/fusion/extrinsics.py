@@ -1,7 +1,7 @@
 """Tracker poses to TCP and camera poses: ``T_world_x = T_world_universe @ T_universe_tracker @
 T_tracker_x``, with the covariances carried along.
 
-Covariances follow :mod:`umi_ingest.fusion`: position in m^2, rotation in rad^2 in the parent
+Covariances follow :mod:`umi_ingest.fusion.fuse`: position in m^2, rotation in rad^2 in the parent
 frame's tangent space (``R = Exp(delta) R_hat``). A point rigidly attached at ``o`` (tracker frame)
 sits at ``p + R o``, so an orientation error ``delta`` moves it by ``delta x (R o)``: its position
 covariance is ``cov_p + [R o]x cov_R [R o]x^T``, the lever arm's share.
@@ -54,9 +54,9 @@ class GripperPoses:
 
 
 def gripper_poses(track, T_tracker_tcp, T_tracker_camera, world=None) -> GripperPoses:
-    """Apply a gripper's extrinsics to a :class:`~umi_ingest.fusion.FusedTrack`.
+    """Apply a gripper's extrinsics to a :class:`~umi_ingest.fusion.fuse.FusedTrack`.
 
-    ``world`` (a :class:`~umi_ingest.fusion_reference.WorldFrame`) maps the track from the universe
+    ``world`` (a :class:`~umi_ingest.fusion.reference.WorldFrame`) maps the track from the universe
     to the world, piecewise in time; leave it out when the track already is in the world frame
     (fused from ``world.to_world`` samples) or when there is no reference.
     """

@@ -10,7 +10,7 @@ Conventions, stated once:
 - A measurement's residual is ``Log(R_measured R_predicted^-1)``: a rotation vector, length the
   angle in radians, always the short way round (so a flip of 180 degrees has residual ~pi).
 
-The error dynamics are the kinematic chain of :mod:`umi_ingest.fusion_chain` on each axis. The exact
+The error dynamics are the kinematic chain of :mod:`umi_ingest.fusion.chain` on each axis. The exact
 error dynamics add ``w x delta``, a rotation of the error by ``w h`` per step (about a degree per
 step at the fastest wrist turns and VIVE rates); dropping it keeps the covariance isotropic and
 shared by the axes.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from umi_ingest.image_stats import frozen
+from umi_ingest.camera.image_stats import frozen
 
 MIN_TAG_DETECTION = 0.9
 MAX_JITTER_MM = 2.0

@@ -1,7 +1,7 @@
 """Backward pass of the pose fusion: Rauch-Tung-Striebel smoothing of a track, then its pose at any
 time inside it.
 
-Position is the linear chain of :mod:`umi_ingest.fusion_chain`. Orientation is smoothed on its error
+Position is the linear chain of :mod:`umi_ingest.fusion.chain`. Orientation is smoothed on its error
 state: at each sample the chain's value is the rotation error around that sample's filtered nominal
 rotation (zero for the filtered estimate itself), its rates are the angular velocity and
 acceleration; the forward prediction of sample ``k+1`` seen from that nominal is ``-rho``, where
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from umi_ingest.fusion_chain import cov_matrix, process_noise, transition
-from umi_ingest.fusion_gate import Track
+from umi_ingest.fusion.chain import cov_matrix, process_noise, transition
+from umi_ingest.fusion.gate import Track
 
 __all__ = ["SmoothedTrack", "smooth_track", "suffix_affine_scan"]
 

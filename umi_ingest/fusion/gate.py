@@ -1,8 +1,8 @@
 """Forward pass of the pose fusion: decide which samples to believe, and keep the filtered states.
 
 One tracker's trusted samples are run through a constant-acceleration Kalman filter for position
-and an error-state one for orientation (:mod:`umi_ingest.fusion_chain`,
-:mod:`umi_ingest.fusion_orientation`), gated on the Mahalanobis distance of each innovation. The
+and an error-state one for orientation (:mod:`umi_ingest.fusion.chain`,
+:mod:`umi_ingest.fusion.orientation`), gated on the Mahalanobis distance of each innovation. The
 filtered states of accepted samples are kept for the backward (smoothing) pass.
 
 Samples form *tracks*: runs the filter followed without a break. The rules, in order:
@@ -38,9 +38,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from umi_ingest.fusion_chain import initial_cov, predict_cov, update_cov
-from umi_ingest.fusion_config import FusionConfig, Reject
-from umi_ingest.fusion_orientation import Quat, qconj, qexp, qlog, qmul, qnormalize
+from umi_ingest.fusion.chain import initial_cov, predict_cov, update_cov
+from umi_ingest.fusion.config import FusionConfig, Reject
+from umi_ingest.fusion.orientation import Quat, qconj, qexp, qlog, qmul, qnormalize
 
 __all__ = ["Track", "GateResult", "gate_samples"]
 
@@ -92,7 +92,7 @@ class GateResult:
 
 
 class _Filter:
-    """The pose filter of one track, on Python floats (see fusion_chain for why)."""
+    """The pose filter of one track, on Python floats (see :mod:`umi_ingest.fusion.chain` for why)."""
 
     __slots__ = ("cfg", "track", "t", "x", "P", "q", "w", "Pr")
 

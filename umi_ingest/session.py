@@ -19,16 +19,16 @@ import numpy as np
 from schemas import mcap_format as M
 from schemas.privacy import pseudonym
 from schemas.raw_logs import read_encoder_csv
-from umi_ingest.camera_pass import CameraAnalysis, analyse_camera
-from umi_ingest.episode_out import ArmTrack, CameraStream, write_episode
+from umi_ingest.camera.one_pass import CameraAnalysis, analyse_camera
 from umi_ingest.episodes import plan_episodes
 from umi_ingest.frames import UsableFrames, pair_frames, usable_frames
-from umi_ingest.fusion import clean_samples, fuse_samples
-from umi_ingest.fusion_extrinsics import gripper_poses
-from umi_ingest.fusion_reference import world_from_reference
+from umi_ingest.fusion.extrinsics import gripper_poses
+from umi_ingest.fusion.fuse import clean_samples, fuse_samples
+from umi_ingest.fusion.reference import world_from_reference
 from umi_ingest.inputs import OutputError, SessionInputs
-from umi_ingest.qc import episode_qc
-from umi_ingest.width import widths_from_distances, widths_from_encoder
+from umi_ingest.output.episode import ArmTrack, CameraStream, write_episode
+from umi_ingest.output.qc import episode_qc
+from umi_ingest.width.measure import widths_from_distances, widths_from_encoder
 
 
 @dataclass(frozen=True)

@@ -11,16 +11,16 @@ residuals are reported in millimetres and degrees, as session.json holds them. F
 
 Per gripper:
 
-1. still windows of the gripper tracker (:mod:`umi_ingest.still`), each a glitch-proof median,
+1. still windows of the gripper tracker (:mod:`umi_ingest.calibration.still`), each a glitch-proof median,
    taken relative to the static reference over the same window (so that a universe shift
    between windows changes nothing);
 2. the camera frames whose exposure lies inside a window whatever the camera latency (0 to
    ``max_latency_s``, or the calibrated ``clock_offsets`` +- 5 ms), and the board's pose in them
-   (:mod:`umi_ingest.board`). Only still windows are used, so the latency need not be known;
-3. windows that saw the board: hand-eye calibration (:mod:`umi_ingest.handeye`) on a random
+   (:mod:`umi_ingest.calibration.board`). Only still windows are used, so the latency need not be known;
+3. windows that saw the board: hand-eye calibration (:mod:`umi_ingest.calibration.handeye`) on a random
    ``1 - holdout`` of them; held-out residual = RMS over the other windows of how far the implied
    board ``A X B`` lies from the training board: at its centre (mm) and in angle (degrees);
-4. the other windows: the pivots about the divot, found by RANSAC (:mod:`umi_ingest.pivot`) with a
+4. the other windows: the pivots about the divot, found by RANSAC (:mod:`umi_ingest.calibration.pivot`) with a
    gate five times the acceptance limit, so that it sorts pivots from other poses without deciding
    acceptance; the tip by least squares on a random ``1 - holdout``, held-out residual RMS (mm);
 5. ``T_tracker_tcp = [R_tracker_camera @ R_camera_tcp | tip]``: a pivot finds the TCP point
@@ -47,16 +47,16 @@ from schemas.charuco import DEFAULT_BOARD, CharucoSpec
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import SESSION_FILE, calibration_hash, load_session
-from umi_ingest.board import (
+from umi_ingest.calibration.board import (
     BoardView,
     CameraModel,
     board_view,
     decode_gray_frames,
     detect_corners,
 )
-from umi_ingest.handeye import board_errors, fit_hand_eye
-from umi_ingest.pivot import pivot_inliers, pivot_residuals, solve_pivot
-from umi_ingest.still import StillWindow, find_still_windows, robust_pose, trusted_poses
+from umi_ingest.calibration.handeye import board_errors, fit_hand_eye
+from umi_ingest.calibration.pivot import pivot_inliers, pivot_residuals, solve_pivot
+from umi_ingest.calibration.still import StillWindow, find_still_windows, robust_pose, trusted_poses
 
 __all__ = [
     "ACCEPT_MM",

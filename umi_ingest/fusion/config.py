@@ -14,7 +14,7 @@ from functools import cached_property
 
 from scipy.stats import chi2
 
-from umi_ingest.fusion_chain import jerk_psd
+from umi_ingest.fusion.chain import jerk_psd
 
 __all__ = ["FusionConfig", "Reject"]
 
@@ -30,7 +30,7 @@ class Reject(IntFlag):
 
 @dataclass(frozen=True)
 class FusionConfig:
-    """Noise model, gates and track rules of :func:`umi_ingest.fusion.fuse_tracker`."""
+    """Noise model, gates and track rules of :func:`umi_ingest.fusion.fuse.fuse_tracker`."""
 
     # Measurement noise (1-sigma per axis). VIVE poses jitter by tenths of a millimetre and a few
     # hundredths of a degree: the real handheld tracker of fixtures/vive_libsurvive, in motion,

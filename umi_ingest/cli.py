@@ -1,0 +1,134 @@
+"""``umi validate``, ``umi ingest`` and ``umi calibrate``: typer-annotated functions that ``umi/`` mounts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+
+from schemas.cli import progress_bar
+
+console = Console(stderr=True)
+out = Console()
+
+
+def _fail(message: str, code: int = 2) -> None:
+    console.print(f"[bold red]error:[/] {message}", highlight=False)
+    raise typer.Exit(code)
+
+
+def validate_command(
+    session: Annotated[list[Path], typer.Argument(help="Raw session folder(s) to check.")],
+) -> None:
+    """Check raw session folders against format v1 and list every problem (file, line or path, field)."""
+    from schemas.session import validate_session_dir
+
+    bad = 0
+    for path in session:
+        problems = validate_session_dir(path)
+        if problems:
+            bad += 1
+            out.print(f"[red]{path}: {len(problems)} problem(s)[/]")
+            for p in problems:
+                out.print(f"  - {p}", highlight=False, markup=False)
+        else:
+            out.print(f"[green]{path}: valid raw session v1[/]")
+    raise typer.Exit(1 if bad else 0)
+
+
+def ingest_command(
+    sessions: Annotated[
+        list[Path], typer.Argument(help="Raw session folders, or folders of sessions.")
+    ],
+    out_dir: Annotated[Path, typer.Option("-o", "--out", help="Output folder for episodes.")],
+    jobs: Annotated[int, typer.Option(min=1, help="Sessions processed in parallel.")] = 1,
+    image_codec: Annotated[
+        str,
+        typer.Option(help="video: H.264 passed through as CompressedVideo; jpeg: CompressedImage."),
+    ] = "video",
+    offset_ms: Annotated[
+        float | None,
+        typer.Option(help="Camera-to-tracker clock offset; overrides estimate and session.json."),
+    ] = None,
+    pseudonym_secret: Annotated[
+        str | None,
+        typer.Option(
+            envvar="UMI_PSEUDONYM_SECRET",
+            show_default=False,
+            help="Key (16+ characters) for the HMAC pseudonyms that replace collector ids in "
+            "every output. Without it a raw collector id is written as 'withheld'.",
+        ),
+    ] = None,
+) -> None:
+    """Fuse the wrist-camera frames and VIVE tracker poses of sessions into MCAP episodes.
+
+    Writes OUT/<session>_epNNNN.mcap (format v1), OUT/episodes.parquet (one QC row per episode),
+    OUT/sessions.parquet (the frame account of each session) and OUT/quarantine/<session>.json for
+    sessions that could not be used. Unchanged sessions are skipped on a re-run. Exits 1 when any
+    session was quarantined, 2 when the output cannot be written.
+    """
+    from umi_ingest.report import print_outcome, print_summary
+    from umi_ingest.run import OutputError, find_sessions, ingest_many
+    from umi_ingest.session import IngestOptions
+
+    if image_codec not in ("video", "jpeg"):
+        _fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
+    sources = find_sessions(sessions)
+    options = IngestOptions(
+        image_codec=image_codec, offset_ms=offset_ms, pseudonym_secret=pseudonym_secret
+    )
+    try:
+        with progress_bar(console) as bar:
+            outcomes = ingest_many(
+                sources,
+                out_dir,
+                options,
+                jobs=jobs,
+                progress=lambda src, name, done, total: bar(
+                    f"{Path(src).name} {name}", done, total
+                ),
+                on_done=lambda o: print_outcome(console, o),
+            )
+    except OutputError as exc:
+        _fail(str(exc))
+    print_summary(out_console=out, outcomes=outcomes, out_dir=out_dir)
+    raise typer.Exit(1 if any(o.status == "quarantined" for o in outcomes) else 0)
+
+
+def calibrate_command(
+    recording: Annotated[Path, typer.Argument(help="A calibration recording (raw session v1).")],
+    write_to: Annotated[
+        list[Path] | None,
+        typer.Option(help="Session folder(s) whose session.json gets the extrinsics (repeatable)."),
+    ] = None,
+    holdout: Annotated[float, typer.Option(min=0.05, max=0.5, help="Share held out.")] = 0.2,
+    force: Annotated[bool, typer.Option(help="Write even a rejected calibration.")] = False,
+) -> None:
+    """Tracker-to-camera (hand-eye) and tracker-to-TCP (pivot) extrinsics from a recording.
+
+    Accepted only when the held-out residuals are <= 2 mm and <= 1 deg; then written, with its
+    hash, into each --write-to session's session.json. Exits 1 when rejected.
+    """
+    from umi_ingest.calibration.calibrate import (
+        CalibrationRejected,
+        calibrate_session,
+        write_calibration,
+    )
+
+    result = calibrate_session(recording, holdout=holdout)
+    for side, g in result.grippers.items():
+        state = "[green]accepted[/]" if g.accepted else f"[red]rejected[/]: {g.reason}"
+        out.print(
+            f"{side} gripper ({g.tracker_serial}): held-out residual {g.residual_mm:.2f} mm, "
+            f"{g.residual_deg:.2f} deg from {g.n_still_windows} still windows: {state}",
+            highlight=False,
+        )
+    for target in write_to or []:
+        try:
+            path = write_calibration(target, result, force=force)
+        except (CalibrationRejected, ValueError) as exc:
+            _fail(f"{target}: not written: {exc}", code=1)
+        out.print(f"wrote the extrinsics into {path}")
+    raise typer.Exit(0 if result.accepted else 1)
