@@ -577,16 +577,12 @@ def test_real_still_tracker_is_one_quiet_track():
     assert f.valid.all()
 
 
-def test_fuse_is_fast_enough():
-    import time
-
+def test_fuse_a_two_minute_log():
+    # Speed is measured in benchmarks/fusion.py; a test only checks that a long log fuses whole.
     t_ns, T, _ = synthetic(seconds=120.0, seed=14, rate=(160, 250))
     q = frames(t_ns)
-    start = time.perf_counter()
     f = fuse_tracker(t_ns, T, np.ones(len(T), bool), q)
-    elapsed = time.perf_counter() - start
     assert len(T) > 20_000 and len(q) > 3500 and f.valid.all()
-    assert elapsed < 5.0  # ~1 s here; the bound only guards against a per-step regression
 
 
 def test_tracking_result_values():

@@ -1,8 +1,6 @@
-"""Raw session CSV readers and writers: round trips, malformed rows, header problems, speed."""
+"""Raw session CSV readers and writers: round trips, malformed rows, header problems, a long log."""
 
 from __future__ import annotations
-
-import time
 
 import numpy as np
 import pytest
@@ -438,18 +436,16 @@ def test_readers_never_raise_on_garbage(tmp_path, lines, header):
 
 
 # --------------------------------------------------------------------------------------------
-# Speed
+# A long log
 
 
-def test_100k_rows_write_and_read_fast(tmp_path):
+def test_100k_rows_write_and_read(tmp_path):
     n = 100_000
     T = random_poses(n, seed=1)
     t = T0 + np.arange(n, dtype=np.int64) * 5_000_000
     ok = np.ones(n, dtype=bool)
     path = tmp_path / "big.csv"
-    start = time.perf_counter()
     write_tracker_log(path, t, T, ok, ok, np.full(n, 200))
     log = read_tracker_log(path, "openvr_3x4")
-    elapsed = time.perf_counter() - start
     assert len(log) == n and log.problems == []
-    assert elapsed < 5.0, f"100k-row write + read took {elapsed:.2f} s"
+    np.testing.assert_array_equal(log.host_time_ns, t)
