@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from schemas import catalog
+from schemas import catalog_filter as F
 
 
 class CatalogError(ValueError):
@@ -24,6 +25,7 @@ class Catalog:
     episodes: list[dict]
     sessions: list[dict]
     qc_flags: list[dict] = field(default_factory=list)
+    qc: F.QcIndex = field(default_factory=lambda: F.QcIndex({}, {}))
 
     def flags_of(self, episode_id: str) -> list[dict]:
         return [f for f in self.qc_flags if f["episode_id"] == episode_id]
@@ -40,17 +42,20 @@ def load_catalog(path: str | Path) -> Catalog:
         episodes = catalog.read_rows(ep)
         sessions = catalog.read_rows(root / catalog.SESSIONS_FILE)
         flags = catalog.read_rows(root / catalog.QC_FLAGS_FILE)
+        qc = F.load_qc(root)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises many kinds for a bad file
         raise CatalogError(f"{root}: cannot read the catalog: {exc}") from exc
     missing = set(catalog.EPISODE_COLUMNS.names) - set(episodes[0]) if episodes else set()
     if missing:
         raise CatalogError(f"{ep}: missing columns {sorted(missing)}")
-    return Catalog(root, episodes, sessions, flags)
+    return Catalog(root, episodes, sessions, flags, qc)
 
 
 @dataclass
 class Filter:
-    """Each criterion is ignored when None. Lists match any of their values."""
+    """``umi catalog filter``'s options. Each criterion is ignored when None; lists match any of
+    their values. :meth:`expression` translates them to the catalog filter language
+    (:mod:`schemas.catalog_filter`), which is what runs."""
 
     min_duration_s: float | None = None
     max_duration_s: float | None = None
@@ -66,50 +71,59 @@ class Filter:
     no_ingest_flags: bool = False  # drop episodes with any ingest qc_flags
     no_qc_errors: bool = False  # drop episodes with an error-severity flag in qc_flags.parquet
     exclude_detectors: list[str] | None = None  # drop episodes flagged by these detectors
+    where: str | None = None  # a filter expression, and-ed with the rest
+
+    def expression(self) -> str:
+        """The options as one filter expression (empty when none is given)."""
+        terms = []
+        for col, op, v in (
+            ("duration_s", ">=", self.min_duration_s),
+            ("duration_s", "<=", self.max_duration_s),
+            ("pose_valid_fraction", ">=", self.min_pose_valid),
+            ("gripper_valid_fraction", ">=", self.min_gripper_valid),
+            ("tag_detection_rate", ">=", self.min_tag_detection),
+            ("jitter_mm", "<=", self.max_jitter_mm),
+            ("max_pose_gap_ms", "<=", self.max_pose_gap_ms),
+            ("lost_frames", "<=", self.max_lost_frames),
+        ):
+            if v is not None:
+                terms.append(f"{col}{op}{float(v)!r}")
+        for col, allowed in (
+            ("task_family", self.task_family),
+            ("task_id", self.task_id),
+            ("site", self.site),
+        ):
+            if allowed:
+                terms.append(f"{col} in ({', '.join(F.quote(a) for a in allowed)})")
+        if self.no_ingest_flags:
+            terms.append("not qc_flags has *")
+        # "not flag(...)": an episode never checked by `umi qc detect` passes, as it always did.
+        if self.no_qc_errors:
+            terms.append("not flag(severity=error)")
+        for d in self.exclude_detectors or []:
+            terms.append(f"not flag({F.quote(d)})")
+        if self.where and self.where.strip():
+            terms.append(f"({self.where})")
+        return " and ".join(terms)
 
 
-def _reasons(cat: Catalog, row: dict, f: Filter) -> list[str]:
-    """Why ``row`` fails ``f`` (empty when it passes)."""
-    why = []
-
-    def bound(col, lo=None, hi=None):
-        v = row.get(col)
-        if v is None:
-            return
-        if lo is not None and v < lo:
-            why.append(f"{col} {v:.3g} < {lo:g}")
-        if hi is not None and v > hi:
-            why.append(f"{col} {v:.3g} > {hi:g}")
-
-    bound("duration_s", f.min_duration_s, f.max_duration_s)
-    bound("pose_valid_fraction", f.min_pose_valid)
-    bound("gripper_valid_fraction", f.min_gripper_valid)
-    bound("tag_detection_rate", f.min_tag_detection)
-    bound("jitter_mm", None, f.max_jitter_mm)
-    bound("max_pose_gap_ms", None, f.max_pose_gap_ms)
-    bound("lost_frames", None, f.max_lost_frames)
-    for col, allowed in (("task_family", f.task_family), ("task_id", f.task_id), ("site", f.site)):
-        if allowed and row.get(col) not in allowed:
-            why.append(f"{col} {row.get(col)!r} not in {allowed}")
-    if f.no_ingest_flags and row.get("qc_flags"):
-        why.append("ingest flags " + ",".join(row["qc_flags"]))
-    flags = cat.flags_of(row["episode_id"]) if (f.no_qc_errors or f.exclude_detectors) else []
-    if f.no_qc_errors and any(x["severity"] == "error" for x in flags):
-        why.append(
-            "qc " + ",".join(sorted({x["detector"] for x in flags if x["severity"] == "error"}))
-        )
-    if f.exclude_detectors and any(x["detector"] in f.exclude_detectors for x in flags):
-        why.append(
-            "qc " + ",".join(sorted({x["detector"] for x in flags} & set(f.exclude_detectors)))
-        )
-    return why
+def parse_filter(f: Filter | str) -> F.Expr:
+    """A :class:`Filter` or an expression, parsed; raises :class:`schemas.catalog_filter.FilterError`."""
+    if isinstance(f, str):
+        return F.parse(f, "--where")
+    where = F.parse(f.where, "--where")  # its errors point into what the user typed
+    rest = Filter(**{**f.__dict__, "where": None}).expression()
+    return F.all_of([F.parse(rest, "options"), where])
 
 
-def filter_episodes(cat: Catalog, f: Filter) -> tuple[list[dict], dict[str, list[str]]]:
+def filter_episodes(
+    cat: Catalog, f: Filter | str | F.Expr
+) -> tuple[list[dict], dict[str, list[str]]]:
     """``(kept rows, {episode_id: reasons}`` for the rows dropped)."""
+    expr = f if isinstance(f, F.Expr) else parse_filter(f)
     kept, dropped = [], {}
     for row in cat.episodes:
-        why = _reasons(cat, row, f)
+        why = expr.reasons(cat.qc.facts(row))
         if why:
             dropped[row["episode_id"]] = why
         else:

@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from curate.catalog_query import CatalogError, Filter, filter_episodes, load_catalog, summarize
+from schemas.catalog_filter import FilterError
 
 catalog_app = typer.Typer(
     help="Query the Parquet episode catalog that `umi ingest` writes.", no_args_is_help=True
@@ -141,6 +142,13 @@ def filter_cmd(
     exclude_detector: Annotated[
         list[str] | None, typer.Option(help="Drop episodes this detector flagged.")
     ] = None,
+    where: Annotated[
+        str | None,
+        typer.Option(
+            help="Filter expression, e.g. 'duration_s>=2 and no_flag(swapped_grippers)' (README);"
+            " and-ed with the options above."
+        ),
+    ] = None,
     ids: Annotated[bool, typer.Option("--ids", help="Print only the kept episode ids.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
     show_dropped: Annotated[bool, typer.Option(help="Also list dropped episodes and why.")] = False,
@@ -148,22 +156,26 @@ def filter_cmd(
     """Keep the episodes that pass every criterion given; report how many were dropped and why."""
     cat = _load(path)
     f = Filter(
-        min_duration,
-        max_duration,
-        task_family,
-        task_id,
-        site,
-        min_pose_valid,
-        min_gripper_valid,
-        min_tag_detection,
-        max_jitter_mm,
-        max_pose_gap_ms,
-        None,
-        no_ingest_flags,
-        no_qc_errors,
-        exclude_detector,
+        min_duration_s=min_duration,
+        max_duration_s=max_duration,
+        task_family=task_family,
+        task_id=task_id,
+        site=site,
+        min_pose_valid=min_pose_valid,
+        min_gripper_valid=min_gripper_valid,
+        min_tag_detection=min_tag_detection,
+        max_jitter_mm=max_jitter_mm,
+        max_pose_gap_ms=max_pose_gap_ms,
+        no_ingest_flags=no_ingest_flags,
+        no_qc_errors=no_qc_errors,
+        exclude_detectors=exclude_detector,
+        where=where,
     )
-    kept, dropped = filter_episodes(cat, f)
+    try:
+        kept, dropped = filter_episodes(cat, f)
+    except FilterError as exc:
+        console.print(f"[red]error:[/red] {exc}", highlight=False)
+        raise typer.Exit(2) from None
     if ids:
         for r in kept:
             typer.echo(r["episode_id"])

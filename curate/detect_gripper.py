@@ -18,8 +18,9 @@ import numpy as np
 
 from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, catalog_detector, episode_detector, feature, runs
+from schemas import qc as Q
 
-MIN_TAG_RATE_EPISODE = 0.9
+MIN_TAG_RATE_EPISODE = Q.TAG_DETECTION_MIN  # what ingest flags too
 MIN_TAG_RATE_WINDOW = 0.5
 TAG_WINDOW_S = 1.0
 STUCK_SPAN_M = 0.003
@@ -33,7 +34,7 @@ def tag_measured(view: EpisodeView, side: str) -> np.ndarray | None:
     return np.nan_to_num(arm.width_gap_ms, nan=np.inf) <= 0.0
 
 
-@episode_detector("tag_detection")
+@episode_detector(Q.TAG_DETECTION)
 def tag_detection(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in view.episode.arms:
@@ -91,7 +92,7 @@ def gripper_features(view: EpisodeView) -> dict:
     return out
 
 
-@catalog_detector("gripper_stuck")
+@catalog_detector(Q.GRIPPER_STUCK)
 def gripper_stuck(features: dict[str, dict]) -> dict[str, list[Flag]]:
     by_session: dict[tuple[str, str], list[tuple[str, dict]]] = defaultdict(list)
     for eid, f in features.items():

@@ -11,10 +11,10 @@ Measured by :mod:`curate.image_pass` on every camera of the episode. Thresholds:
   (a window or a lamp in view saturates a tenth of the image without lifting the mean that far).
   Under-exposure: the brightest 1 % of pixels below 64, a quarter of the range (two bits of signal
   lost), or a mean under 25. Both for at least 5 frames.
-- frozen: a frame whose image barely changed (mean absolute difference < 0.15 grey levels on the
-  160 px copy, far under a live sensor's noise) while its gripper moved more than 2 mm or 0.3 deg,
-  so the image must have changed; runs of 2 frames or more (one repeated frame is a driver hiccup
-  that ingest counts; two in a row is a stalled camera).
+- frozen: a frame whose image barely changed (``schemas.qc.frozen``: mean absolute difference
+  under ``FROZEN_CHANGE_GREY`` on the 160 px copy, far under a live sensor's noise) while its
+  gripper moved (``schemas.qc.moved``), so the image must have changed; runs of 2 frames or more
+  (one repeated frame is a driver hiccup that ingest counts; two in a row is a stalled camera).
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import numpy as np
 
 from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, episode_detector, feature, merge_close, runs
+from schemas import qc as Q
 
 BLUR_RATIO = 0.25
 SHARP_REF_PCT = 90
@@ -32,17 +33,14 @@ BRIGHT_SATURATED_SHARE = 0.10
 BRIGHT_MEAN = 160.0
 DARK_P99 = 64.0
 DARK_MEAN = 25.0
-FROZEN_CHANGE = 0.15
 FROZEN_MIN_FRAMES = 2
-MOVED_M = 0.002
-MOVED_DEG = 0.3
 
 
 def _sides(view: EpisodeView) -> list[str]:
     return [s for s in view.episode.cameras]
 
 
-@episode_detector("motion_blur", images=True)
+@episode_detector(Q.MOTION_BLUR, images=True)
 def motion_blur(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
@@ -66,7 +64,7 @@ def motion_blur(view: EpisodeView) -> list[Flag]:
     return flags
 
 
-@episode_detector("exposure", images=True)
+@episode_detector(Q.EXPOSURE, images=True)
 def exposure(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
@@ -86,15 +84,7 @@ def exposure(view: EpisodeView) -> list[Flag]:
     return flags
 
 
-def tcp_moved(T: np.ndarray) -> np.ndarray:
-    d = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
-    R = np.swapaxes(T[:-1, :3, :3], 1, 2) @ T[1:, :3, :3]
-    ang = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    moved = (d > MOVED_M) | (ang > np.deg2rad(MOVED_DEG))
-    return np.r_[False, np.nan_to_num(moved, nan=0).astype(bool)]
-
-
-@episode_detector("frozen_frames", images=True)
+@episode_detector(Q.FROZEN_FRAMES, images=True)
 def frozen_frames(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
@@ -102,8 +92,7 @@ def frozen_frames(view: EpisodeView) -> list[Flag]:
         arm = view.episode.arms.get(side)
         if arm is None:
             continue
-        still = np.nan_to_num(im.change, nan=np.inf) < FROZEN_CHANGE
-        frozen = still & tcp_moved(arm.T_world_tcp)
+        frozen = Q.frozen(im.change) & Q.moved(arm.T_world_tcp)
         for s, e in merge_close(runs(frozen, 1), 3):
             if frozen[s:e].sum() < FROZEN_MIN_FRAMES:
                 continue

@@ -3,12 +3,13 @@
 Thresholds are physical, not fitted to the simulator:
 - tracking loss: FastUMI interpolates poses over at most 0.1 s; an invalid run of 0.4 s or more is
   half an action chunk (24 steps, 0.8 s) without a trustworthy pose.
-- pose jump: a hand cannot change its velocity by 0.6 m/s (2 cm per frame at 30 Hz) or its angular
-  velocity by 240 deg/s (8 deg per frame) within one frame; real VIVE glitches are several cm and up
-  to 180 deg (CONTRACTS section 1, ``fixtures/vive_libsurvive``).
-- jitter: a VIVE tracker's noise is sub-millimetre; more than 2 mm RMS of high-frequency motion over
-  a second (what a local quadratic fit of 0.3 s leaves) is noise the fusion let through (the same
-  bound ``umi ingest`` flags).
+- pose jump: a step from one frame to the next that departs from the steps around it by more than
+  ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand's
+  acceleration does within one frame, less than every real VIVE glitch; the viewer calls the same
+  things jumps and flips).
+- jitter: a VIVE tracker's noise is sub-millimetre; more than ``schemas.qc.JITTER_MAX_MM`` (2 mm)
+  RMS of high-frequency motion over a second (what a local quadratic fit of 0.3 s leaves) is noise
+  the fusion let through (the same bound ``umi ingest`` flags).
 - yaw: UMI flags |yaw| > 40 deg: here the heading of the gripper's approach axis about the world
   vertical, away from the arm's usual heading (the circular median over the episode), held for 0.2 s
   or more. A heading, not the twist of the whole rotation: rolling the gripper about its approach
@@ -23,11 +24,9 @@ from scipy.spatial.transform import Rotation
 
 from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, episode_detector, merge_close, runs
+from schemas import qc as Q
 
 LOSS_MIN_S = 0.4
-JUMP_M = 0.02
-JUMP_DEG = 8.0
-JITTER_MM = 2.0
 JITTER_WINDOW_S = 1.0
 SMOOTH_S = 0.3
 YAW_DEG = 40.0
@@ -35,7 +34,7 @@ YAW_MIN_S = 0.2
 STEEP_DEG = 15.0
 
 
-@episode_detector("tracking_loss")
+@episode_detector(Q.TRACKING_LOSS)
 def tracking_loss(view: EpisodeView) -> list[Flag]:
     flags = []
     min_len = max(1, int(round(LOSS_MIN_S * view.fps)))
@@ -85,14 +84,14 @@ def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
     return dp, dr
 
 
-@episode_detector("pose_jump")
+@episode_detector(Q.POSE_JUMP)
 def pose_jump(view: EpisodeView) -> list[Flag]:
     flags = []
     for side, arm in view.episode.arms.items():
         if arm.pose_valid.sum() < 8:
             continue
         dp, dr = _step_residuals(arm.T_world_tcp, arm.pose_valid, t_ns=view.t_ns)
-        bad = (dp > JUMP_M) | (dr > JUMP_DEG)
+        bad = (dp > Q.JUMP_M) | (dr > Q.FLIP_DEG)
         for s, e in merge_close(runs(bad), gap=3):
             worst_m, worst_deg = dp[s:e].max(), dr[s:e].max()
             flags.append(
@@ -129,13 +128,15 @@ def jitter_per_frame(T: np.ndarray, valid: np.ndarray, fps: float) -> np.ndarray
     return out
 
 
-@episode_detector("jitter")
+@episode_detector(Q.JITTER)
 def jitter(view: EpisodeView) -> list[Flag]:
     flags = []
     for side, arm in view.episode.arms.items():
         j = jitter_per_frame(arm.T_world_tcp, arm.pose_valid, view.fps)
         min_len = max(1, int(round(0.5 * view.fps)))
-        for s, e in merge_close(runs(np.nan_to_num(j) > JITTER_MM, min_len), gap=int(view.fps)):
+        for s, e in merge_close(
+            runs(np.nan_to_num(j) > Q.JITTER_MAX_MM, min_len), gap=int(view.fps)
+        ):
             worst = float(np.nanmax(j[s:e]))
             flags.append(
                 Flag("jitter", f"{side} pose jitter {worst:.1f} mm RMS", s, e, WARNING, worst)
@@ -172,7 +173,7 @@ def yaw_deg(T: np.ndarray, valid: np.ndarray, up: np.ndarray) -> np.ndarray:
     return np.where(ok, (h - ref + 180) % 360 - 180, np.nan)
 
 
-@episode_detector("yaw")
+@episode_detector(Q.YAW)
 def yaw(view: EpisodeView) -> list[Flag]:
     flags = []
     up = view.world_up()

@@ -20,6 +20,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from schemas.qc import FLAG_NAMES
+
 ERROR, WARNING = "error", "warning"
 
 
@@ -42,7 +44,16 @@ FEATURES: dict[str, Callable] = {}
 NEEDS_IMAGES: set[str] = set()
 
 
+def _known(name: str) -> str:
+    # One vocabulary with ingest's qc_flags: a new detector's name is added to schemas.qc first.
+    if name not in FLAG_NAMES:
+        raise ValueError(f"detector {name!r} is not a QC flag name of schemas.qc.FLAG_NAMES")
+    return name
+
+
 def episode_detector(name: str, images: bool = False):
+    _known(name)
+
     def register(fn):
         EPISODE_DETECTORS[name] = fn
         if images:
@@ -53,6 +64,8 @@ def episode_detector(name: str, images: bool = False):
 
 
 def catalog_detector(name: str):
+    _known(name)
+
     def register(fn):
         CATALOG_DETECTORS[name] = fn
         return fn

@@ -24,8 +24,9 @@ import cv2
 import numpy as np
 
 from schemas.episode_read import iter_camera_frames
+from schemas.qc import QC_IMAGE_WIDTH_PX, frame_change, qc_image
 
-SMALL_WIDTH_PX = 160
+SMALL_WIDTH_PX = QC_IMAGE_WIDTH_PX  # the copy every image QC measure is taken on (schemas.qc)
 FLOW_POINTS = 48
 # Frame transform hook (side, k, rgb) -> rgb; benchmarks inject image faults with it.
 FrameHook = Callable[[str, int, np.ndarray], np.ndarray]
@@ -98,9 +99,8 @@ def image_stats(
         if hook is not None:
             rgb = hook(side, k, rgb)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-        h, w = gray.shape
-        scale = SMALL_WIDTH_PX / w
-        small = cv2.resize(gray, (SMALL_WIDTH_PX, max(1, round(h * scale))), cv2.INTER_AREA)
+        w = gray.shape[1]
+        small = qc_image(gray)
         if Ks is None:
             Ks = _camera_matrix(K, SMALL_WIDTH_PX / (full_width or w), small.shape)
         out["sharpness"][k] = cv2.Laplacian(small, cv2.CV_32F).var()
@@ -109,7 +109,7 @@ def image_stats(
         out["p99"][k] = np.percentile(small, 99)
         dh[k] = dhash64(small)
         if prev is not None and prev_k == k - 1:
-            out["change"][k] = cv2.absdiff(small, prev).mean()
+            out["change"][k] = frame_change(prev, small)
             if motion:
                 x0, u, flow[k] = _flow(prev, small, Ks)
                 if x0 is not None:

@@ -10,16 +10,31 @@ version, never rename or drop one.
 
 Both are rewritten whole and atomically (temporary name, then rename) with rows keyed by id, so a
 re-run replaces a session's rows instead of duplicating them.
+
+Every table carries ``schema_version`` (:data:`schemas.versioning.CATALOG`) in its Parquet file
+metadata; :func:`read_rows` refuses a newer major version and reads a file from before catalog 1.2
+(no ``schema_version``) as the 1.x it is, mapping its old QC flag names (``schemas.qc``). The rows
+as typed records: :class:`EpisodeRow`, :class:`SessionRow`, :class:`QcFlagRow`,
+:class:`QcEpisodeRow` (``to_dict``/``from_dict``, :func:`to_table`/:func:`from_table`).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import json
-import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from os import PathLike
 from pathlib import Path
+from typing import Any, ClassVar, Protocol, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from schemas.atomic import write_bytes_atomic
+from schemas.qc import canonical_flags
+from schemas.versioning import CATALOG, check_version
 
 EPISODES_FILE = "episodes.parquet"
 SESSIONS_FILE = "sessions.parquet"
@@ -73,22 +88,65 @@ SESSION_COLUMNS = pa.schema(
 )
 
 
-def read_rows(path: Path) -> list[dict]:
-    return pq.read_table(path).to_pylist() if path.exists() else []
+SCHEMA_VERSION_KEY = b"schema_version"
 
 
-def upsert(path: Path, schema: pa.Schema, key: str, rows: list[dict], replace: set[str]) -> None:
+class CatalogFormatError(ValueError):
+    """A catalog table that cannot be used: newer major version, or a row missing a column."""
+
+
+def read_version(path: str | PathLike[str]) -> str | None:
+    """The ``schema_version`` in ``path``'s Parquet metadata (``None``: written before 1.2)."""
+    meta = pq.read_schema(path).metadata or {}
+    raw = meta.get(SCHEMA_VERSION_KEY)
+    return raw.decode() if raw is not None else None
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """Rows of catalog table ``path`` as dicts (none when the file does not exist), its version
+    checked and old QC flag names mapped to today's."""
+    if not path.exists():
+        return []
+    found = read_version(path)
+    if found is not None:
+        try:
+            check_version(found, CATALOG, path, "catalog table")
+        except ValueError as exc:
+            raise CatalogFormatError(str(exc)) from None
+    rows: list[dict[str, Any]] = pq.read_table(path).to_pylist()
+    for r in rows:
+        if "qc_flags" in r:
+            r["qc_flags"] = canonical_flags(r["qc_flags"])
+    return rows
+
+
+def write_table(path: Path, table: pa.Table) -> None:
+    """Write ``table`` to ``path`` atomically, with ``schema_version`` in its file metadata."""
+    meta = dict(table.schema.metadata or {})
+    meta[SCHEMA_VERSION_KEY] = CATALOG.encode()
+    buf = io.BytesIO()
+    pq.write_table(table.replace_schema_metadata(meta), buf)
+    write_bytes_atomic(path, buf.getvalue())
+
+
+def upsert(
+    path: Path,
+    schema: pa.Schema,
+    key: str,
+    rows: Sequence[Mapping[str, Any] | _Row],
+    replace: set[str],
+) -> None:
     """Rewrite ``path`` with ``rows``, dropping old rows whose ``key`` is in ``replace`` or ``rows``."""
-    new_keys = {r[key] for r in rows} | replace
+    new = [r.to_dict() if isinstance(r, _Row) else dict(r) for r in rows]
+    new_keys = {r[key] for r in new} | replace
     kept = [r for r in read_rows(path) if r[key] not in new_keys]
-    merged = sorted(kept + rows, key=lambda r: r[key])
-    table = pa.Table.from_pylist([{c: r.get(c) for c in schema.names} for r in merged], schema)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    merged = sorted(kept + new, key=lambda r: r[key])
+    write_table(
+        path, pa.Table.from_pylist([{c: r.get(c) for c in schema.names} for r in merged], schema)
+    )
 
 
-def session_row(**values) -> dict:
+def session_row(**values: Any) -> dict[str, Any]:
     values = dict(values)
     values["drops_json"] = json.dumps(values.pop("drops"), sort_keys=True)
     return values
@@ -122,3 +180,157 @@ QC_EPISODE_COLUMNS = pa.schema(
         ("qc_version", pa.string()),
     ]
 )
+
+
+# -- Typed rows -----------------------------------------------------------------------------------
+class _Row:
+    """Shared behaviour of the row records: one field per column of ``COLUMNS``, same order."""
+
+    COLUMNS: ClassVar[pa.Schema]
+
+    def to_dict(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)  # type: ignore[call-overload]
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in out.items()}
+
+
+R = TypeVar("R", bound="_RowLike")
+
+
+class _RowLike(Protocol):
+    COLUMNS: ClassVar[pa.Schema]
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+def _from_dict(cls: type[R], values: Mapping[str, Any], where: str) -> R:
+    missing = [c for c in cls.COLUMNS.names if c not in values]
+    if missing:
+        raise CatalogFormatError(f"{where}: {cls.__name__} lacks column(s) {missing}")
+    kw = {c: values[c] for c in cls.COLUMNS.names}
+    for c in cls.COLUMNS.names:
+        if isinstance(kw[c], list):
+            kw[c] = tuple(kw[c])
+    return cls(**kw)
+
+
+def from_dict(cls: type[R], values: Mapping[str, Any], where: str = "row") -> R:
+    """One record of ``cls`` from a row dict; extra keys are ignored, a missing column named."""
+    return _from_dict(cls, values, where)
+
+
+def to_table(rows: Sequence[_RowLike], schema: pa.Schema) -> pa.Table:
+    return pa.Table.from_pylist([r.to_dict() for r in rows], schema)
+
+
+def from_table(table: pa.Table, cls: type[R], where: str = "table") -> list[R]:
+    return [_from_dict(cls, r, f"{where}: row {i}") for i, r in enumerate(table.to_pylist())]
+
+
+def read_records(path: Path, cls: type[R]) -> list[R]:
+    """The rows of catalog table ``path`` as ``cls`` records (checked as :func:`read_rows`)."""
+    return [_from_dict(cls, r, f"{path}: row {i}") for i, r in enumerate(read_rows(path))]
+
+
+@dataclass(frozen=True)
+class EpisodeRow(_Row):
+    """One row of episodes.parquet (``schemas/catalog_v1.md`` says what each column means)."""
+
+    COLUMNS: ClassVar[pa.Schema] = EPISODE_COLUMNS
+
+    episode_id: str
+    session_id: str
+    path: str
+    episode_index: int
+    site: str
+    collector_id: str
+    task_id: str
+    task_family: str
+    arms: str
+    frames: int
+    duration_s: float
+    t_start_ns: int
+    t_end_ns: int
+    pose_valid_fraction: float
+    gripper_valid_fraction: float
+    max_pose_gap_ms: float
+    rejected_outliers: int
+    jitter_mm: float
+    tag_detection_rate: float
+    blur_score_min: float
+    frozen_frames: int
+    lost_frames: int
+    clock_offset_ms: float
+    clock_confidence: float
+    qc_flags: tuple[str, ...]
+    input_hash: str
+    software_version: str
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], where: str = "episode row") -> EpisodeRow:
+        return _from_dict(cls, values, where)
+
+
+@dataclass(frozen=True)
+class SessionRow(_Row):
+    """One row of sessions.parquet."""
+
+    COLUMNS: ClassVar[pa.Schema] = SESSION_COLUMNS
+
+    session_id: str
+    source: str
+    status: str  # "ingested" | "quarantined"
+    reason: str
+    input_hash: str
+    episodes: tuple[str, ...]
+    frames_in: int
+    frames_written: int
+    drops_json: str
+    raw_used_fraction: float
+    software_version: str
+
+    @property
+    def drops(self) -> dict[str, int]:
+        out: dict[str, int] = json.loads(self.drops_json or "{}")
+        return out
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], where: str = "session row") -> SessionRow:
+        return _from_dict(cls, values, where)
+
+
+@dataclass(frozen=True)
+class QcFlagRow(_Row):
+    """One row of qc_flags.parquet: one flag raised by ``umi qc detect``."""
+
+    COLUMNS: ClassVar[pa.Schema] = QC_FLAG_COLUMNS
+
+    episode_id: str
+    detector: str
+    reason: str
+    frame_start: int
+    frame_end: int
+    severity: str  # "error" | "warning"
+    value: float
+    t_start_ns: int | None
+    t_end_ns: int | None
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], where: str = "qc flag row") -> QcFlagRow:
+        return _from_dict(cls, {"t_start_ns": None, "t_end_ns": None, **values}, where)
+
+
+@dataclass(frozen=True)
+class QcEpisodeRow(_Row):
+    """One row of qc_episodes.parquet: what ``umi qc detect`` checked on one episode."""
+
+    COLUMNS: ClassVar[pa.Schema] = QC_EPISODE_COLUMNS
+
+    episode_id: str
+    detectors: tuple[str, ...]
+    n_flags: int
+    features_json: str
+    qc_version: str
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any], where: str = "qc episode row") -> QcEpisodeRow:
+        return _from_dict(cls, values, where)

@@ -125,8 +125,8 @@ def shard_command(
     where: Annotated[
         str | None,
         typer.Option(
-            help="Catalog filter, e.g. 'pose_valid_fraction>=0.95,task_family=surface_interaction'"
-            " (ops >= <= > < = !=; a|b alternatives)."
+            help="Catalog filter, e.g. 'pose_valid_fraction>=0.95 and no_flag(swapped_grippers)'"
+            " (the language of `umi catalog filter --where`, README)."
         ),
     ] = None,
     seed: Annotated[int, typer.Option(help="Seed of the split and the episode shuffle.")] = 0,

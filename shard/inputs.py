@@ -4,30 +4,29 @@ Each episode gets a catalog row (``schemas.catalog.EPISODE_COLUMNS``): from the 
 through, else from ``episodes.parquet`` beside the file, else built from the MCAP's metadata. The
 filter runs on those rows.
 
-Filter syntax (``--where``): conditions joined by commas, all of which must hold::
+``--where`` is the catalog filter language of :mod:`schemas.catalog_filter` (the same as
+``umi catalog filter --where``), e.g.::
 
     pose_valid_fraction>=0.95,task_family=surface_interaction|deformable,site!=home-0007
+    duration_s>=2 and no_flag(swapped_grippers, severity=error)
 
-``COLUMN OP VALUE`` with ``OP`` one of ``>= <= > < = == !=``; numeric columns compare as numbers;
-``=``/``!=`` take ``|``-separated alternatives; ``qc_flags`` (a list) matches when a flag is in it
-(``qc_flags!=tag_detection_below_90pct`` keeps episodes without that flag).
+QC flags (``flag(...)``, ``no_flag(...)``) come from the ``qc_flags.parquet`` and
+``qc_episodes.parquet`` that ``umi qc detect`` keeps beside the episodes' catalog.
 """
 
 from __future__ import annotations
 
 import json
-import operator
-import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
-import pyarrow as pa
-
 from schemas import catalog
+from schemas import catalog_filter as F
 from schemas import mcap_format as M
+from schemas.qc import canonical_flags
 
-__all__ = ["EpisodeInput", "InputError", "Condition", "parse_where", "find_episodes", "matches"]
+__all__ = ["EpisodeInput", "InputError", "parse_where", "find_episodes", "matches"]
 
 
 class InputError(ValueError):
@@ -39,83 +38,34 @@ class EpisodeInput:
     path: Path
     episode_id: str
     row: dict  # catalog columns; values may be None when unknown
+    catalog_dir: Path | None = field(default=None, compare=False)  # where its QC flags are kept
 
 
-_OPS = {
-    ">=": operator.ge,
-    "<=": operator.le,
-    "!=": operator.ne,
-    "==": operator.eq,
-    ">": operator.gt,
-    "<": operator.lt,
-    "=": operator.eq,
-}
-_TERM = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(>=|<=|!=|==|>|<|=)\s*(.*?)\s*$")
-_NUMERIC = {
-    f.name
-    for f in catalog.EPISODE_COLUMNS
-    if pa.types.is_integer(f.type) or pa.types.is_floating(f.type)
-}
-_COLUMNS = set(catalog.EPISODE_COLUMNS.names)
+_NUMERIC = F.NUMERIC_COLUMNS
 
 
-@dataclass(frozen=True)
-class Condition:
-    column: str
-    op: str
-    values: tuple
-
-    def __str__(self) -> str:
-        return f"{self.column}{self.op}{'|'.join(map(str, self.values))}"
-
-    def holds(self, row: dict) -> bool:
-        value = row.get(self.column)
-        if value is None:
-            return False  # unknown never passes a filter: the episode is reported as filtered
-        if self.column == "qc_flags":
-            found = any(v in value for v in self.values)
-            return found if self.op in ("=", "==") else not found
-        if self.op in ("=", "=="):
-            return value in self.values
-        if self.op == "!=":
-            return value not in self.values
-        return _OPS[self.op](value, self.values[0])
+def parse_where(text: str | None) -> F.Expr:
+    """Parse a ``--where`` filter (module docstring); raises :class:`InputError` naming the column."""
+    try:
+        return F.parse(text, "--where")
+    except F.FilterError as exc:
+        raise InputError(str(exc)) from None
 
 
-def parse_where(text: str | None) -> list[Condition]:
-    """Parse a ``--where`` filter (module docstring); raises :class:`InputError` naming the term."""
-    if not text or not text.strip():
-        return []
-    conditions = []
-    for term in text.split(","):
-        m = _TERM.match(term)
-        if not m or not m.group(3):
-            raise InputError(f"--where: cannot parse {term.strip()!r}: expected COLUMN OP VALUE")
-        column, op, raw = m.groups()
-        if column not in _COLUMNS:
-            raise InputError(
-                f"--where: unknown column {column!r}; known: {', '.join(sorted(_COLUMNS))}"
-            )
-        values = tuple(v.strip() for v in raw.split("|"))
-        if column in _NUMERIC:
-            try:
-                values = tuple(float(v) for v in values)
-            except ValueError:
-                raise InputError(f"--where: {column} needs a number, got {raw!r}") from None
-        elif op not in ("=", "==", "!="):
-            raise InputError(f"--where: {column} is text; use = or != with it, not {op}")
-        if op not in ("=", "==", "!=") and len(values) > 1:
-            raise InputError(f"--where: {op} takes one value, got {raw!r}")
-        conditions.append(Condition(column, op, values))
-    return conditions
-
-
-def matches(row: dict, conditions: list[Condition]) -> str | None:
-    """None when every condition holds, else why not (for the manifest's account)."""
-    for c in conditions:
-        if not c.holds(row):
-            return f"{c} (is {row.get(c.column)!r})"
-    return None
+def matches(
+    item: EpisodeInput, where: F.Expr, qc: dict[Path, F.QcIndex] | None = None
+) -> str | None:
+    """None when ``item`` passes ``where``, else why not (for the manifest's account). ``qc``
+    caches each catalog folder's QC flags between calls."""
+    qc = {} if qc is None else qc
+    folder = item.catalog_dir or item.path.parent
+    if folder not in qc:
+        try:
+            qc[folder] = F.load_qc(folder)
+        except Exception as exc:  # pyarrow raises several kinds for a bad file
+            raise InputError(f"{folder}: cannot read its QC flags ({exc})") from None
+    why = where.reasons(qc[folder].facts(item.row))
+    return "; ".join(why) if why else None
 
 
 def _row_from_metadata(path: Path) -> dict:
@@ -124,7 +74,7 @@ def _row_from_metadata(path: Path) -> dict:
     qc = info.metadata.get(M.META_QC, {})
     row: dict = {name: None for name in catalog.EPISODE_COLUMNS.names}
     for name in catalog.EPISODE_COLUMNS.names:
-        raw = session.get(name, qc.get(name))
+        raw = session.get(name, qc.get("flags" if name == "qc_flags" else name))
         if raw is None:
             continue
         if name in _NUMERIC:
@@ -133,7 +83,7 @@ def _row_from_metadata(path: Path) -> dict:
             except ValueError:
                 pass
         elif name == "qc_flags":
-            row[name] = json.loads(raw)
+            row[name] = canonical_flags(json.loads(raw))
         else:
             row[name] = raw
     row["frames"] = row["frames"] if row["frames"] is not None else session.get("frame_count")
@@ -154,7 +104,7 @@ def _catalog_rows(path: Path) -> list[EpisodeInput]:
         ep = path.parent / row["path"]
         if not ep.is_file():
             raise InputError(f"{path}: row {i} ({row['episode_id']}): episode file {ep} is missing")
-        out.append(EpisodeInput(ep, row["episode_id"], row))
+        out.append(EpisodeInput(ep, row["episode_id"], row, path.parent))
     return out
 
 

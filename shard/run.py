@@ -295,8 +295,9 @@ def run_shard(
         raise InputError("no episodes given")
     selected: list[EpisodeInput] = []
     filtered: list[dict] = []
+    qc: dict = {}
     for item in inputs:
-        why = matches(item.row, conditions)
+        why = matches(item, conditions, qc)
         if why is None:
             selected.append(item)
         else:

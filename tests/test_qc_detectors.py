@@ -22,6 +22,7 @@ from curate import detect_gripper, detect_image, detect_pose, detect_swap
 from curate.detect import catalog_flags, check_episode, detect
 from curate.episode_view import EpisodeView
 from schemas import catalog
+from schemas import qc as Q
 
 FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / "vive_libsurvive"
 
@@ -109,7 +110,7 @@ def test_image_detectors_find_injected_faults(episode_path, decoded):
     n = clean.n
     blur, over = (20, 40), (60, 75)
     # Freeze where the right gripper moves (a still camera may legitimately repeat its image).
-    moved = detect_image.tcp_moved(clean.episode.arms["right"].T_world_tcp)
+    moved = Q.moved(clean.episode.arms["right"].T_world_tcp)
     k0 = next(k for k in range(80, n - 10) if moved[k : k + 10].all())
     frozen = (k0, k0 + 10)
     frozen_img = {}
@@ -218,11 +219,11 @@ def _libsurvive_poses(name: str, device: str):
 def test_jump_detector_on_real_vive_poses():
     glitchy = _libsurvive_poses("nan_crash_windows.rec.gz", "T20")
     dp, dr = detect_pose._step_residuals(glitchy, np.ones(len(glitchy), bool))
-    assert ((dp > detect_pose.JUMP_M) | (dr > detect_pose.JUMP_DEG)).sum() >= 3
+    assert ((dp > Q.JUMP_M) | (dr > Q.FLIP_DEG)).sum() >= 3
     # The two nearly still devices of the other recording: the real noise floor raises nothing.
     for device in ("T20", "KN0"):
         still = _libsurvive_poses("haagh-tracking.rec.gz", device)
         ok = np.ones(len(still), bool)
         dp, dr = detect_pose._step_residuals(still, ok)
-        assert dp.max() < detect_pose.JUMP_M and dr.max() < detect_pose.JUMP_DEG
-        assert np.nanmax(detect_pose.jitter_per_frame(still, ok, 30.0)) < detect_pose.JITTER_MM
+        assert dp.max() < Q.JUMP_M and dr.max() < Q.FLIP_DEG
+        assert np.nanmax(detect_pose.jitter_per_frame(still, ok, 30.0)) < Q.JITTER_MAX_MM

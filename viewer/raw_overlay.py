@@ -4,8 +4,9 @@ The episode MCAP holds only the fused poses; the raw OpenVR samples stay in the 
 logs (``raw_session_v1.md``). Given that folder, each gripper tracker's samples over the episode
 (+-0.5 s) are drawn in the episode's world frame as ``world/{side}_raw_samples``: grey when trusted
 (Running_OK), yellow when OpenVR did not vouch for them, red when trusted but more than
-``OUTLIER_M`` or ``OUTLIER_RAD`` from the fused tracker pose at the same time (what the fusion
-rejected as a jump or a flip; judged only between the episode's first and last valid frame).
+``schemas.qc.JUMP_M`` or ``FLIP_DEG`` from the fused tracker pose at the same time (a jump or a
+flip, as curate and the raw-session view judge them; judged only between the episode's first and
+last valid frame).
 
 Frames: OpenVR's universe is mapped to the episode's world by the transform that best carries the
 trusted samples nearest each valid frame onto the fused tracker poses (median position, mean
@@ -22,13 +23,14 @@ import rerun as rr
 from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
+from schemas import qc as Q
 from schemas.episode_read import Episode
 from schemas.raw_logs import read_tracker_log
 from schemas.session import load_session
 from viewer.sink import Sink
 
-OUTLIER_M = 0.02  # a trusted sample this far from the fused pose was not believed
-OUTLIER_RAD = np.deg2rad(10.0)  # ... or turned this far from it (a flip)
+OUTLIER_M = Q.JUMP_M  # a trusted sample this far from the fused pose is a jump
+OUTLIER_RAD = np.deg2rad(Q.FLIP_DEG)  # ... or turned this far from it (a flip)
 MARGIN_NS = 500_000_000
 GREY, YELLOW, RED = (150, 150, 150), (230, 200, 40), (230, 40, 40)
 

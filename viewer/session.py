@@ -31,6 +31,7 @@ import rerun as rr
 from scipy.ndimage import median_filter
 from scipy.spatial.transform import Rotation
 
+from schemas.qc import FLIP_DEG, JUMP_M
 from schemas.raw_logs import (
     CameraTimestamps,
     TrackingResult,
@@ -45,8 +46,7 @@ from viewer.sink import GREEN, ORANGE, RED, Sink
 
 __all__ = ["log_session", "suspected_outliers", "OUTLIER_M", "FLIP_DEG"]
 
-OUTLIER_M = 0.015
-FLIP_DEG = 30.0
+OUTLIER_M = JUMP_M  # what counts as a jump and a flip: schemas.qc, as for curate's detectors
 _MEDIAN_WINDOW = 11
 MAGENTA = (230, 0, 230, 255)
 
@@ -57,7 +57,7 @@ def suspected_outliers(T: np.ndarray, trust: np.ndarray) -> np.ndarray:
     Position: more than :data:`OUTLIER_M` from the per-axis running median of
     :data:`_MEDIAN_WINDOW` trustworthy samples. Orientation: the median angle to the 10 nearest
     trustworthy samples exceeds :data:`FLIP_DEG` (a burst of up to 5 flipped samples cannot move
-    that median, normal motion in ~20 ms turns a few degrees).
+    that median; a real hand turns at most ~5 deg in the ~25 ms those samples span).
     """
     out = np.zeros(len(T), bool)
     idx = np.flatnonzero(trust & np.isfinite(T).all(axis=(1, 2)))

@@ -2,8 +2,10 @@
 
 - ``sharpness``: variance of the Laplacian (a standard focus / motion-blur measure; lower = blurrier).
 - ``brightness``: mean grey level (0..255), for over- and under-exposure.
-- ``change``: mean absolute grey-level difference to the previous frame; a frozen camera repeats
-  its last image, so its frames change by (almost) nothing while a live sensor always adds noise.
+- ``change``: mean absolute grey-level difference to the previous frame, on the copy
+  :func:`schemas.qc.qc_image` makes (the unit curate's frozen-frame detector uses too); a frozen
+  camera repeats its last image, so its frames change by (almost) nothing while a live sensor
+  always adds noise.
 """
 
 from __future__ import annotations
@@ -13,9 +15,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-# A live global-shutter sensor adds ~1-3 grey levels of noise per pixel; H.264 keeps a good part
-# of it. Mean change far below that means the same image again.
-FROZEN_CHANGE = 0.2
+from schemas.qc import frame_change, qc_image
 
 
 @dataclass
@@ -31,11 +31,12 @@ class ImageStats:
         _, std = cv2.meanStdDev(cv2.Laplacian(gray_small, cv2.CV_16S))
         self.sharpness.append(float(std[0, 0]) ** 2)
         self.brightness.append(cv2.mean(gray_small)[0])
-        if self._prev is None or self._prev.shape != gray_small.shape:
+        tiny = qc_image(gray_small)
+        if self._prev is None or self._prev.shape != tiny.shape:
             self.change.append(float("nan"))
         else:
-            self.change.append(cv2.norm(gray_small, self._prev, cv2.NORM_L1) / gray_small.size)
-        self._prev = gray_small
+            self.change.append(frame_change(self._prev, tiny))
+        self._prev = tiny
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -43,7 +44,3 @@ class ImageStats:
             "brightness": np.asarray(self.brightness),
             "change": np.asarray(self.change),
         }
-
-
-def frozen(change: np.ndarray) -> np.ndarray:
-    return np.nan_to_num(change, nan=np.inf) < FROZEN_CHANGE

@@ -1,20 +1,14 @@
 """Per-episode quality metrics (the catalog's QC columns) and the flags they raise.
 
-Thresholds here only *flag*; nothing is dropped by them (curation decides, issue 7). Each is a
-physical or UMI rule, not a fit to the simulator: UMI warns under 90 % tag detection; a VIVE's
-jitter is sub-millimetre, so several mm of high-frequency motion on a fused pose is a fault.
+Thresholds here only *flag*; nothing is dropped by them (curation decides, issue 7). Flag names
+and thresholds are curate's too: they live in :mod:`schemas.qc`, with where each comes from.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from umi_ingest.camera.image_stats import frozen
-
-MIN_TAG_DETECTION = 0.9
-MAX_JITTER_MM = 2.0
-MIN_CLOCK_CONFIDENCE = 0.5
-MEASURED_GAP_MS = 20.0  # a frame this close to an accepted tracker sample is measured, not bridged
+from schemas import qc as Q
 
 
 def jitter_mm(T_world_tcp: np.ndarray) -> float:
@@ -29,15 +23,6 @@ def jitter_mm(T_world_tcp: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum((p[2:-2] - smooth) ** 2, axis=1))) * 1e3)
 
 
-def camera_moved(T_world_camera: np.ndarray) -> np.ndarray:
-    """bool per frame: the camera moved enough since the previous frame that its image must change
-    (more than 2 mm or 0.3 deg); the first frame counts as not moved."""
-    d = np.linalg.norm(np.diff(T_world_camera[:, :3, 3], axis=0), axis=1)
-    R = np.swapaxes(T_world_camera[:-1, :3, :3], 1, 2) @ T_world_camera[1:, :3, :3]
-    angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
-    return np.r_[False, (d > 0.002) | (angle > np.deg2rad(0.3))]
-
-
 def episode_qc(
     arms: dict[str, dict],
     stats: dict[str, np.ndarray],
@@ -50,7 +35,7 @@ def episode_qc(
 
     A frozen frame is one whose image did not change while its camera moved: a still camera's
     frames can be near-identical after H.264 compression, a moving one's never are."""
-    coverage = min(float(np.mean(a["pose_gap_ms"] <= MEASURED_GAP_MS)) for a in arms.values())
+    coverage = min(float(np.mean(a["pose_gap_ms"] <= Q.MEASURED_GAP_MS)) for a in arms.values())
     qc = {
         "pose_valid_fraction": coverage,
         "gripper_valid_fraction": min(float(np.mean(a["width_valid"])) for a in arms.values()),
@@ -59,16 +44,16 @@ def episode_qc(
         "jitter_mm": max(jitter_mm(a["T_world_tcp"]) for a in arms.values()),
         "tag_detection_rate": min(float(np.mean(a["tag_measured"])) for a in arms.values()),
         "blur_score_min": float(np.percentile(stats["sharpness"], 5)),
-        "frozen_frames": int(np.sum(frozen(stats["change"]) & camera_moved(T_world_camera))),
+        "frozen_frames": int(np.sum(Q.frozen(stats["change"]) & Q.moved(T_world_camera))),
     }
     flags = []
-    if qc["tag_detection_rate"] < MIN_TAG_DETECTION:
-        flags.append("tag_detection_below_90pct")
-    if qc["jitter_mm"] > MAX_JITTER_MM:
-        flags.append("pose_jitter")
+    if qc["tag_detection_rate"] < Q.TAG_DETECTION_MIN:
+        flags.append(Q.TAG_DETECTION)
+    if qc["jitter_mm"] > Q.JITTER_MAX_MM:
+        flags.append(Q.JITTER)
     if qc["frozen_frames"] > 0:
-        flags.append("frozen_frames")
-    if clock_confidence < MIN_CLOCK_CONFIDENCE:
-        flags.append("clock_offset_low_confidence")
+        flags.append(Q.FROZEN_FRAMES)
+    if clock_confidence < Q.CLOCK_CONFIDENCE_MIN:
+        flags.append(Q.CLOCK_OFFSET)
     qc["qc_flags"] = flags
     return qc
