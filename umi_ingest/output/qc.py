@@ -36,7 +36,7 @@ def episode_qc(
     A frozen frame is one whose image did not change while its camera moved: a still camera's
     frames can be near-identical after H.264 compression, a moving one's never are."""
     coverage = min(float(np.mean(a["pose_gap_ms"] <= Q.MEASURED_GAP_MS)) for a in arms.values())
-    qc = {
+    qc: dict[str, float | int | list[str]] = {
         "pose_valid_fraction": coverage,
         "gripper_valid_fraction": min(float(np.mean(a["width_valid"])) for a in arms.values()),
         "max_pose_gap_ms": max(float(np.max(a["pose_gap_ms"], initial=0.0)) for a in arms.values()),
@@ -46,7 +46,7 @@ def episode_qc(
         "blur_score_min": float(np.percentile(stats["sharpness"], 5)),
         "frozen_frames": int(np.sum(Q.frozen(stats["change"]) & Q.moved(T_world_camera))),
     }
-    flags = []
+    flags: list[str] = []
     if qc["tag_detection_rate"] < Q.TAG_DETECTION_MIN:
         flags.append(Q.TAG_DETECTION)
     if qc["jitter_mm"] > Q.JITTER_MAX_MM:
