@@ -6,6 +6,8 @@ and thresholds are curate's too: they live in :mod:`schemas.qc`, with where each
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from schemas import qc as Q
@@ -36,7 +38,7 @@ def episode_qc(
     A frozen frame is one whose image did not change while its camera moved: a still camera's
     frames can be near-identical after H.264 compression, a moving one's never are."""
     coverage = min(float(np.mean(a["pose_gap_ms"] <= Q.MEASURED_GAP_MS)) for a in arms.values())
-    qc: dict[str, float | int | list[str]] = {
+    qc: dict[str, Any] = {
         "pose_valid_fraction": coverage,
         "gripper_valid_fraction": min(float(np.mean(a["width_valid"])) for a in arms.values()),
         "max_pose_gap_ms": max(float(np.max(a["pose_gap_ms"], initial=0.0)) for a in arms.values()),
