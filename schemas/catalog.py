@@ -15,11 +15,12 @@ re-run replaces a session's rows instead of duplicating them.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from schemas.atomic import atomic_path
 
 EPISODES_FILE = "episodes.parquet"
 SESSIONS_FILE = "sessions.parquet"
@@ -83,9 +84,8 @@ def upsert(path: Path, schema: pa.Schema, key: str, rows: list[dict], replace: s
     kept = [r for r in read_rows(path) if r[key] not in new_keys]
     merged = sorted(kept + rows, key=lambda r: r[key])
     table = pa.Table.from_pylist([{c: r.get(c) for c in schema.names} for r in merged], schema)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def session_row(**values) -> dict:

@@ -276,7 +276,7 @@ def load_labels(path: str | PathLike) -> dict:
 
 
 def save_labels(path: str | PathLike, doc: dict, validate: bool = True) -> None:
-    """Write a sidecar atomically (temp file + ``os.replace``), as sorted, indented JSON.
+    """Write a sidecar atomically (:mod:`schemas.atomic`), as sorted, indented JSON.
 
     Sorted keys and a fixed layout make re-saving an unchanged document byte-identical, so edits
     show as small diffs. With ``validate`` (the default) an invalid document raises

@@ -1,7 +1,6 @@
 """Writers for the four CSV kinds of a raw session (format v1); see :mod:`schemas.raw_logs`.
 
-Writers are deterministic (same input, same bytes) and atomic (a temporary file in the target
-directory, then ``os.replace``). Floats are written with ``%.9g``: exact for float32 (OpenVR's own
+Writers are deterministic (same input, same bytes) and atomic (:mod:`schemas.atomic`). Floats are written with ``%.9g``: exact for float32 (OpenVR's own
 precision) and within 5e-10 relative for float64. Integers are exact.
 """
 

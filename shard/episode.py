@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +37,7 @@ import numpy as np
 
 from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
-from schemas.atomic import write_text_atomic
+from schemas.atomic import open_atomic, write_text_atomic
 from schemas.episode_read import EpisodeReadError, iter_camera_frames, read_episode
 from schemas.labels import load_labels
 from schemas.problems import ValidationError
@@ -309,9 +308,8 @@ def save_account(plan: EpisodePlan | dict) -> dict:
         job_spool, result = plan.job.spool, plan.result
     if job_spool is not None:
         _, actions_path, json_path = spool_paths(job_spool, result["episode"])
-        tmp = actions_path.with_name(actions_path.name + ".tmp.npy")
-        np.save(tmp, plan.chunks, allow_pickle=False)
-        os.replace(tmp, actions_path)
+        with open_atomic(actions_path) as f:
+            np.save(f, plan.chunks, allow_pickle=False)
         write_text_atomic(json_path, json.dumps(result, sort_keys=True))
     return result
 
@@ -323,13 +321,9 @@ def encode_episode(job: EpisodeJob) -> dict:
     if isinstance(plan, dict):
         write_text_atomic(json_path, json.dumps(plan, sort_keys=True))
         return plan
-    tmp = tar_path.with_name(tar_path.name + ".tmp")
-    with open(tmp, "wb") as f:
+    with open_atomic(tar_path) as f:
         sink = ShardTarWriter(f)
         for sample in plan_samples(plan):
             sink.write(sample)
         sink.close()
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, tar_path)
     return save_account(plan)

@@ -1,6 +1,6 @@
 """Rolling shards: samples in, ``shard-%06d.tar`` files out, each complete or absent.
 
-A shard is written as ``shard-NNNNNN.tar.tmp``, fsynced, then renamed; it closes when it holds
+A shard is written as ``shard-NNNNNN.tar.tmp`` and put in place by ``schemas.atomic``; it closes when it holds
 ``max_samples`` samples or the next sample would take it past ``max_bytes`` (a shard always holds at
 least one sample, so one huge sample still gets written).
 """
@@ -8,11 +8,11 @@ least one sample, so one huge sample still gets written).
 from __future__ import annotations
 
 import hashlib
-import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
 from schemas import shard_format as S
+from schemas.atomic import AtomicFile
 from schemas.shard_tar import ShardTarWriter, sample_tar_size
 
 __all__ = ["RollingShards"]
@@ -21,8 +21,9 @@ __all__ = ["RollingShards"]
 class _HashingFile:
     """A write-only file that hashes what passes through (tarfile needs write and tell)."""
 
-    def __init__(self, path: Path):
-        self._f = open(path, "wb")
+    def __init__(self, final: Path):
+        self._atomic = AtomicFile(final, tmp=final.with_name(final.name + S.SHARD_TMP_SUFFIX))
+        self._f = self._atomic.file
         self._h = hashlib.sha256()
         self._n = 0
 
@@ -35,13 +36,12 @@ class _HashingFile:
         return self._n
 
     def finish(self) -> tuple[int, str]:
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._f.close()
+        """Put the shard in place (fsynced, renamed, folder fsynced); its size and digest."""
+        self._atomic.commit()
         return self._n, "sha256:" + self._h.hexdigest()
 
     def abandon(self) -> None:
-        self._f.close()
+        self._atomic.abort()
 
 
 class RollingShards:
@@ -77,7 +77,7 @@ class RollingShards:
             if full or too_big:
                 self.close_shard()
         if self._tar is None:
-            self._file = _HashingFile(self._path().with_name(self._path().name + ".tmp"))
+            self._file = _HashingFile(self._path())
             self._tar = ShardTarWriter(self._file)
         self._tar.write(sample)
 
@@ -88,7 +88,6 @@ class RollingShards:
         self._tar.close()
         size, digest = self._file.finish()
         final = self._path()
-        os.replace(final.with_name(final.name + ".tmp"), final)
         self._tar = self._file = None
         self.index += 1
         self.on_close({"name": final.name, "samples": samples, "bytes": size, "sha256": digest})
@@ -97,5 +96,4 @@ class RollingShards:
         """Drop the open shard (after an error): its ``.tmp`` is removed, nothing is renamed."""
         if self._file is not None:
             self._file.abandon()
-            self._path().with_name(self._path().name + ".tmp").unlink(missing_ok=True)
         self._tar = self._file = None

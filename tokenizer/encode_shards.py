@@ -25,14 +25,13 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from schemas.atomic import write_text_atomic
+from schemas.atomic import open_atomic, write_text_atomic
 from schemas.hashing import sha256_file
 from schemas.shard_format import (
     ACTION_DTYPE,
@@ -106,19 +105,11 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
         errors = chunk_errors(actions, tok.decode(tokens))["pos_mm"].mean(axis=1).max(axis=1)
     else:
         tokens = np.empty((0, tok.num_tokens), "<i2")
-    tmp = path.with_name(path.name + SHARD_TMP_SUFFIX)
-    try:
-        with tmp.open("wb") as f:
-            writer = ShardTarWriter(f)
-            for (sample, _), t in zip(samples, tokens, strict=True):
-                writer.write({**sample, ACTION_TOKEN_EXT: _npy_bytes(t)})
-            writer.close()
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with open_atomic(path, tmp=path.with_name(path.name + SHARD_TMP_SUFFIX)) as f:
+        writer = ShardTarWriter(f)
+        for (sample, _), t in zip(samples, tokens, strict=True):
+            writer.write({**sample, ACTION_TOKEN_EXT: _npy_bytes(t)})
+        writer.close()
     return errors
 
 

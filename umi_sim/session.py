@@ -6,8 +6,6 @@ the same seed gives the same bytes, and injecting a fault changes only what the 
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas import versioning
+from schemas.atomic import atomic_directory
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import (
     TrackingResult,
@@ -79,17 +78,8 @@ def build_atomically(out_dir: Path, build: Callable[[Path], _Result]) -> _Result
     exist or be empty): a crash leaves no half-written session behind."""
     if out_dir.exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir}: not empty; choose a new folder or remove it first")
-    tmp = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(out_dir) as tmp:
         result = build(tmp)
-        if out_dir.exists():
-            out_dir.rmdir()
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return result
 
 

@@ -27,6 +27,7 @@ import rerun.blueprint as rrb
 from mcap.exceptions import McapError
 
 from schemas import mcap_format as M
+from schemas.atomic import atomic_path
 from schemas.labels import labels_path_for, load_labels
 from schemas.session import load_session
 from schemas.shard_format import SHARD_GLOB
@@ -204,15 +205,11 @@ def save_rrd(
     source = open_source(path_in, labels, session)
     out = Path(rrd_out) if rrd_out is not None else default_rrd_path(path_in)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     rec = new_recording(source)
-    try:
+    with atomic_path(out) as tmp:
         rec.save(tmp, default_blueprint=source.blueprint)
         summary = log_source(rec, source, decode_tokens)
         rec.flush()
         rec.disconnect()  # closes the file sink: the footer is written
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     summary.rrd = out
     return summary

@@ -454,8 +454,8 @@ def write_calibration(
 
     Each calibrated gripper's tracker (found by role, and it must be the same serial that was
     calibrated) gets ``extrinsics``: both matrices, ``calibration_hash``, and the held-out
-    ``residual_mm`` / ``residual_deg``. The file is replaced atomically (temporary file, then
-    ``os.replace``); the rest of the document is kept as it was. Raises
+    ``residual_mm`` / ``residual_deg``. The file is replaced atomically
+    (:mod:`schemas.atomic`); the rest of the document is kept as it was. Raises
     :class:`CalibrationRejected` for a rejected calibration unless ``force`` (which then writes
     every gripper that has matrices, with its residuals) and for a tracker serial mismatch.
     Returns the path written.

@@ -30,7 +30,6 @@ import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -44,6 +43,7 @@ from mcap_protobuf.writer import Writer
 from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
+from schemas.atomic import AtomicFile
 from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import nal_unit_types
 
@@ -158,7 +158,7 @@ class EpisodeWriter:
             self.set_metadata(name, values)
         self._compression = best_compression() if compression is None else compression
         self._chunk_size = chunk_size
-        self._file: IO[bytes] | None = None
+        self._file: AtomicFile | None = None
         self._writer: Writer | None = None
         self._last_t: int | None = None
         self._logs: list[tuple[int, int, Log]] = []  # heap of (t, order, message)
@@ -182,10 +182,9 @@ class EpisodeWriter:
 
     def open(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        # A stale .tmp is a previous run that died: it is never a result, so overwrite it.
-        self._file = open(self.tmp_path, "wb")  # closed by close() or abort()
+        self._file = AtomicFile(self.path, tmp=self.tmp_path)  # committed or aborted by close()
         self._writer = Writer(
-            self._file,
+            self._file.file,
             chunk_size=self._chunk_size,
             compression=self._compression,
             profile=M.PROFILE,
@@ -212,11 +211,7 @@ class EpisodeWriter:
                 data=self.session_json,
             )
             self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            os.replace(self.tmp_path, self.path)
-            _fsync_dir(self.path.parent)
+            self._file.commit()  # fsynced, renamed, folder fsynced
         except BaseException:
             self.abort()
             raise
@@ -225,8 +220,8 @@ class EpisodeWriter:
     def abort(self) -> None:
         """Drop everything written: no ``.mcap``, no ``.tmp``."""
         self._closed = True
-        if self._file is not None and not self._file.closed:
-            self._file.close()
+        if self._file is not None:
+            self._file.abort()
         self.tmp_path.unlink(missing_ok=True)
 
     def _require_open(self) -> None:
@@ -524,17 +519,3 @@ class EpisodeWriter:
             if missing:
                 raise ValueError(f"{self.path}: metadata {name} lacks {missing}")
         return out
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make the rename durable (POSIX); harmless where directories cannot be opened."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
