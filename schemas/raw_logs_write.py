@@ -1,7 +1,8 @@
 """Writers for the four CSV kinds of a raw session (format v1); see :mod:`schemas.raw_logs`.
 
 Writers are deterministic (same input, same bytes) and atomic (:mod:`schemas.atomic`). Floats are
-written with ``%.9g``: exact for float32 (OpenVR's own precision) and within 5e-10 relative for float64. Integers are exact.
+written with ``%.9g``: exact for float32 (OpenVR's own precision) and within 5e-10 relative for
+float64. Integers are exact.
 """
 
 from __future__ import annotations
