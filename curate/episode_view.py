@@ -16,6 +16,7 @@ import numpy as np
 from curate.image_pass import FrameHook, ImageStats, image_stats
 from schemas import mcap_format as M
 from schemas.episode_read import Episode, read_episode
+from schemas.intrinsics import Intrinsics, IntrinsicsError
 
 
 @dataclass
@@ -62,13 +63,11 @@ class EpisodeView:
         return f"{side}_camera"
 
     def intrinsics(self, side: str) -> tuple[np.ndarray | None, int | None]:
-        raw = self.meta(M.META_CALIBRATION).get(f"{self.camera_name(side)}.intrinsics")
         try:
-            d = json.loads(raw) if raw else None
-            K = np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1.0]])
-            return K, int(d["width"])
-        except (ValueError, KeyError, TypeError):
+            intr = Intrinsics.from_metadata(self.meta(M.META_CALIBRATION), self.camera_name(side))
+        except IntrinsicsError:
             return None, None
+        return intr.K, intr.width
 
     def T_tcp_camera(self, side: str) -> np.ndarray | None:
         cal = self.meta(M.META_CALIBRATION)

@@ -23,6 +23,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from schemas.intrinsics import Intrinsics
 from umi_sim.scene import Scene
 
 __all__ = [
@@ -37,22 +38,6 @@ __all__ = [
 
 _SHIFT = 4  # fractional bits for cv2 polygon drawing, so edges sit at sub-pixel positions
 _ONE = 1 << _SHIFT
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics in pixels (no distortion)."""
-
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-
-    @property
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
 def default_intrinsics(width: int = 480, height: int = 360, hfov_deg: float = 90.0) -> Intrinsics:

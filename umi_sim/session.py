@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import versioning
 from schemas.atomic import atomic_directory
+from schemas.intrinsics import Intrinsics
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import (
     TrackingResult,
@@ -352,7 +353,7 @@ def _tracker_faults(
         log.kind[:] = FAULT
 
 
-def camera_entry(side: str, rig: Rig, intrinsics) -> dict:
+def camera_entry(side: str, rig: Rig, intrinsics: Intrinsics) -> dict:
     """The session.json ``cameras[]`` entry of one simulated wrist camera."""
     return {
         "name": f"{side}_camera",
@@ -361,16 +362,7 @@ def camera_entry(side: str, rig: Rig, intrinsics) -> dict:
         "model": "Hikrobot MV-CS016-10UC (simulated)",
         "fps_nominal": float(FPS),
         "exposure_s": 0.02,
-        "intrinsics": {
-            "width": intrinsics.width,
-            "height": intrinsics.height,
-            "fx": intrinsics.fx,
-            "fy": intrinsics.fy,
-            "cx": intrinsics.cx,
-            "cy": intrinsics.cy,
-            "distortion_model": "none",
-            "distortion": [],
-        },
+        "intrinsics": intrinsics.to_json(),
         "video_file": f"{side}_camera.mp4",
         "timestamps_file": f"{side}_camera_timestamps.csv",
     }

@@ -38,6 +38,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
 from schemas.episode_read import Episode, read_episode
+from schemas.intrinsics import Intrinsics, IntrinsicsError
 from viewer.labels import log_labels
 from viewer.raw_overlay import log_raw_samples
 from viewer.sink import GREEN, ORANGE, RED, Sink
@@ -234,18 +235,17 @@ def _log_camera(sink: Sink, ep: Episode, side: str, cam: CameraStream) -> None:
     entity = f"{camera_entity(side)}/image"
     calib = ep.metadata.get(M.META_CALIBRATION, {})
     try:
-        intr = json.loads(calib[f"{side}_camera.intrinsics"])
-        K = [[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1]]
+        intr = Intrinsics.from_metadata(calib, f"{side}_camera")
         sink.static(
             camera_entity(side),
             rr.Pinhole(
-                image_from_camera=K,
-                resolution=[intr["width"], intr["height"]],
+                image_from_camera=intr.K,
+                resolution=[intr.width, intr.height],
                 camera_xyz=rr.ViewCoordinates.RDF,
                 image_plane_distance=0.1,
             ),
         )
-    except (KeyError, ValueError, TypeError):
+    except IntrinsicsError:
         sink.note(f"{side}_camera: no intrinsics in umi.calibration; no pinhole")
     t = np.asarray(cam.t_ns, dtype=np.int64)
     if cam.kind == "video":

@@ -18,47 +18,16 @@ import cv2
 import numpy as np
 
 from schemas.charuco import CharucoSpec
+from schemas.intrinsics import Intrinsics
 from schemas.poses import make_T
 
-__all__ = ["CameraModel", "BoardView", "decode_gray_frames", "detect_corners", "board_view"]
+__all__ = ["BoardView", "decode_gray_frames", "detect_corners", "board_view"]
 
 # A pose needs corners over an area, not along a line: at least this many, over 2 rows and columns.
 MIN_CORNERS = 8
 # ChArUco corners are refined to a fraction of a pixel; more than a pixel of RMS reprojection
 # error means a misread corner or a frame that was not still, not noise.
 MAX_RMS_PX = 1.0
-
-
-@dataclass(frozen=True)
-class CameraModel:
-    """Intrinsics of session.json: ``K`` (3x3, px), ``model`` (none / plumb_bob / fisheye)."""
-
-    K: np.ndarray
-    model: str
-    distortion: np.ndarray
-
-    @classmethod
-    def from_session(cls, intrinsics: dict) -> CameraModel:
-        K = np.array(
-            [
-                [intrinsics["fx"], 0.0, intrinsics["cx"]],
-                [0.0, intrinsics["fy"], intrinsics["cy"]],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-        dist = np.asarray(intrinsics.get("distortion") or [], dtype=np.float64)
-        return cls(K, intrinsics["distortion_model"], dist)
-
-    def to_pinhole(self, px: np.ndarray) -> np.ndarray:
-        """(N, 2) image points -> where an undistorted camera with the same K sees them."""
-        pts = np.asarray(px, dtype=np.float64).reshape(-1, 1, 2)
-        if self.model == "none" or not self.distortion.any():
-            return pts.reshape(-1, 2)
-        if self.model == "fisheye":
-            out = cv2.fisheye.undistortPoints(pts, self.K, self.distortion, P=self.K)
-        else:
-            out = cv2.undistortPoints(pts, self.K, self.distortion, P=self.K)
-        return out.reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -107,7 +76,7 @@ def detect_corners(
 
 
 def board_view(
-    detections: list[tuple[np.ndarray, np.ndarray]], spec: CharucoSpec, camera: CameraModel
+    detections: list[tuple[np.ndarray, np.ndarray]], spec: CharucoSpec, camera: Intrinsics
 ) -> BoardView | None:
     """The board's pose from the detections of several frames of one still window, or None.
 
@@ -128,7 +97,7 @@ def board_view(
     cols = spec.squares_x - 1
     if len(np.unique(ids // cols)) < 2 or len(np.unique(ids % cols)) < 2:
         return None
-    px = camera.to_pinhole(np.array([np.median(seen[i], axis=0) for i in ids]))
+    px = camera.undistort_points(np.array([np.median(seen[i], axis=0) for i in ids]))
     obj = spec.corners_board()[ids]
     ok, rvec, tvec = cv2.solvePnP(obj, px, camera.K, None, flags=cv2.SOLVEPNP_IPPE)
     if not ok:

@@ -44,12 +44,12 @@ from scipy.spatial.transform import Rotation
 
 from schemas.atomic import write_text_atomic
 from schemas.charuco import DEFAULT_BOARD, CharucoSpec
+from schemas.intrinsics import Intrinsics
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import SESSION_FILE, calibration_hash, load_session
 from umi_ingest.calibration.board import (
     BoardView,
-    CameraModel,
     board_view,
     decode_gray_frames,
     detect_corners,
@@ -285,7 +285,7 @@ def _board_views(
     wanted = [i for idx in picks for i in idx.tolist()]
     frames = decode_gray_frames(session_dir / camera["video_file"], wanted)
     detector = cv2.aruco.CharucoDetector(board.cv_board())
-    model = CameraModel.from_session(camera["intrinsics"])
+    model = Intrinsics.from_json(camera["intrinsics"], f"{camera['name']}: intrinsics")
     views = []
     for idx in picks:
         images = [frames[i] for i in idx.tolist() if i in frames]
@@ -379,7 +379,7 @@ def _hand_eye(
         )
         return None, None
     train, test = _split(len(seen), holdout, rng)
-    K = CameraModel.from_session(camera["intrinsics"]).K
+    K = Intrinsics.from_json(camera["intrinsics"]).K
     scale = (ACCEPT_MM / 1000.0, np.deg2rad(ACCEPT_DEG))
     fit = fit_hand_eye(A[train], [seen_views[i] for i in train], K, board, scale)
     if fit is None:

@@ -10,6 +10,7 @@ import av
 import cv2
 import numpy as np
 
+from schemas.intrinsics import Intrinsics
 from umi_ingest.clock._units import MS
 from umi_ingest.clock.rate import RotationRate
 
@@ -23,29 +24,15 @@ class _Lens:
     """Pixels of a (possibly downscaled) image -> normalised image coordinates, undistorted."""
 
     def __init__(self, intrinsics: Mapping, image_width: int):
-        self.K = np.array(
-            [
-                [intrinsics["fx"], 0.0, intrinsics["cx"]],
-                [0.0, intrinsics["fy"], intrinsics["cy"]],
-                [0.0, 0.0, 1.0],
-            ]
-        )
-        self.model = intrinsics.get("distortion_model", "none")
-        self.dist = np.asarray(intrinsics.get("distortion", []), dtype=np.float64)
-        self.scale = image_width / float(intrinsics["width"])
+        self.intrinsics = Intrinsics.from_json(intrinsics)
+        self.scale = image_width / float(self.intrinsics.width)
         # One pixel of the downscaled image, in normalised units (RANSAC's threshold).
-        self.pixel = 1.0 / (intrinsics["fx"] * self.scale)
+        self.pixel = 1.0 / (self.intrinsics.fx * self.scale)
 
     def normalise(self, px: np.ndarray) -> np.ndarray:
         """(N, 2) pixels of the downscaled image -> (N, 2) normalised coordinates."""
         full = (px.astype(np.float64) + 0.5) / self.scale - 0.5  # pixel centres are integers
-        if self.model == "plumb_bob" and len(self.dist):
-            out = cv2.undistortPoints(full.reshape(-1, 1, 2), self.K, self.dist)
-            return out.reshape(-1, 2)
-        if self.model == "fisheye" and len(self.dist):
-            out = cv2.fisheye.undistortPoints(full.reshape(-1, 1, 2), self.K, self.dist[:4])
-            return out.reshape(-1, 2)
-        return (full - self.K[:2, 2]) / np.diag(self.K)[:2]
+        return self.intrinsics.undistort_points(full, normalised=True)
 
 
 class _PairTracker:

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
 from schemas.atomic import AtomicFile
+from schemas.intrinsics import Intrinsics, metadata_key
 from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import nal_unit_types
 
@@ -280,20 +281,18 @@ class EpisodeWriter:
 
     def add_calibration(self, side: str, t_ns: int, intrinsics: Mapping) -> None:
         """The camera's intrinsics (a session.json ``intrinsics`` object), once, at the first frame."""
-        fx, fy, cx, cy = (float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy"))
-        model = intrinsics.get("distortion_model", "none")
-        d = [float(v) for v in intrinsics.get("distortion") or []]
+        intr = Intrinsics.from_json(intrinsics, f"{side} camera intrinsics")
+        fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
+        model, d = intr.distortion_model, list(intr.distortion)
         if model == "fisheye":
-            model, d = "kannala_brandt", d
+            model = "kannala_brandt"
         elif model == "none":
             model, d = "plumb_bob", [0.0] * 5
-        elif model != "plumb_bob":
-            raise ValueError(f"unknown distortion_model {model!r}")
         msg = _stamp(
             CameraCalibration(
                 frame_id=M.camera_frame(side),
-                width=int(intrinsics["width"]),
-                height=int(intrinsics["height"]),
+                width=intr.width,
+                height=intr.height,
                 distortion_model=model,
             ),
             t_ns,
@@ -492,7 +491,7 @@ class EpisodeWriter:
                     calibration[f"{side}.{key}"] = ext[key]
             cam = self._camera(side)
             if cam:
-                calibration[f"{cam['name']}.intrinsics"] = cam["intrinsics"]
+                calibration[metadata_key(cam["name"])] = cam["intrinsics"]
                 known = offsets.get(cam["name"])
                 if known:  # a calibrated offset; the ingest's estimate, when given, overrides it
                     clock[f"{cam['name']}.offset_ns"] = known["offset_ns"]

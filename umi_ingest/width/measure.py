@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from schemas.intrinsics import Intrinsics
 from schemas.mcap_format import GripperState
 from umi_ingest.camera.pyramid import halve
 from umi_ingest.width.corners import (
@@ -108,7 +109,7 @@ class TagWidthMeter:
 
     def __init__(
         self,
-        intrinsics: Mapping,
+        intrinsics: Mapping | Intrinsics,
         tag_ids: Sequence[int],
         tag_size_m: float,
         width_calibration: Mapping | None = None,
@@ -132,27 +133,11 @@ class TagWidthMeter:
             raise ValueError(f"tag_ids must be two different ids, got {list(tag_ids)}")
         self.tag_ids = (int(tag_ids[0]), int(tag_ids[1]))
         self.tag_size_m = float(tag_size_m)
-        self.width = int(intrinsics["width"])
-        self.height = int(intrinsics["height"])
-        self.K = np.array(
-            [
-                [intrinsics["fx"], 0.0, intrinsics["cx"]],
-                [0.0, intrinsics["fy"], intrinsics["cy"]],
-                [0.0, 0.0, 1.0],
-            ]
+        self.intrinsics = (
+            intrinsics if isinstance(intrinsics, Intrinsics) else Intrinsics.from_json(intrinsics)
         )
-        self.distortion_model = intrinsics.get("distortion_model", "none")
-        d = np.asarray(intrinsics.get("distortion") or [], dtype=np.float64)
-        if self.distortion_model == "none":
-            self.D = np.zeros(5)
-        elif self.distortion_model == "plumb_bob":
-            self.D = np.pad(d, (0, max(0, 5 - len(d))))
-        elif self.distortion_model == "fisheye":
-            if len(d) != 4:
-                raise ValueError(f"fisheye distortion takes 4 coefficients, got {len(d)}")
-            self.D = d
-        else:
-            raise ValueError(f"unknown distortion_model {self.distortion_model!r}")
+        self.width, self.height = self.intrinsics.width, self.intrinsics.height
+        self.K = self.intrinsics.K
         self.roi = roi
         self.full_frame_fallback = full_frame_fallback
         self.max_detect_width_px = max_detect_width_px
@@ -374,13 +359,9 @@ class TagWidthMeter:
 
     def tag_centre(self, corners: np.ndarray) -> np.ndarray | None:
         """(3,) centre of a tag in the camera frame (metres) from its (4, 2) pixel corners."""
-        img = np.asarray(corners, dtype=np.float64).reshape(4, 1, 2)
         # Undistort first (to ideal pinhole pixels) and solve without distortion: the same path
         # for both models, and tighter than solvePnP's own few undistortion iterations.
-        if self.distortion_model == "fisheye":
-            img = cv2.fisheye.undistortPoints(img, self.K, self.D, P=self.K)
-        elif self.distortion_model == "plumb_bob":
-            img = _undistort_plumb_bob(img, self.K, self.D)
+        img = self.intrinsics.undistort_points(corners).reshape(4, 1, 2)
         K, D = self.K, np.zeros(5)
         ok, _, tvec = cv2.solvePnP(self._object_points, img, K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
         if not ok or not np.isfinite(tvec).all() or tvec[2, 0] <= 0:
@@ -405,15 +386,6 @@ class TagWidthMeter:
         if self.gate is not None and not self.gate[0] <= distance <= self.gate[1]:
             return float("nan"), ids
         return distance, ids
-
-
-def _undistort_plumb_bob(points: np.ndarray, K: np.ndarray, D: np.ndarray) -> np.ndarray:
-    """Ideal pinhole pixels of distorted ones, iterated to convergence (OpenCV's default stops
-    after 5 iterations, microns off at 8 cm towards a wide lens's corners)."""
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    if hasattr(cv2, "undistortPointsIter"):  # OpenCV 4
-        return cv2.undistortPointsIter(points, K, D, None, K, criteria)
-    return cv2.undistortPoints(points, K, D, None, None, K, criteria=criteria)
 
 
 # --- widths over time ---------------------------------------------------------------------------
