@@ -13,9 +13,10 @@ import os
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
+from typing import Literal
 
 from schemas import catalog
 from schemas.atomic import write_text_atomic
@@ -34,11 +35,17 @@ def software_version() -> str:
         return "0+unknown"
 
 
-@dataclass
+Status = Literal["ingested", "skipped", "quarantined"]
+STATUSES: tuple[Status, ...] = ("ingested", "skipped", "quarantined")
+
+
+@dataclass(frozen=True)
 class SessionOutcome:
+    """What became of one session: the sessions.parquet row, and the episode rows it wrote."""
+
     source: str
     session_id: str
-    status: str  # "ingested" | "skipped" | "quarantined"
+    status: Status
     reason: str = ""
     episodes: list[str] = field(default_factory=list)
     frames_in: int = 0
@@ -49,9 +56,40 @@ class SessionOutcome:
     input_hash: str = ""
     clock: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        if self.status not in STATUSES:
+            raise ValueError(f"session {self.session_id}: status {self.status!r} not in {STATUSES}")
+        if self.status == "quarantined" and not self.reason:
+            raise ValueError(f"session {self.session_id}: quarantined without a reason")
+
     @property
     def raw_used_fraction(self) -> float:
         return self.frames_written / self.frames_in if self.frames_in else 0.0
+
+    def quarantine_json(self) -> dict:
+        """The ``quarantine/<session>.json`` record."""
+        return {
+            "session": self.session_id,
+            "source": self.source,
+            "reason": self.reason,
+            "details": self.notes,
+        }
+
+    def session_row(self, version: str) -> dict:
+        """Its sessions.parquet row."""
+        return catalog.session_row(
+            session_id=self.session_id,
+            source=self.source,
+            status=self.status,
+            reason=self.reason,
+            input_hash=self.input_hash,
+            episodes=self.episodes,
+            frames_in=self.frames_in,
+            frames_written=self.frames_written,
+            drops=self.drops,
+            raw_used_fraction=self.raw_used_fraction,
+            software_version=version,
+        )
 
 
 def find_sessions(paths: list[Path]) -> list[Path]:
@@ -147,32 +185,22 @@ def ingest_one(
     )
 
 
-def record(out_dir: Path, outcome: SessionOutcome) -> None:
-    """Catalog rows, stale files and quarantine records for one finished session."""
+def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
+    """Catalog rows, stale files and quarantine records for one finished session; the outcome
+    as recorded (a quarantined session keeps the episodes of its last good ingest)."""
     if outcome.status == "skipped":
-        return
+        return outcome
     quarantine = out_dir / "quarantine" / f"{outcome.session_id}.json"
     before = _previous(out_dir, outcome.session_id)
     old_episodes = set(before["episodes"]) if before else set()
     if outcome.status == "quarantined":
         quarantine.parent.mkdir(exist_ok=True)
-        write_text_atomic(
-            quarantine,
-            json.dumps(
-                {
-                    "session": outcome.session_id,
-                    "source": outcome.source,
-                    "reason": outcome.reason,
-                    "details": outcome.notes,
-                },
-                indent=2,
-            ),
-        )
+        write_text_atomic(quarantine, json.dumps(outcome.quarantine_json(), indent=2))
     elif quarantine.exists():
         quarantine.unlink()
     if outcome.status == "quarantined":
         # Whole episodes of an earlier good ingest stay: they were made from data that was fine.
-        outcome.episodes = sorted(old_episodes)
+        outcome = replace(outcome, episodes=sorted(old_episodes))
     for stale in old_episodes - set(outcome.episodes):
         (out_dir / f"{stale}.mcap").unlink(missing_ok=True)
     version = software_version()
@@ -187,23 +215,10 @@ def record(out_dir: Path, outcome: SessionOutcome) -> None:
         out_dir / catalog.SESSIONS_FILE,
         catalog.SESSION_COLUMNS,
         "session_id",
-        [
-            catalog.session_row(
-                session_id=outcome.session_id,
-                source=outcome.source,
-                status=outcome.status,
-                reason=outcome.reason,
-                input_hash=outcome.input_hash,
-                episodes=outcome.episodes,
-                frames_in=outcome.frames_in,
-                frames_written=outcome.frames_written,
-                drops=outcome.drops,
-                raw_used_fraction=outcome.raw_used_fraction,
-                software_version=version,
-            )
-        ],
+        [outcome.session_row(version)],
         replace=set(),
     )
+    return outcome
 
 
 def _worker(source: str, out_dir: str, options: IngestOptions, queue) -> SessionOutcome:
@@ -233,7 +248,7 @@ def ingest_many(
 
     def finish(outcome: SessionOutcome) -> None:
         try:
-            record(out_dir, outcome)
+            outcome = record(out_dir, outcome)
         except OSError as exc:
             raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
         outcomes.append(outcome)

@@ -26,7 +26,13 @@ from umi_ingest.fusion.extrinsics import gripper_poses
 from umi_ingest.fusion.fuse import clean_samples, fuse_samples
 from umi_ingest.fusion.reference import world_from_reference
 from umi_ingest.inputs import OutputError, SessionInputs
-from umi_ingest.output.episode import ArmTrack, CameraStream, write_episode
+from umi_ingest.output.episode import (
+    ArmTrack,
+    CameraStream,
+    EpisodeContent,
+    ImageEncoding,
+    write_episode,
+)
 from umi_ingest.output.qc import episode_qc
 from umi_ingest.width.measure import widths_from_distances, widths_from_encoder
 
@@ -329,51 +335,45 @@ def _write(ctx: _EpisodeContext, ep) -> dict:
     logs = [(t0, "info", f"episode {episode_id}: frames {ep.start}..{ep.stop - 1} of the session")]
     if qc["qc_flags"]:
         logs.append((t0, "warning", "QC flags: " + ", ".join(qc["qc_flags"])))
+    content = EpisodeContent(
+        episode_id, ep.index, grid_t, ep.start, ep.stop, cameras, arms, metadata, logs
+    )
     try:
-        _write_file(path, inputs, episode_id, ep, grid_t, cameras, arms, metadata, logs, options)
+        write_episode(
+            path,
+            content,
+            session_doc=inputs.doc,
+            session_json=inputs.session_json,
+            encoding=ImageEncoding(options.image_codec, options.jpeg_quality),
+        )
     except OSError as exc:
         raise OutputError(f"{path}: cannot write the episode: {exc}") from exc
-    return _catalog_row(inputs, path, episode_id, ep, grid_t, arms, qc, lost, clock, input_hash)
+    return _catalog_row(ctx, path, content, qc, lost, clock)
 
 
-def _write_file(path, inputs, episode_id, ep, grid_t, cameras, arms, metadata, logs, options):
-    write_episode(
-        path,
-        inputs.doc,
-        inputs.session_json,
-        episode_id,
-        ep.index,
-        grid_t,
-        ep.start,
-        ep.stop,
-        cameras,
-        arms,
-        metadata,
-        logs,
-        codec=options.image_codec,
-        jpeg_quality=options.jpeg_quality,
-    )
-
-
-def _catalog_row(inputs, path, episode_id, ep, grid_t, arms, qc, lost, clock, input_hash) -> dict:
+def _catalog_row(
+    ctx: _EpisodeContext, path: Path, content: EpisodeContent, qc, lost, clock
+) -> dict:
+    inputs, grid_t = ctx.inputs, content.grid_t
+    start, last = content.start, content.stop - 1
     task = inputs.doc["task"]
     return {
-        "episode_id": episode_id,
+        "episode_id": content.episode_id,
         "session_id": inputs.session_id,
         "path": path.name,
-        "episode_index": ep.index,
+        "episode_index": content.episode_index,
         "site": inputs.doc.get("site", ""),
         "collector_id": inputs.doc.get("collector_id", ""),
         "task_id": task["task_id"],
         "task_family": task["family"],
-        "arms": ",".join(arms),
-        "frames": len(ep),
-        "duration_s": (grid_t[ep.stop - 1] - grid_t[ep.start]) / 1e9,
-        "t_start_ns": int(grid_t[ep.start]),
-        "t_end_ns": int(grid_t[ep.stop - 1]),
+        "arms": ",".join(content.arms),
+        "frames": content.stop - content.start,
+        "duration_s": (grid_t[last] - grid_t[start]) / 1e9,
+        "t_start_ns": int(grid_t[start]),
+        "t_end_ns": int(grid_t[last]),
         **{k: v for k, v in qc.items()},
         "lost_frames": lost,
         "clock_offset_ms": clock.offset_ms,
         "clock_confidence": clock.confidence,
-        "input_hash": input_hash,
+        "input_hash": ctx.input_hash,
     }

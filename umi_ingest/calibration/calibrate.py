@@ -211,7 +211,15 @@ def calibrate_session(
         latency = _latency_range(doc, camera["name"], max_latency_s)
         rng = np.random.default_rng([seed, 0 if side == "right" else 1])
         result[side] = _calibrate_gripper(
-            session_dir, camera, tracker, reference, latency, board, R_camera_tcp, holdout, rng
+            session_dir,
+            camera,
+            tracker,
+            reference,
+            latency=latency,
+            board=board,
+            R_camera_tcp=R_camera_tcp,
+            holdout=holdout,
+            rng=rng,
         )
     return CalibrationResult(session_dir, doc["session_id"], result)
 
@@ -304,6 +312,7 @@ def _calibrate_gripper(
     camera: dict,
     tracker: dict,
     reference: _Poses | None,
+    *,
     latency: tuple[int, int],
     board: CharucoSpec,
     R_camera_tcp: np.ndarray,
@@ -316,7 +325,9 @@ def _calibrate_gripper(
     reasons: list[str] = []
 
     seen = [i for i, v in enumerate(views) if v is not None]
-    hand_eye, X = _hand_eye(windows, views, seen, camera, board, holdout, rng, reasons)
+    hand_eye, X = _hand_eye(
+        windows, views, seen, camera, board, holdout=holdout, rng=rng, reasons=reasons
+    )
     others = [i for i in range(len(windows)) if views[i] is None]
     pivot = _pivot(windows, others, holdout, rng, reasons)
 
@@ -358,6 +369,7 @@ def _hand_eye(
     seen: list[int],
     camera: dict,
     board: CharucoSpec,
+    *,
     holdout: float,
     rng: np.random.Generator,
     reasons: list[str],

@@ -216,7 +216,14 @@ def align_camera(
         )
         trk = poses.rotation_rate()
         image, n_used = _image_motion(
-            session_dir, cam, ts, t_arrival, poses, frames, max_frames, exclude_bottom
+            session_dir,
+            cam,
+            ts,
+            t_arrival,
+            poses,
+            frames=frames,
+            max_frames=max_frames,
+            exclude_bottom=exclude_bottom,
         )
         estimate = estimate_offset(
             image.t_ns,
@@ -262,7 +269,7 @@ def _gripper_tracker(session_dir: Path, doc: dict, cam: dict) -> dict:
     return tracker
 
 
-def _image_motion(session_dir, cam, ts, t_arrival, poses, frames, max_frames, exclude_bottom):
+def _image_motion(session_dir, cam, ts, t_arrival, poses, *, frames, max_frames, exclude_bottom):
     """(camera motion over the selected frames, how many frames were selected)."""
     n_video = int(ts.n_data_rows)
     t_video = np.zeros(n_video, dtype=np.int64)

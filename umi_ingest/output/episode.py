@@ -137,27 +137,44 @@ def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) ->
         yield t, 2, write
 
 
+@dataclass(frozen=True)
+class EpisodeContent:
+    """What one episode MCAP holds: frames ``start..stop-1`` of the session's frame grid."""
+
+    episode_id: str
+    episode_index: int
+    grid_t: np.ndarray  # (N,) int64 ns: the session's frame times
+    start: int
+    stop: int  # exclusive
+    cameras: list[CameraStream]
+    arms: dict[str, ArmTrack]
+    metadata: dict[str, dict]  # MCAP metadata records, by name
+    logs: list[tuple[int, str, str]]  # (t_ns, level, message)
+
+
+@dataclass(frozen=True)
+class ImageEncoding:
+    codec: str = "video"  # "video" (H.264 passed through) or "jpeg"
+    jpeg_quality: int = 90
+
+
 def write_episode(
     path: Path,
+    content: EpisodeContent,
+    *,
     session_doc: dict,
     session_json: bytes,
-    episode_id: str,
-    episode_index: int,
-    grid_t: np.ndarray,
-    start: int,
-    stop: int,
-    cameras: list[CameraStream],
-    arms: dict[str, ArmTrack],
-    metadata: dict[str, dict],
-    logs: list[tuple[int, str, str]],
-    codec: str = "video",
-    jpeg_quality: int = 90,
+    encoding: ImageEncoding = ImageEncoding(),
 ) -> Path:
-    intrinsics = {c["side"]: c["intrinsics"] for c in session_doc["cameras"]}
-    streams = [_frame_events(arms, grid_t, start, stop, intrinsics)]
-    for cam in cameras:
-        if codec == "jpeg":
-            streams.append(_jpeg_events(cam, grid_t, start, stop, jpeg_quality))
+    """Write ``content`` as one episode MCAP at ``path`` (atomically), the session's
+    ``session_doc`` attached as ``session_json``."""
+    c = content
+    grid_t, start, stop = c.grid_t, c.start, c.stop
+    intrinsics = {cam["side"]: cam["intrinsics"] for cam in session_doc["cameras"]}
+    streams = [_frame_events(c.arms, grid_t, start, stop, intrinsics)]
+    for cam in c.cameras:
+        if encoding.codec == "jpeg":
+            streams.append(_jpeg_events(cam, grid_t, start, stop, encoding.jpeg_quality))
         else:
             streams.append(_video_events(cam, grid_t, start, stop))
     # Keys (time, kind, stream, n) never tie, so the write callables are never compared.
@@ -168,12 +185,12 @@ def write_episode(
     with EpisodeWriter(
         path,
         session_doc,
-        episode_id,
+        c.episode_id,
         session_json=session_json,
-        metadata=metadata,
-        episode_index=episode_index,
+        metadata=c.metadata,
+        episode_index=c.episode_index,
     ) as writer:
-        for t, level, message in logs:
+        for t, level, message in c.logs:
             writer.add_log(int(t), level, message)
         for _, fn in heapq.merge(*keyed, key=lambda e: e[0]):
             fn(writer)
