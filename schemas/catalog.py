@@ -21,7 +21,6 @@ as typed records: :class:`EpisodeRow`, :class:`SessionRow`, :class:`QcFlagRow`,
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from typing import Any, ClassVar, Protocol, TypeVar
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from schemas.atomic import write_bytes_atomic
+from schemas.atomic import atomic_path
 from schemas.qc import canonical_flags
 from schemas.versioning import CATALOG, check_version
 
@@ -124,9 +123,8 @@ def write_table(path: Path, table: pa.Table) -> None:
     """Write ``table`` to ``path`` atomically, with ``schema_version`` in its file metadata."""
     meta = dict(table.schema.metadata or {})
     meta[SCHEMA_VERSION_KEY] = CATALOG.encode()
-    buf = io.BytesIO()
-    pq.write_table(table.replace_schema_metadata(meta), buf)
-    write_bytes_atomic(path, buf.getvalue())
+    with atomic_path(path) as tmp:
+        pq.write_table(table.replace_schema_metadata(meta), tmp)
 
 
 def upsert(

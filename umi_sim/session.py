@@ -6,8 +6,6 @@ the same seed gives the same bytes, and injecting a fault changes only what the 
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +15,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas import versioning
+from schemas.atomic import atomic_directory
+from schemas.intrinsics import Intrinsics
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import (
     TrackingResult,
@@ -79,17 +79,8 @@ def build_atomically(out_dir: Path, build: Callable[[Path], _Result]) -> _Result
     exist or be empty): a crash leaves no half-written session behind."""
     if out_dir.exists() and any(out_dir.iterdir()):
         raise FileExistsError(f"{out_dir}: not empty; choose a new folder or remove it first")
-    tmp = out_dir.with_name(f".{out_dir.name}.partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    try:
+    with atomic_directory(out_dir) as tmp:
         result = build(tmp)
-        if out_dir.exists():
-            out_dir.rmdir()
-        tmp.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return result
 
 
@@ -362,7 +353,7 @@ def _tracker_faults(
         log.kind[:] = FAULT
 
 
-def camera_entry(side: str, rig: Rig, intrinsics) -> dict:
+def camera_entry(side: str, rig: Rig, intrinsics: Intrinsics) -> dict:
     """The session.json ``cameras[]`` entry of one simulated wrist camera."""
     return {
         "name": f"{side}_camera",
@@ -371,16 +362,7 @@ def camera_entry(side: str, rig: Rig, intrinsics) -> dict:
         "model": "Hikrobot MV-CS016-10UC (simulated)",
         "fps_nominal": float(FPS),
         "exposure_s": 0.02,
-        "intrinsics": {
-            "width": intrinsics.width,
-            "height": intrinsics.height,
-            "fx": intrinsics.fx,
-            "fy": intrinsics.fy,
-            "cx": intrinsics.cx,
-            "cy": intrinsics.cy,
-            "distortion_model": "none",
-            "distortion": [],
-        },
+        "intrinsics": intrinsics.to_json(),
         "video_file": f"{side}_camera.mp4",
         "timestamps_file": f"{side}_camera_timestamps.csv",
     }

@@ -44,12 +44,12 @@ from scipy.spatial.transform import Rotation
 
 from schemas.atomic import write_text_atomic
 from schemas.charuco import DEFAULT_BOARD, CharucoSpec
+from schemas.intrinsics import Intrinsics
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import SESSION_FILE, calibration_hash, load_session
 from umi_ingest.calibration.board import (
     BoardView,
-    CameraModel,
     board_view,
     decode_gray_frames,
     detect_corners,
@@ -211,7 +211,15 @@ def calibrate_session(
         latency = _latency_range(doc, camera["name"], max_latency_s)
         rng = np.random.default_rng([seed, 0 if side == "right" else 1])
         result[side] = _calibrate_gripper(
-            session_dir, camera, tracker, reference, latency, board, R_camera_tcp, holdout, rng
+            session_dir,
+            camera,
+            tracker,
+            reference,
+            latency=latency,
+            board=board,
+            R_camera_tcp=R_camera_tcp,
+            holdout=holdout,
+            rng=rng,
         )
     return CalibrationResult(session_dir, doc["session_id"], result)
 
@@ -285,7 +293,7 @@ def _board_views(
     wanted = [i for idx in picks for i in idx.tolist()]
     frames = decode_gray_frames(session_dir / camera["video_file"], wanted)
     detector = cv2.aruco.CharucoDetector(board.cv_board())
-    model = CameraModel.from_session(camera["intrinsics"])
+    model = Intrinsics.from_json(camera["intrinsics"], f"{camera['name']}: intrinsics")
     views = []
     for idx in picks:
         images = [frames[i] for i in idx.tolist() if i in frames]
@@ -304,6 +312,7 @@ def _calibrate_gripper(
     camera: dict,
     tracker: dict,
     reference: _Poses | None,
+    *,
     latency: tuple[int, int],
     board: CharucoSpec,
     R_camera_tcp: np.ndarray,
@@ -316,7 +325,9 @@ def _calibrate_gripper(
     reasons: list[str] = []
 
     seen = [i for i, v in enumerate(views) if v is not None]
-    hand_eye, X = _hand_eye(windows, views, seen, camera, board, holdout, rng, reasons)
+    hand_eye, X = _hand_eye(
+        windows, views, seen, camera, board, holdout=holdout, rng=rng, reasons=reasons
+    )
     others = [i for i in range(len(windows)) if views[i] is None]
     pivot = _pivot(windows, others, holdout, rng, reasons)
 
@@ -358,6 +369,7 @@ def _hand_eye(
     seen: list[int],
     camera: dict,
     board: CharucoSpec,
+    *,
     holdout: float,
     rng: np.random.Generator,
     reasons: list[str],
@@ -379,7 +391,7 @@ def _hand_eye(
         )
         return None, None
     train, test = _split(len(seen), holdout, rng)
-    K = CameraModel.from_session(camera["intrinsics"]).K
+    K = Intrinsics.from_json(camera["intrinsics"]).K
     scale = (ACCEPT_MM / 1000.0, np.deg2rad(ACCEPT_DEG))
     fit = fit_hand_eye(A[train], [seen_views[i] for i in train], K, board, scale)
     if fit is None:
@@ -454,8 +466,8 @@ def write_calibration(
 
     Each calibrated gripper's tracker (found by role, and it must be the same serial that was
     calibrated) gets ``extrinsics``: both matrices, ``calibration_hash``, and the held-out
-    ``residual_mm`` / ``residual_deg``. The file is replaced atomically (temporary file, then
-    ``os.replace``); the rest of the document is kept as it was. Raises
+    ``residual_mm`` / ``residual_deg``. The file is replaced atomically
+    (:mod:`schemas.atomic`); the rest of the document is kept as it was. Raises
     :class:`CalibrationRejected` for a rejected calibration unless ``force`` (which then writes
     every gripper that has matrices, with its residuals) and for a tracker serial mismatch.
     Returns the path written.

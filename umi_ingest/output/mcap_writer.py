@@ -30,7 +30,6 @@ import os
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import IO
 
 import numpy as np
 from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
@@ -44,6 +43,8 @@ from mcap_protobuf.writer import Writer
 from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
+from schemas.atomic import AtomicFile
+from schemas.intrinsics import Intrinsics, metadata_key
 from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import nal_unit_types
 
@@ -158,7 +159,7 @@ class EpisodeWriter:
             self.set_metadata(name, values)
         self._compression = best_compression() if compression is None else compression
         self._chunk_size = chunk_size
-        self._file: IO[bytes] | None = None
+        self._file: AtomicFile | None = None
         self._writer: Writer | None = None
         self._last_t: int | None = None
         self._logs: list[tuple[int, int, Log]] = []  # heap of (t, order, message)
@@ -182,10 +183,9 @@ class EpisodeWriter:
 
     def open(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        # A stale .tmp is a previous run that died: it is never a result, so overwrite it.
-        self._file = open(self.tmp_path, "wb")  # closed by close() or abort()
+        self._file = AtomicFile(self.path, tmp=self.tmp_path)  # committed or aborted by close()
         self._writer = Writer(
-            self._file,
+            self._file.file,
             chunk_size=self._chunk_size,
             compression=self._compression,
             profile=M.PROFILE,
@@ -212,11 +212,7 @@ class EpisodeWriter:
                 data=self.session_json,
             )
             self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            os.replace(self.tmp_path, self.path)
-            _fsync_dir(self.path.parent)
+            self._file.commit()  # fsynced, renamed, folder fsynced
         except BaseException:
             self.abort()
             raise
@@ -225,8 +221,8 @@ class EpisodeWriter:
     def abort(self) -> None:
         """Drop everything written: no ``.mcap``, no ``.tmp``."""
         self._closed = True
-        if self._file is not None and not self._file.closed:
-            self._file.close()
+        if self._file is not None:
+            self._file.abort()
         self.tmp_path.unlink(missing_ok=True)
 
     def _require_open(self) -> None:
@@ -285,20 +281,18 @@ class EpisodeWriter:
 
     def add_calibration(self, side: str, t_ns: int, intrinsics: Mapping) -> None:
         """The camera's intrinsics (a session.json ``intrinsics`` object), once, at the first frame."""
-        fx, fy, cx, cy = (float(intrinsics[k]) for k in ("fx", "fy", "cx", "cy"))
-        model = intrinsics.get("distortion_model", "none")
-        d = [float(v) for v in intrinsics.get("distortion") or []]
+        intr = Intrinsics.from_json(intrinsics, f"{side} camera intrinsics")
+        fx, fy, cx, cy = intr.fx, intr.fy, intr.cx, intr.cy
+        model, d = intr.distortion_model, list(intr.distortion)
         if model == "fisheye":
-            model, d = "kannala_brandt", d
+            model = "kannala_brandt"
         elif model == "none":
             model, d = "plumb_bob", [0.0] * 5
-        elif model != "plumb_bob":
-            raise ValueError(f"unknown distortion_model {model!r}")
         msg = _stamp(
             CameraCalibration(
                 frame_id=M.camera_frame(side),
-                width=int(intrinsics["width"]),
-                height=int(intrinsics["height"]),
+                width=intr.width,
+                height=intr.height,
                 distortion_model=model,
             ),
             t_ns,
@@ -497,7 +491,7 @@ class EpisodeWriter:
                     calibration[f"{side}.{key}"] = ext[key]
             cam = self._camera(side)
             if cam:
-                calibration[f"{cam['name']}.intrinsics"] = cam["intrinsics"]
+                calibration[metadata_key(cam["name"])] = cam["intrinsics"]
                 known = offsets.get(cam["name"])
                 if known:  # a calibrated offset; the ingest's estimate, when given, overrides it
                     clock[f"{cam['name']}.offset_ns"] = known["offset_ns"]
@@ -524,17 +518,3 @@ class EpisodeWriter:
             if missing:
                 raise ValueError(f"{self.path}: metadata {name} lacks {missing}")
         return out
-
-
-def _fsync_dir(directory: Path) -> None:
-    """Make the rename durable (POSIX); harmless where directories cannot be opened."""
-    try:
-        fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
