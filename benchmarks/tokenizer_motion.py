@@ -23,7 +23,9 @@ from __future__ import annotations
 import numpy as np
 
 from schemas.actions import CHUNK_STEPS, action_chunks
-from tokenizer.sources import ChunkSet, split_episodes, stats_document
+from schemas.split import assign_split
+from schemas.stats import StatsDocument
+from tokenizer.sources import ChunkSet
 
 FPS = 30.0
 TRACKING_NOISE_M = 0.18e-3
@@ -83,13 +85,14 @@ def motion_chunkset(
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
     episode = np.array([index[e] for e in episodes], dtype=np.int64)
-    train, val = split_episodes(ids, val_fraction)
+    split = assign_split(ids, val_fraction, seed=0)
+    train, val = sorted(split.train), sorted(split.val)
     keep = np.isin(episode, [index[e] for e in train])
     return ChunkSet(
         chunks=all_chunks,
         episode=episode,
         episode_ids=ids,
-        stats=stats_document(all_chunks[keep], train),
+        stats=StatsDocument.of_chunks(all_chunks[keep], train),
         train_episodes=train,
         val_episodes=val,
         account={

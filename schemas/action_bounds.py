@@ -9,28 +9,25 @@ both must say rotation ``identity``.
 
 Where the stats come from (:func:`load_stats`): a ``stats.json`` file; a shard folder holding one;
 a tokenizer checkpoint folder whose ``config.json`` has the key ``"stats"`` (the stats.json document
-it was trained with); or such a ``config.json`` itself.
+it was trained with); or such a ``config.json`` itself. Either way it is read as a
+:class:`schemas.stats.StatsDocument`.
 """
 
 from __future__ import annotations
 
-import json
 from os import PathLike
 from pathlib import Path
 
-from schemas.actions import ACTION_DIM, GRIPPER_DIMS, NORMALIZED_DIMS, POS_DIMS
+from schemas._fields import read_json_object
+from schemas.actions import GRIPPER_DIMS, NORMALIZED_DIMS, POS_DIMS
 from schemas.problems import Problem
+from schemas.stats import STATS_FILE, ActionStats, StatsDocument, StatsError
 
 __all__ = ["DEFAULT_TOL", "StatsError", "load_stats", "bounds_cover", "dim_name"]
 
 DEFAULT_TOL = 1e-4  # 0.1 mm: float32 storage and JSON round trips stay far below it
 
-STATS_FILE = "stats.json"
 CONFIG_FILE = "config.json"
-
-
-class StatsError(ValueError):
-    """A stats source that cannot be read; the message names the file."""
 
 
 def dim_name(d: int) -> str:
@@ -44,20 +41,8 @@ def dim_name(d: int) -> str:
     return f"{arm}.rot6d[{i - 3}]"
 
 
-def _read(path: Path) -> dict:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise StatsError(f"{path}: cannot read: {exc}") from None
-    except ValueError as exc:
-        raise StatsError(f"{path}: not JSON: {exc}") from None
-    if not isinstance(doc, dict):
-        raise StatsError(f"{path}: expected a JSON object")
-    return doc
-
-
-def load_stats(source: str | PathLike) -> tuple[dict, Path]:
-    """(the stats.json document, the file it came from) for any source in the module docstring."""
+def load_stats(source: str | PathLike[str]) -> tuple[StatsDocument, Path]:
+    """(the stats document, the file it came from) for any source in the module docstring."""
     p = Path(source)
     if p.is_dir():
         if (p / CONFIG_FILE).is_file():
@@ -66,54 +51,57 @@ def load_stats(source: str | PathLike) -> tuple[dict, Path]:
             p = p / STATS_FILE
         else:
             raise StatsError(f"{source}: has neither {CONFIG_FILE} (tokenizer) nor {STATS_FILE}")
-    doc = _read(p)
+    doc = read_json_object(p, StatsError, "stats")
+    if not isinstance(doc, dict):
+        raise StatsError(f"{p}: expected a JSON object")
     if "action" not in doc and isinstance(doc.get("stats"), dict):
         doc = doc["stats"]
-    action = doc.get("action")
-    if not isinstance(action, dict):
+    if not isinstance(doc.get("action"), dict):
         raise StatsError(f"{p}: no 'action' statistics (nor a 'stats' object holding them)")
-    for key in ("min", "max"):
-        v = action.get(key)
-        if not isinstance(v, list) or len(v) != ACTION_DIM:
-            raise StatsError(f"{p}: field 'action.{key}' must be a list of {ACTION_DIM} numbers")
-    return doc, p
+    return StatsDocument.from_json(doc, p), p
 
 
 def bounds_cover(
-    trained_stats: dict, data_stats: dict, tol: float = DEFAULT_TOL, file: str = ""
+    trained_stats: StatsDocument,
+    data_stats: StatsDocument,
+    tol: float = DEFAULT_TOL,
+    file: str = "",
 ) -> list[Problem]:
     """Every position / gripper dim where the data leaves the trained limits by more than ``tol``.
 
     Empty when covered. ``file`` names the data's stats in each :class:`Problem`.
     """
-    lo, hi = trained_stats["action"]["min"], trained_stats["action"]["max"]
+    lo, hi = trained_stats.action.min, trained_stats.action.max
     problems = []
-    for part in ("action", "val_action"):
-        data = data_stats.get(part)
-        if not isinstance(data, dict):
+    parts: list[tuple[str, ActionStats | None]] = [
+        ("action", data_stats.action),
+        ("val_action", data_stats.val_action),
+    ]
+    for part, data in parts:
+        if data is None:
             continue
         for d in NORMALIZED_DIMS:
             name = f"dim {d} ({dim_name(d)})"
-            if data["min"][d] < lo[d] - tol:
+            if data.min[d] < lo[d] - tol:
                 problems.append(
                     Problem(
                         file,
                         name,
                         f"{part}.min",
-                        f"data min {data['min'][d]:.6g} is below the trained min {lo[d]:.6g}",
+                        f"data min {data.min[d]:.6g} is below the trained min {lo[d]:.6g}",
                     )
                 )
-            if data["max"][d] > hi[d] + tol:
+            if data.max[d] > hi[d] + tol:
                 problems.append(
                     Problem(
                         file,
                         name,
                         f"{part}.max",
-                        f"data max {data['max'][d]:.6g} is above the trained max {hi[d]:.6g}",
+                        f"data max {data.max[d]:.6g} is above the trained max {hi[d]:.6g}",
                     )
                 )
-    t_rot = trained_stats.get("normalization", {}).get("rotation", "identity")
-    d_rot = data_stats.get("normalization", {}).get("rotation", "identity")
+    t_rot = trained_stats.normalization.rotation
+    d_rot = data_stats.normalization.rotation
     if t_rot != d_rot:
         problems.append(
             Problem(

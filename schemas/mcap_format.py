@@ -29,7 +29,7 @@ from google.protobuf import descriptor_pb2, descriptor_pool, timestamp_pb2
 from google.protobuf.message_factory import GetMessageClass
 from mcap.reader import make_reader
 
-from schemas.versioning import EPISODE_MCAP, SchemaVersionError, check_version
+from schemas.versioning import EPISODE_MCAP, SOFTWARE_NAME, SchemaVersionError, check_version
 
 __all__ = [
     "PROFILE",
@@ -67,7 +67,6 @@ __all__ = [
 
 PROFILE = ""
 MESSAGE_ENCODING = "protobuf"
-SOFTWARE_NAME = "umi-pipeline"
 
 SIDES = ("right", "left")
 

@@ -29,6 +29,8 @@ from schemas.actions import (
     ROT6D,
 )
 from schemas.problems import Problem
+from schemas.shard_manifest import MANIFEST_FILE
+from schemas.stats import STATS_FILE
 from schemas.versioning import SHARD, SchemaVersionError, check_version
 
 __all__ = [
@@ -105,8 +107,6 @@ SHARD_TMP_SUFFIX = ".tmp"  # shards are written as NAME.tar.tmp and renamed when
 
 INSTRUCTIONS_FILE = "instructions.json"
 INSTRUCTIONS_AUGMENTED_FILE = "instructions_augmented.json"
-MANIFEST_FILE = "manifest.json"
-STATS_FILE = "stats.json"
 
 MANIFEST_REQUIRED_KEYS = (
     "schema_version",

@@ -7,13 +7,39 @@ another major version with a message naming the file and both versions.
 
 from __future__ import annotations
 
+from importlib.metadata import PackageNotFoundError, version
 from os import PathLike
+
+__all__ = [
+    "SESSION",
+    "EPISODE_MCAP",
+    "LABELS",
+    "SHARD",
+    "SOFTWARE_NAME",
+    "UNKNOWN_SOFTWARE_VERSION",
+    "SchemaVersionError",
+    "software_version",
+    "parse_version",
+    "check_version",
+]
 
 # One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.0"  # one episode as MCAP
 LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
+
+# What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).
+SOFTWARE_NAME = "umi-pipeline"
+UNKNOWN_SOFTWARE_VERSION = "0+unknown"  # running from a source tree that was never installed
+
+
+def software_version() -> str:
+    """The installed ``umi-pipeline`` version; it goes into fingerprints, so one answer for all."""
+    try:
+        return version(SOFTWARE_NAME)
+    except PackageNotFoundError:
+        return UNKNOWN_SOFTWARE_VERSION
 
 
 class SchemaVersionError(ValueError):
@@ -28,7 +54,7 @@ def parse_version(version: str) -> tuple[int, int]:
     return int(major), int(minor)
 
 
-def check_version(found: object, supported: str, path: str | PathLike, kind: str) -> None:
+def check_version(found: object, supported: str, path: str | PathLike[str], kind: str) -> None:
     """Refuse ``found`` unless its major version equals ``supported``'s.
 
     ``kind`` names the artifact ("session.json", "labels", ...) for the message.

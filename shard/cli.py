@@ -72,11 +72,10 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
     table = Table(title=f"Shards in {account.out_dir}", show_lines=False)
     table.add_column("")
     table.add_column("count", justify="right")
-    m = account.manifest
-    for split, v in m["splits"].items():
+    for split, v in account.manifest.splits.items():
         table.add_row(
-            f"{split}: samples in {v['shards']} shard(s), {len(v['episodes'])} episode(s)",
-            str(v["samples"]),
+            f"{split}: samples in {v.shards} shard(s), {len(v.episodes)} episode(s)",
+            str(v.samples),
         )
     table.add_row("frames in", str(account.frames_in))
     for reason, n in sorted(account.dropped.items()):
@@ -88,11 +87,11 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
     console_out.print(table)
     for f in account.failed:
         console_out.print(
-            f"[red]failed[/] {f['episode']}: {escape(f['error'])}", highlight=False, soft_wrap=True
+            f"[red]failed[/] {f.episode}: {escape(f.error)}", highlight=False, soft_wrap=True
         )
     for f in account.filtered:
         console_out.print(
-            f"filtered {f['episode']}: {escape(f['reason'])}", highlight=False, soft_wrap=True
+            f"filtered {f.episode}: {escape(f.reason)}", highlight=False, soft_wrap=True
         )
     if account.up_to_date:
         console_out.print(

@@ -1,12 +1,10 @@
 """``run_shard``: episodes in, training shards + instructions + stats + manifest out, resumable.
 
-Order and splits (all a function of the episode ids and ``seed``, so reproducible):
-
-- validation episodes: the ``round(val_fraction * n)`` episodes (at least 1 when ``val_fraction > 0``
-  and there are 2 or more, never all) with the smallest ``sha256(f"{seed}:split:{episode_id}")``;
-- within a split, episodes in order of ``sha256(f"{seed}:order:{episode_id}")`` (the shuffle), and
-  each episode's samples in frame order; training shards in ``OUT/``, validation shards in
-  ``OUT/val/``, each numbered from 0.
+Order and splits (all a function of the episode ids and ``seed``, so reproducible): episodes are
+split and ordered by ``schemas.split.assign_split`` (the one rule the tokenizer uses too), and
+each episode's samples go in frame order; training shards in ``OUT/``, validation shards in
+``OUT/val/``, each numbered from 0. ``manifest.json`` (``schemas.shard_manifest.Manifest``)
+records the split.
 
 Work happens in ``OUT/.work/``: each episode's account and chunks go there (``shard.episode``).
 With ``jobs > 1``, spawned processes also spool the episodes' samples there and this process copies
@@ -27,7 +25,7 @@ import multiprocessing
 import shutil
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from itertools import islice
 from os import PathLike
@@ -39,8 +37,25 @@ from schemas import shard_format as S
 from schemas.atomic import write_text_atomic
 from schemas.hashing import sha256_file
 from schemas.labels import labels_path_for
+from schemas.shard_manifest import (
+    ActionInfo,
+    EpisodeEntry,
+    FailedEpisode,
+    FilteredEpisode,
+    ImageInfo,
+    Manifest,
+    ManifestError,
+    ShardEntry,
+    Software,
+    SplitInfo,
+    read_manifest,
+    split_folder,
+    write_manifest,
+)
 from schemas.shard_tar import iter_samples
-from schemas.versioning import SHARD
+from schemas.split import SPLITS, EpisodeSplit, assign_split
+from schemas.stats import STATS_FILE
+from schemas.versioning import SHARD, software_version
 from shard.episode import (
     EpisodeJob,
     ImageTransform,
@@ -54,23 +69,12 @@ from shard.inputs import EpisodeInput, InputError, find_episodes, matches, parse
 from shard.stats import action_stats, stats_document
 from shard.writer import RollingShards
 
-__all__ = ["ShardOptions", "ShardAccount", "run_shard", "software_version", "SPLITS", "WORK_DIR"]
+__all__ = ["ShardOptions", "ShardAccount", "run_shard", "SPLITS", "WORK_DIR"]
 
-SPLITS = ("train", "val")
 WORK_DIR = ".work"
 JOURNAL = "journal.json"
-SOFTWARE_NAME = "umi-pipeline"
 
 Progress = Callable[[str, int, int], None]
-
-
-def software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(SOFTWARE_NAME)
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 @dataclass(frozen=True)
@@ -109,64 +113,64 @@ class ShardOptions:
         }
 
 
-@dataclass
+@dataclass(frozen=True)
 class ShardAccount:
     """What a run did: frames in = samples written + frames dropped (by reason)."""
 
     out_dir: Path
-    manifest: dict
+    manifest: Manifest
     up_to_date: bool = False
-    frames_in: int = 0
-    samples: dict[str, int] = field(default_factory=dict)  # per split
-    shards: dict[str, int] = field(default_factory=dict)  # per split
-    dropped: dict[str, int] = field(default_factory=dict)
-    filtered: list[dict] = field(default_factory=list)
-    failed: list[dict] = field(default_factory=list)
+
+    @property
+    def frames_in(self) -> int:
+        m = self.manifest
+        return sum(e.frames for e in m.episodes) + sum(f.frames for f in m.filtered)
+
+    @property
+    def samples(self) -> dict[str, int]:  # per split
+        return {s: v.samples for s, v in self.manifest.splits.items()}
+
+    @property
+    def shards(self) -> dict[str, int]:  # per split
+        return {s: v.shards for s, v in self.manifest.splits.items()}
+
+    @property
+    def dropped(self) -> dict[str, int]:
+        return dict(self.manifest.dropped)
+
+    @property
+    def filtered(self) -> tuple[FilteredEpisode, ...]:
+        return self.manifest.filtered
+
+    @property
+    def failed(self) -> tuple[FailedEpisode, ...]:
+        return self.manifest.failed
 
     @property
     def ok(self) -> bool:
         return not self.failed and sum(self.samples.values()) > 0
 
 
-def _rank(seed: int, what: str, episode_id: str) -> str:
-    return hashlib.sha256(f"{seed}:{what}:{episode_id}".encode()).hexdigest()
-
-
-def assign_splits(episode_ids: Sequence[str], val_fraction: float, seed: int) -> dict[str, list]:
-    """Split name -> episode ids in write order (module docstring)."""
-    ids = sorted(episode_ids)
-    n_val = 0
-    if val_fraction > 0 and len(ids) >= 2:
-        n_val = min(max(1, round(val_fraction * len(ids))), len(ids) - 1)
-    val = set(sorted(ids, key=lambda e: _rank(seed, "split", e))[:n_val])
-    order = sorted(ids, key=lambda e: _rank(seed, "order", e))
-    return {
-        "train": [e for e in order if e not in val],
-        "val": [e for e in order if e in val],
-    }
-
-
 def _split_dir(out_dir: Path, split: str) -> Path:
-    return out_dir if split == "train" else out_dir / split
+    return out_dir / split_folder(split)
 
 
 def _shard_files(out_dir: Path) -> list[Path]:
     return [p for s in SPLITS for p in sorted(_split_dir(out_dir, s).glob(S.SHARD_GLOB))]
 
 
-def _up_to_date(out_dir: Path, fingerprint: str) -> dict | None:
-    path = out_dir / S.MANIFEST_FILE
+def _up_to_date(out_dir: Path, fingerprint: str) -> Manifest | None:
     try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        manifest = read_manifest(out_dir / S.MANIFEST_FILE)
+    except ManifestError:  # missing or damaged: written again
         return None
-    if manifest.get("fingerprint") != fingerprint:
+    if manifest.fingerprint != fingerprint:
         return None
-    for shard in manifest.get("shards", []):
-        p = out_dir / shard["name"]
-        if not p.is_file() or p.stat().st_size != shard["bytes"]:
+    for shard in manifest.shards:
+        p = out_dir / shard.name
+        if not p.is_file() or p.stat().st_size != shard.bytes:
             return None
-    listed = {s["name"] for s in manifest.get("shards", [])}
+    listed = {s.name for s in manifest.shards}
     if any(str(p.relative_to(out_dir)) not in listed for p in _shard_files(out_dir)):
         return None
     return manifest
@@ -294,7 +298,7 @@ def run_shard(
     if not inputs:
         raise InputError("no episodes given")
     selected: list[EpisodeInput] = []
-    filtered: list[dict] = []
+    filtered: list[FilteredEpisode] = []
     for item in inputs:
         why = matches(item.row, conditions)
         if why is None:
@@ -302,12 +306,12 @@ def run_shard(
         else:
             frames = item.row.get("frames")
             filtered.append(
-                {
-                    "episode": item.episode_id,
-                    "file": item.path.name,
-                    "frames": int(frames) if frames is not None else 0,
-                    "reason": why,
-                }
+                FilteredEpisode(
+                    episode=item.episode_id,
+                    file=item.path.name,
+                    frames=int(frames) if frames is not None else 0,
+                    reason=why,
+                )
             )
     if options.labels_dir is not None and not Path(options.labels_dir).is_dir():
         raise InputError(f"--labels: {options.labels_dir} is not a folder")
@@ -323,7 +327,7 @@ def run_shard(
     labels = {e: labels_of(item) for e, item in by_id.items()}
     hashes = {e: sha256_file(item.path) for e, item in by_id.items()}
     labels_hashes = {e: (sha256_file(p) if p else None) for e, p in labels.items()}
-    splits = assign_splits(list(by_id), options.val_fraction, options.seed)
+    splits = assign_split(by_id, options.val_fraction, options.seed)
     fingerprint = (
         "sha256:"
         + hashlib.sha256(
@@ -333,7 +337,7 @@ def run_shard(
                     "schema_version": SHARD,
                     "options": options.key(),
                     "episodes": [[e, hashes[e], labels_hashes[e]] for e in sorted(by_id)],
-                    "filtered": sorted(f["episode"] for f in filtered),
+                    "filtered": sorted(f.episode for f in filtered),
                 },
                 sort_keys=True,
             ).encode()
@@ -361,7 +365,7 @@ def run_shard(
         )
         for e in by_id
     }
-    order = [e for s in SPLITS for e in splits[s]]
+    order = [e for s in SPLITS for e in splits.episodes(s)]
     runner = _Runner(jobs, order, options.jobs)
     results: dict[str, dict] = {}
     done = 0
@@ -392,7 +396,7 @@ def run_shard(
             )
             pos = 0
             try:
-                for e in splits[split]:
+                for e in splits.episodes(split):
                     result = runner.result(e)
                     results[e] = result
                     n = result.get("samples", 0)
@@ -420,24 +424,27 @@ def run_shard(
         raise
     runner.close()
 
-    manifest = _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hashes)
-    manifest["fingerprint"] = fingerprint
-    manifest["filtered"] = filtered
-    manifest["dropped"]["filtered_out"] = sum(f["frames"] for f in filtered)
-    if not manifest["dropped"]["filtered_out"]:
-        del manifest["dropped"]["filtered_out"]
-    manifest["options"] = options.key()
-    manifest["image"]["jpeg_quality"] = options.jpeg_quality
-    text = json.dumps(manifest, indent=2, sort_keys=True) + "\n"
-    write_text_atomic(out_dir / S.MANIFEST_FILE, text)
+    _write_instructions(out_dir, results)
+    _write_stats(out_dir, spool, splits, results)
+    manifest = _manifest(journal, splits, results, by_id, hashes, labels_hashes)
+    manifest = replace(
+        manifest,
+        fingerprint=fingerprint,
+        filtered=tuple(filtered),
+        options=options.key(),
+        image=replace(manifest.image, jpeg_quality=options.jpeg_quality),
+    )
+    filtered_out = sum(f.frames for f in filtered)
+    if filtered_out:
+        manifest = replace(manifest, dropped={**manifest.dropped, "filtered_out": filtered_out})
+    write_manifest(out_dir / S.MANIFEST_FILE, manifest)
     shutil.rmtree(work)
     if after_write is not None:
         after_write(out_dir)
     return _account(out_dir, manifest)
 
 
-def _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hashes) -> dict:
-    """Write instructions, stats; return the manifest (not yet written)."""
+def _write_instructions(out_dir: Path, results: dict[str, dict]) -> None:
     instructions, augmented = {}, {}
     for e in sorted(results):
         instructions.update(results[e].get("instructions", {}))
@@ -451,100 +458,97 @@ def _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hash
         json.dumps(augmented, indent=2, sort_keys=True, ensure_ascii=False) + "\n",
     )
 
+
+def _write_stats(
+    out_dir: Path, spool: Path, splits: EpisodeSplit, results: dict[str, dict]
+) -> None:
+    """stats.json of the written chunks; none (and an old one removed) when training has none."""
+
     def chunks_of(split: str):
         def gen():
-            for e in splits[split]:
+            for e in splits.episodes(split):
                 p = spool_paths(spool, e)[1]
                 if results[e].get("status") == "ok" and p.exists():
                     yield np.load(p, mmap_mode="r", allow_pickle=False)
 
         return gen
 
-    train_eps = [e for e in splits["train"] if results[e].get("samples")]
+    train_eps = [e for e in splits.train if results[e].get("samples")]
     stats = stats_document(
         action_stats(chunks_of("train")), action_stats(chunks_of("val")), train_eps
     )
-    if stats["action"] is not None:
-        write_text_atomic(
-            out_dir / S.STATS_FILE, json.dumps(stats, indent=2, sort_keys=True) + "\n"
-        )
+    if stats is not None:
+        text = json.dumps(stats.to_json(), indent=2, sort_keys=True) + "\n"
+        write_text_atomic(out_dir / STATS_FILE, text)
     else:
-        (out_dir / S.STATS_FILE).unlink(missing_ok=True)
+        (out_dir / STATS_FILE).unlink(missing_ok=True)
 
+
+def _manifest(journal, splits: EpisodeSplit, results, by_id, hashes, labels_hashes) -> Manifest:
+    """The manifest of what the journal and the episodes' accounts say was written."""
     shards = [
-        {
-            **entry,
-            "name": entry["name"] if split == "train" else f"{split}/{entry['name']}",
-            "split": split,
-        }
+        ShardEntry(
+            name=entry["name"] if split == "train" else f"{split}/{entry['name']}",
+            samples=entry["samples"],
+            bytes=entry["bytes"],
+            sha256=entry["sha256"],
+            split=split,
+        )
         for split in SPLITS
         for entry in journal["shards"][split]
     ]
-    episodes, dropped, failed = [], {}, []
+    episodes: list[EpisodeEntry] = []
+    dropped: dict[str, int] = {}
+    failed: list[FailedEpisode] = []
     for split in SPLITS:
-        for e in splits[split]:
+        for e in splits.episodes(split):
             r = results[e]
             for reason, n in r.get("dropped", {}).items():
                 dropped[reason] = dropped.get(reason, 0) + n
             if r.get("status") != "ok":
-                failed.append({"episode": e, "file": r["file"], "error": r["error"]})
+                failed.append(FailedEpisode(episode=e, file=r["file"], error=r["error"]))
             episodes.append(
-                {
-                    "episode": e,
-                    "session": r.get("session", ""),
-                    "file": by_id[e].path.name,
-                    "sha256": hashes[e],
-                    "labels_sha256": labels_hashes[e],
-                    "frames": r.get("frames", 0),
-                    "samples": r.get("samples", 0),
-                    "arms": r.get("arms", []),
-                    "split": split,
-                    "dropped": r.get("dropped", {}),
-                }
+                EpisodeEntry(
+                    episode=e,
+                    session=r.get("session", ""),
+                    file=by_id[e].path.name,
+                    sha256=hashes[e],
+                    labels_sha256=labels_hashes[e],
+                    frames=r.get("frames", 0),
+                    samples=r.get("samples", 0),
+                    arms=tuple(r.get("arms", [])),
+                    split=split,
+                    dropped=dict(r.get("dropped", {})),
+                )
             )
-    return {
-        "schema_version": SHARD,
-        "software": {"name": SOFTWARE_NAME, "version": software_version()},
-        "created_at_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "num_samples": sum(s["samples"] for s in shards),
-        "shards": shards,
-        "splits": {
-            s: {
-                "folder": "." if s == "train" else s,
-                "episodes": splits[s],
-                "shards": len(journal["shards"][s]),
-                "samples": journal["committed"][s],
-            }
+    return Manifest(
+        schema_version=SHARD,
+        software=Software(version=software_version()),
+        created_at_utc=datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        num_samples=sum(s.samples for s in shards),
+        shards=tuple(shards),
+        splits={
+            s: SplitInfo(
+                folder=split_folder(s),
+                episodes=splits.episodes(s),
+                shards=len(journal["shards"][s]),
+                samples=journal["committed"][s],
+            )
             for s in SPLITS
         },
-        "episodes": episodes,
-        "failed": failed,
-        "dropped": dict(sorted(dropped.items())),
-        "image": {
-            "shape": list(S.IMAGE_SHAPE),
-            "side_order": list(S.IMAGE_SIDE_ORDER),
-            "jpeg_quality": None,  # filled by the caller's options below
-        },
-        "action": {"shape": list(S.ACTION_SHAPE), "fps": 30, "relative": True},
-        "tokenizer": None,
-    }
+        episodes=tuple(episodes),
+        failed=tuple(failed),
+        dropped=dict(sorted(dropped.items())),
+        image=ImageInfo(
+            shape=S.IMAGE_SHAPE, side_order=S.IMAGE_SIDE_ORDER, jpeg_quality=None
+        ),  # jpeg_quality: the caller's options
+        action=ActionInfo(shape=S.ACTION_SHAPE, fps=30, relative=True),
+        tokenizer=None,
+    )
 
 
-def _account(out_dir: Path, manifest: dict, up_to_date: bool = False) -> ShardAccount:
-    frames = sum(e["frames"] for e in manifest["episodes"]) + sum(
-        f["frames"] for f in manifest.get("filtered", [])
-    )
-    return ShardAccount(
-        out_dir=out_dir,
-        manifest=manifest,
-        up_to_date=up_to_date,
-        frames_in=frames,
-        samples={s: v["samples"] for s, v in manifest["splits"].items()},
-        shards={s: v["shards"] for s, v in manifest["splits"].items()},
-        dropped=dict(manifest["dropped"]),
-        filtered=list(manifest.get("filtered", [])),
-        failed=list(manifest.get("failed", [])),
-    )
+def _account(out_dir: Path, manifest: Manifest, up_to_date: bool = False) -> ShardAccount:
+    return ShardAccount(out_dir=out_dir, manifest=manifest, up_to_date=up_to_date)
 
 
 def _transform_name(t) -> str:

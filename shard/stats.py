@@ -4,7 +4,8 @@ Pooled over every step of every chunk (``schemas.actions`` conventions). count /
 std are exact (``ActionStatsAccumulator``); q01 / q99 come from a second pass that fills a
 :data:`HIST_BINS`-bin histogram per dim between the exact min and max, so they are within
 ``(max - min) / HIST_BINS`` of ``np.quantile``'s (linear) value (each order statistic is placed
-within its bin, then interpolated as numpy does), and memory does not grow with data.
+within its bin, then interpolated as numpy does), and memory does not grow with data. The
+document itself is ``schemas.stats.StatsDocument``.
 """
 
 from __future__ import annotations
@@ -14,17 +15,11 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 from schemas.actions import ACTION_DIM, ActionStatsAccumulator
-from schemas.versioning import SHARD
+from schemas.stats import ActionStats, StatsDocument
 
-__all__ = ["HIST_BINS", "NORMALIZATION", "action_stats", "stats_document"]
+__all__ = ["HIST_BINS", "action_stats", "stats_document"]
 
 HIST_BINS = 1 << 16
-NORMALIZATION = {
-    "position": "minmax",
-    "gripper": "minmax",
-    "rotation": "identity",
-    "range": [-1, 1],
-}
 
 
 def _quantiles(
@@ -58,7 +53,7 @@ def _quantiles(
     return out
 
 
-def action_stats(chunks: Callable[[], Iterable[np.ndarray]]) -> dict | None:
+def action_stats(chunks: Callable[[], Iterable[np.ndarray]]) -> ActionStats | None:
     """The ``action`` object of stats.json for the chunks ``chunks()`` yields (called twice).
 
     None when there are no chunks.
@@ -72,17 +67,16 @@ def action_stats(chunks: Callable[[], Iterable[np.ndarray]]) -> dict | None:
     stats = acc.result()
     lo, hi = np.asarray(stats["min"]), np.asarray(stats["max"])
     stats["q01"], stats["q99"] = _quantiles(chunks, lo, hi, (0.01, 0.99))
-    return stats
+    return ActionStats.of(stats)
 
 
-def stats_document(train: dict | None, val: dict | None, episodes: list[str]) -> dict:
-    """stats.json: ``action`` from the training split; ``val_action`` (ours) from validation."""
-    doc = {
-        "schema_version": SHARD,
-        "action": train,
-        "normalization": NORMALIZATION,
-        "episodes": episodes,
-    }
-    if val is not None:
-        doc["val_action"] = val
-    return doc
+def stats_document(
+    train: ActionStats | None, val: ActionStats | None, episodes: list[str]
+) -> StatsDocument | None:
+    """stats.json: ``action`` from the training split; ``val_action`` (ours) from validation.
+
+    None when the training split has no actions (then there is no stats.json).
+    """
+    if train is None:
+        return None
+    return StatsDocument(action=train, episodes=tuple(episodes), val_action=val)

@@ -105,7 +105,7 @@ def test_map_style_view_matches_plain_webdataset(written_shards):
     view = ShardMapDataset(out)
     assert len(view) == account.samples["train"]
     raw = list(wds.WebDataset(str(out / "shard-000001.tar"), shardshuffle=False))
-    first = account.manifest["shards"][0]["samples"]
+    first = account.manifest.shards[0].samples
     for j in (0, len(raw) - 1):
         item = view[first + j]
         assert item["__key__"] == raw[j]["__key__"]

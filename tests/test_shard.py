@@ -26,6 +26,7 @@ from schemas import shard_format as S
 from schemas.actions import compute_action_stats, decode_action_chunk
 from schemas.episode_read import read_episode
 from schemas.labels import load_labels, save_labels
+from schemas.shard_manifest import read_manifest
 from shard.inputs import InputError, parse_where
 from shard.run import ShardOptions, run_shard
 from shard.stats import HIST_BINS
@@ -67,7 +68,7 @@ def test_shards_list_with_gnu_tar_and_read_with_plain_webdataset(written_shards)
         exts = [n.split(".", 1)[1] for n in names]
         assert exts[:3] == ["image.jpg", "action.npy", "meta.json"]  # documented member order
     samples = raw_samples(out)
-    assert len(samples) == account.manifest["num_samples"] == sum(account.samples.values())
+    assert len(samples) == account.manifest.num_samples == sum(account.samples.values())
     expected = {"__key__", "__url__", "__local_path__", S.IMAGE_EXT, S.ACTION_EXT, S.META_EXT}
     for s in samples:
         assert set(s) - {"__local_path__"} == expected - {"__local_path__"}
@@ -85,6 +86,9 @@ def test_account_manifest_instructions_and_splits(written_shards, labelled_episo
     out, account = written_shards
     m = json.loads((out / S.MANIFEST_FILE).read_text())
     assert all(k in m for k in S.MANIFEST_REQUIRED_KEYS) and m["tokenizer"] is None
+    # the typed record reads back every key it was written from, and writes the same bytes
+    assert read_manifest(out / S.MANIFEST_FILE) == account.manifest
+    assert account.manifest.dumps() == (out / S.MANIFEST_FILE).read_text()
     # frames in = samples + dropped, by reason; the fixture has unlabelled gaps and episode ends
     assert account.frames_in == sum(e["frames"] for e in m["episodes"]) > 0
     assert account.frames_in == m["num_samples"] + sum(m["dropped"].values())
@@ -235,10 +239,10 @@ def test_where_filter_image_transform_and_bad_labels(labelled_episodes, tmp_path
         out,
         ShardOptions(labels_dir=labels, where=where, val_fraction=0, image_transform=blacken_left),
     )
-    kept = {e["episode"] for e in acc.manifest["episodes"]}
-    assert kept and acc.filtered and all("frames<=130" in f["reason"] for f in acc.filtered)
+    kept = {e.episode for e in acc.manifest.episodes}
+    assert kept and acc.filtered and all("frames<=130" in f.reason for f in acc.filtered)
     assert acc.frames_in == sum(acc.samples.values()) + sum(acc.dropped.values())
-    assert acc.dropped["filtered_out"] == sum(f["frames"] for f in acc.filtered) > 0
+    assert acc.dropped["filtered_out"] == sum(f.frames for f in acc.filtered) > 0
     s = raw_samples(out)[0]
     img = cv2.imdecode(np.frombuffer(s[S.IMAGE_EXT], np.uint8), cv2.IMREAD_COLOR)
     assert img[:, :384].mean() < 3 and img[:, 384:].mean() > 20  # left half went through the hook
@@ -251,8 +255,8 @@ def test_where_filter_image_transform_and_bad_labels(labelled_episodes, tmp_path
     doc["frame_count"] += 5
     save_labels(bad_labels / f"{victim}.labels.json", doc, validate=False)
     acc = run_shard([episodes], tmp_path / "bad", ShardOptions(labels_dir=bad_labels, where=where))
-    assert [f["episode"] for f in acc.failed] == [victim] and not acc.ok
-    assert "frame_count" in acc.failed[0]["error"] and victim in acc.failed[0]["error"]
+    assert [f.episode for f in acc.failed] == [victim] and not acc.ok
+    assert "frame_count" in acc.failed[0].error and victim in acc.failed[0].error
     assert acc.dropped["episode_failed"] > 0 and sum(acc.samples.values()) > 0
 
     with pytest.raises(InputError, match="unknown column 'pose_ok'"):

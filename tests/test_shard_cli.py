@@ -3,8 +3,8 @@
 
 from __future__ import annotations
 
-import copy
 import json
+from dataclasses import replace
 
 import pytest
 from test_shard_support import labelled_episodes, written_shards  # noqa: F401 (fixtures)
@@ -55,19 +55,23 @@ def test_cli_writes_small_shards_and_calls_the_tokenizer_hook(
 def test_bounds_cover_and_command(written_shards, tmp_path):
     out, _ = written_shards
     data, _ = load_stats(out)
-    train_only = {k: v for k, v in data.items() if k != "val_action"}
+    assert data.val_action is not None
+    train_only = replace(data, val_action=None)
     assert bounds_cover(train_only, train_only) == []
     # the shards' own training limits need not cover their validation split; the check says so
     val_over = bounds_cover(train_only, data)
     assert val_over and all(p.field.startswith("val_action.") for p in val_over)
-    covering = copy.deepcopy(data)
-    for k, pick in (("min", min), ("max", max)):
-        covering["action"][k] = list(map(pick, data["action"][k], data["val_action"][k]))
+    limits = {
+        k: tuple(map(pick, getattr(data.action, k), getattr(data.val_action, k)))
+        for k, pick in (("min", min), ("max", max))
+    }
+    covering = replace(data, action=replace(data.action, **limits))
     assert bounds_cover(covering, data) == []
-    trained = copy.deepcopy(covering)
-    trained["action"]["max"][0] = data["action"]["max"][0] - 0.01  # right x
-    trained["action"]["min"][19] = data["action"]["min"][19] + 0.005  # left gripper
-    trained["action"]["max"][4] = -5.0  # a rotation dim: not normalised, not compared
+    lo, hi = list(covering.action.min), list(covering.action.max)
+    hi[0] = data.action.max[0] - 0.01  # right x
+    lo[19] = data.action.min[19] + 0.005  # left gripper
+    hi[4] = -5.0  # a rotation dim: not normalised, not compared
+    trained = replace(covering, action=replace(covering.action, min=tuple(lo), max=tuple(hi)))
     problems = bounds_cover(trained, data)
     assert {(p.where, p.field) for p in problems} >= {
         ("dim 0 (right.pos.x)", "action.max"),
@@ -77,14 +81,16 @@ def test_bounds_cover_and_command(written_shards, tmp_path):
 
     ckpt = tmp_path / "tok"
     ckpt.mkdir()
-    (ckpt / "config.json").write_text(json.dumps({"stats": covering, "depths": [6, 2, 1]}))
+    (ckpt / "config.json").write_text(
+        json.dumps({"stats": covering.to_json(), "depths": [6, 2, 1]})
+    )
     r = runner.invoke(cli.app, ["bounds", str(ckpt), str(out)])
     assert r.exit_code == 0 and "covered" in r.output, r.output
-    (ckpt / "config.json").write_text(json.dumps({"stats": trained}))
+    (ckpt / "config.json").write_text(json.dumps({"stats": trained.to_json()}))
     r = runner.invoke(cli.app, ["bounds", str(ckpt), str(out)])
     assert r.exit_code == 1 and "right.pos.x" in r.output and "left.gripper" in r.output
     plain = tmp_path / "stats.json"
-    plain.write_text(json.dumps(covering))
+    plain.write_text(json.dumps(covering.to_json()))
     assert runner.invoke(cli.app, ["bounds", str(plain), str(out)]).exit_code == 0
     r = runner.invoke(cli.app, ["bounds", str(tmp_path / "none.json"), str(out)])
     assert r.exit_code == 2 and "none.json" in r.output

@@ -10,13 +10,14 @@ import torch
 from test_tokenizer_helpers import synthetic_chunks, tiny_config, write_shards
 from typer.testing import CliRunner
 
+from schemas.stats import StatsDocument
 from tokenizer import ConfigMismatchError, TokenError, Tokenizer, from_vlm_ids, to_vlm_ids
 from tokenizer.checkpoint import CheckpointError, checkpoint_sha256, load_model
 from tokenizer.config import ModelConfig, QuantizerConfig, TrainConfig
 from tokenizer.metrics import chunk_errors
 from tokenizer.model import ActionRVQ, token_layout
 from tokenizer.quantizer import VectorQuantizer, l2norm
-from tokenizer.sources import ChunkSet, load_episodes, stats_document
+from tokenizer.sources import ChunkSet, load_episodes
 from tokenizer.train import train
 
 torch.set_num_threads(1)  # the CI machine is small and shared; one thread avoids thrashing
@@ -24,7 +25,7 @@ torch.set_num_threads(1)  # the CI machine is small and shared; one thread avoid
 
 def _chunkset(chunks: np.ndarray) -> ChunkSet:
     return ChunkSet(
-        chunks, np.zeros(len(chunks), int), ["ep"], stats_document(chunks, ["ep"]), ["ep"]
+        chunks, np.zeros(len(chunks), int), ["ep"], StatsDocument.of_chunks(chunks, ["ep"]), ["ep"]
     )
 
 
@@ -255,7 +256,7 @@ def test_episodes_source(sim_episodes):
     data = load_episodes(episodes_dir, val_fraction=0.34)
     assert data.chunks.shape[1:] == (24, 20) and data.chunks.dtype == np.float32
     assert len(data.episode_ids) >= 2 and len(data.val_episodes) >= 1
-    assert set(data.stats["episodes"]) == set(data.train_episodes)
+    assert set(data.stats.episodes) == set(data.train_episodes)
     acc = data.account
     assert acc["chunks"] == len(data.chunks)
     dropped = acc.get("chunk_past_end", 0) + acc.get("invalid_pose_or_width", 0)

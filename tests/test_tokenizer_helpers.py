@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 from pathlib import Path
@@ -12,9 +13,19 @@ from scipy.spatial.transform import Rotation
 
 from schemas.actions import GRIPPER_DIMS, POS_DIMS, ROT_DIMS, action_chunks
 from schemas.poses import make_T
+from schemas.shard_manifest import (
+    ActionInfo,
+    EpisodeEntry,
+    ImageInfo,
+    Manifest,
+    ShardEntry,
+    Software,
+    SplitInfo,
+    write_manifest,
+)
 from schemas.shard_tar import ShardTarWriter
+from schemas.stats import StatsDocument
 from tokenizer.config import GroupConfig, ModelConfig, QuantizerConfig
-from tokenizer.sources import stats_document
 
 
 def smooth_track(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -91,22 +102,50 @@ def write_shards(root: Path, episodes: dict[str, np.ndarray], per_shard: int = 4
                     }
                 )
             w.close()
-        shards.append({"name": name, "samples": len(samples[s : s + per_shard])})
+        data = (root / name).read_bytes()
+        shards.append(
+            ShardEntry(
+                name=name,
+                samples=len(samples[s : s + per_shard]),
+                bytes=len(data),
+                sha256="sha256:" + hashlib.sha256(data).hexdigest(),
+                split="train",
+            )
+        )
     eps = sorted(episodes)
     train_eps = eps[:-1] if len(eps) > 1 else eps
-    stats = stats_document(np.concatenate([episodes[e] for e in train_eps]), train_eps)
-    (root / "stats.json").write_text(json.dumps(stats))
-    manifest = {
-        "schema_version": "1.0",
-        "software": {"name": "umi-pipeline", "version": "test"},
-        "created_at_utc": "2025-01-01T00:00:00Z",
-        "num_samples": len(samples),
-        "shards": shards,
-        "episodes": [{"episode": e, "split": "train" if e in train_eps else "val"} for e in eps],
-        "dropped": {},
-        "image": {"shape": [384, 768, 3], "side_order": ["left", "right"], "jpeg_quality": 90},
-        "action": {"shape": [24, 20], "fps": 30, "relative": True},
-        "tokenizer": None,
-    }
-    (root / "manifest.json").write_text(json.dumps(manifest))
+    val_eps = [e for e in eps if e not in train_eps]
+    stats = StatsDocument.of_chunks(np.concatenate([episodes[e] for e in train_eps]), train_eps)
+    (root / "stats.json").write_text(json.dumps(stats.to_json()))
+    # All shards sit at the top (unlike `umi shard`'s val/): the manifest's split is what counts.
+    n = {e: len(episodes[e]) for e in eps}
+    manifest = Manifest(
+        software=Software(version="test"),
+        created_at_utc="2025-01-01T00:00:00Z",
+        num_samples=len(samples),
+        shards=tuple(shards),
+        splits={
+            "train": SplitInfo(".", tuple(train_eps), len(shards), sum(n[e] for e in train_eps)),
+            "val": SplitInfo("val", tuple(val_eps), 0, sum(n[e] for e in val_eps)),
+        },
+        episodes=tuple(
+            EpisodeEntry(
+                episode=e,
+                session="sess-1",
+                file=f"{e}.mcap",
+                sha256="sha256:" + "0" * 64,
+                labels_sha256=None,
+                frames=n[e] + 24,
+                samples=n[e],
+                arms=("right", "left"),
+                split="train" if e in train_eps else "val",
+                dropped={"chunk_past_end": 24},
+            )
+            for e in eps
+        ),
+        dropped={"chunk_past_end": 24 * len(eps)},
+        image=ImageInfo(shape=(384, 768, 3), side_order=("left", "right"), jpeg_quality=90),
+        action=ActionInfo(shape=(24, 20), fps=30, relative=True),
+    )
+    write_manifest(root / "manifest.json", manifest)
     return root

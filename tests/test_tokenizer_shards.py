@@ -59,7 +59,7 @@ def test_load_shards_reads_actions_and_split(setup):
     assert data.chunks.shape == (90, 24, 20)
     assert data.train_episodes == ["ep-a"] and data.val_episodes == ["ep-b"]
     assert len(data.val) == 30
-    assert data.stats["episodes"] == ["ep-a"]
+    assert data.stats.episodes == ("ep-a",)
 
 
 def test_encode_shards_adds_tokens_and_updates_manifest(setup, tmp_path):

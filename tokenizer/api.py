@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from schemas.actions import normalizer_scale_offset
-from tokenizer.checkpoint import checkpoint_sha256, load_model
+from schemas.stats import StatsDocument
+from tokenizer.checkpoint import checkpoint_sha256, config_stats, load_model
 from tokenizer.config import ModelConfig
 from tokenizer.geometry import orthonormalize_rot6d
 from tokenizer.model import ActionRVQ
@@ -42,7 +43,7 @@ class Tokenizer:
     def __init__(
         self,
         model: ActionRVQ,
-        stats: dict,
+        stats: StatsDocument,
         checkpoint_id: str | None = None,
         device: str = "cpu",
         batch_size: int = 8192,
@@ -53,7 +54,7 @@ class Tokenizer:
         self.checkpoint_id = checkpoint_id
         self.device = device
         self.batch_size = batch_size
-        scale, offset = normalizer_scale_offset(stats["action"])
+        scale, offset = normalizer_scale_offset(stats.action.to_json())
         self._scale = torch.tensor(scale, dtype=torch.float32, device=device)
         self._offset = torch.tensor(offset, dtype=torch.float32, device=device)
         self._rot_pairs = [
@@ -68,7 +69,8 @@ class Tokenizer:
         cls, ckpt_dir: str | Path, device: str = "cpu", expected: ModelConfig | None = None
     ) -> Tokenizer:
         model, doc = load_model(ckpt_dir, expected=expected, device=device)
-        return cls(model, doc["stats"], checkpoint_sha256(ckpt_dir), device=device)
+        stats = config_stats(ckpt_dir, doc)
+        return cls(model, stats, checkpoint_sha256(ckpt_dir), device=device)
 
     @property
     def num_tokens(self) -> int:

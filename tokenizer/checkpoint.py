@@ -8,6 +8,8 @@ CKPT/
   config.json            {"format", "format_version", "model": ModelConfig, "train": TrainConfig,
                           "progress": {"step", "total_steps", "done"}, "optimizer_param_groups",
                           "stats": the stats.json document the tokenizer was trained with,
+                          "held_out_episodes": the episode ids kept out of training (for a
+                          shard folder, its validation split; absent in older checkpoints),
                           "files": {name: "sha256:<hex>"}, "token_layout", "metrics"}
 ```
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -29,6 +32,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from schemas.atomic import write_bytes_atomic, write_text_atomic
+from schemas.stats import StatsDocument, StatsError
 from tokenizer.config import (
     ConfigMismatchError,
     ModelConfig,
@@ -46,6 +50,7 @@ __all__ = [
     "FORMAT",
     "save_checkpoint",
     "read_config",
+    "config_stats",
     "load_model",
     "load_optimizer",
     "checkpoint_sha256",
@@ -87,12 +92,14 @@ def _optimizer_tensors(opt: torch.optim.Optimizer) -> tuple[dict, list]:
 def save_checkpoint(
     ckpt_dir: str | Path,
     model: ActionRVQ,
-    stats: dict,
+    stats: StatsDocument,
     progress: dict,
     train_cfg: object | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     metrics: dict | None = None,
+    held_out_episodes: Sequence[str] | None = None,
 ) -> Path:
+    """Write the checkpoint (module docstring); ``held_out_episodes`` are recorded sorted."""
     ckpt_dir = Path(ckpt_dir)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     files = {}
@@ -112,13 +119,15 @@ def save_checkpoint(
         "train": config_to_dict(train_cfg) if train_cfg is not None else None,
         "progress": progress,
         "optimizer_param_groups": groups,
-        "stats": stats,
+        "stats": stats.to_json(),
         "files": files,
         "num_tokens": model.cfg.num_tokens,
         "codebook_size": model.cfg.quantizer.codebook_size,
         "token_layout": token_layout(model.cfg),
         "metrics": metrics or {},
     }
+    if held_out_episodes is not None:
+        doc["held_out_episodes"] = sorted(held_out_episodes)
     write_text_atomic(ckpt_dir / CONFIG_FILE, json.dumps(doc, indent=2) + "\n")
     return ckpt_dir
 
@@ -149,6 +158,15 @@ def read_config(ckpt_dir: str | Path) -> dict:
         if key not in doc:
             raise CheckpointError(f"{path}: missing field '{key}'")
     return doc
+
+
+def config_stats(ckpt_dir: str | Path, doc: dict) -> StatsDocument:
+    """The stats a checkpoint was trained with (its config.json ``doc``), checked."""
+    path = Path(ckpt_dir) / CONFIG_FILE
+    try:
+        return StatsDocument.from_json(doc["stats"], path)
+    except StatsError as exc:
+        raise CheckpointError(f"{exc} (in field 'stats')") from None
 
 
 def _read_verified(ckpt_dir: Path, name: str, doc: dict) -> bytes:

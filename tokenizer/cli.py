@@ -148,6 +148,11 @@ def train(
         console.print(f"resumed from step {result.resumed_from}")
     acc = ", ".join(f"{k} {v}" for k, v in result.account.items())
     console.print(f"data: {acc}", highlight=False)
+    console.print(
+        f"held out ({result.split_from}): {len(result.held_out_episodes)} episode(s), "
+        f"listed in {out_dir / 'config.json'} (held_out_episodes)",
+        highlight=False,
+    )
     if result.val:
         out.print(_eval_table(result.val, f"round trip on {result.val['split']} chunks"))
         out.print(f"levels (utilisation/perplexity): {_levels_line(result.val)}")

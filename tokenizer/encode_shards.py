@@ -7,9 +7,10 @@ any old ``action_token.npy``, and write each sample's members followed by its to
 fixed member order and headers: mtime 0, uid/gid 0, empty uname/gname, mode 0644), then rename
 it over the shard. The same shard and checkpoint give byte-identical output.
 
-After each shard, ``manifest.json`` is rewritten atomically: that shard's ``bytes`` and ``sha256``
-(``sha256:<hex>``) and ``tokenizer_checkpoint_sha256`` (which checkpoint tokenized it); at the end,
-``tokenizer`` = ``{"name", "checkpoint_sha256", "num_tokens", "codebook_size"}``. Re-running with
+After each shard, ``manifest.json`` (``schemas.shard_manifest.Manifest``) is rewritten
+atomically: that shard's ``bytes`` and ``sha256`` (``sha256:<hex>``) and
+``tokenizer_checkpoint_sha256`` (which checkpoint tokenized it); at the end, ``tokenizer`` =
+``{"name", "checkpoint_sha256", "num_tokens", "codebook_size"}``. Re-running with
 the same checkpoint skips shards that record it and still match their manifest hash; a shard
 tokenized by another checkpoint is rewritten.
 
@@ -24,29 +25,37 @@ mean against 0.59 mm held-out).
 from __future__ import annotations
 
 import io
-import json
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from schemas.atomic import write_text_atomic
 from schemas.hashing import sha256_file
 from schemas.shard_format import (
     ACTION_DTYPE,
     ACTION_EXT,
     ACTION_SHAPE,
     ACTION_TOKEN_EXT,
-    MANIFEST_FILE,
     SHARD_TMP_SUFFIX,
+)
+from schemas.shard_manifest import (
+    MANIFEST_FILE,
+    Manifest,
+    ManifestError,
+    RoundTrip,
+    ShardEntry,
+    TokenizerInfo,
+    read_manifest,
+    split_of_shard,
+    write_manifest,
 )
 from schemas.shard_tar import ShardTarWriter, iter_samples
 from tokenizer.api import Tokenizer
 from tokenizer.checkpoint import read_config
 from tokenizer.metrics import chunk_errors
-from tokenizer.sources import SourceError, find_shards, read_json_object
+from tokenizer.sources import SourceError, find_shards
 
 __all__ = ["EncodeReport", "encode_shards", "rewrite_shard"]
 
@@ -122,18 +131,20 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
     return errors
 
 
-def _read_manifest(path: Path) -> dict:
-    doc = read_json_object(path, "manifest.json (is this a shard folder?)")
-    if not isinstance(doc.get("shards"), list):
-        raise SourceError(f"{path}: field 'shards' must be a list")
-    return doc
+def _read_manifest(path: Path) -> Manifest:
+    if not path.is_file():
+        raise SourceError(f"{path}: no {MANIFEST_FILE} (is this a shard folder?)")
+    try:
+        return read_manifest(path)
+    except ManifestError as exc:
+        raise SourceError(str(exc)) from None
 
 
-def _check_round_trip(report: EncodeReport, rel: str, entry: dict) -> None:
-    rt = entry.get("round_trip_pos_mm")
-    if not isinstance(rt, dict):
+def _check_round_trip(report: EncodeReport, rel: str, entry: ShardEntry) -> None:
+    rt = entry.round_trip_pos_mm
+    if rt is None:
         return
-    p95 = float(rt["p95"])
+    p95 = float(rt.p95)
     report.worst_pos_mm_p95 = max(p95, report.worst_pos_mm_p95 or 0.0)
     limit = report.heldout_pos_mm_p95
     if limit is not None and p95 > UNLIKE_TRAINING_FACTOR * limit:
@@ -152,14 +163,12 @@ def encode_shards(
     manifest_path = shards_dir / MANIFEST_FILE
     manifest = _read_manifest(manifest_path)
     tok = Tokenizer.load(ckpt_dir, device=device)
-    ck = tok.checkpoint_id
+    ck = tok.checkpoint_id or ""  # Tokenizer.load always sets it
     shards = find_shards(shards_dir)
     if not shards:
         raise SourceError(f"{shards_dir}: no shard-*.tar files")
-    entries = {}
-    for e in manifest["shards"]:
-        if isinstance(e, dict) and "name" in e:
-            entries[str(e["name"])] = e
+    # Name -> entry, in the manifest's order; a shard it does not list is added at the end.
+    entries = {e.name: e for e in manifest.shards}
     report = EncodeReport(shards=len(shards), checkpoint_sha256=ck)
     val = read_config(ckpt_dir).get("metrics", {}).get("val") or {}
     if val.get("prefixes"):
@@ -167,42 +176,52 @@ def encode_shards(
     for i, path in enumerate(shards):
         rel = path.relative_to(shards_dir).as_posix()
         entry = entries.get(rel)
-        if entry is None:
-            entry = {"name": rel}
-            manifest["shards"].append(entry)
-            entries[rel] = entry
         if progress:
             progress("tokenize", i, len(shards))
-        if entry.get("tokenizer_checkpoint_sha256") == ck and entry.get("sha256") == sha256_file(
-            path
+        if (
+            entry is not None
+            and entry.tokenizer_checkpoint_sha256 == ck
+            and entry.sha256 == sha256_file(path)
         ):
             report.skipped.append(rel)
-            report.samples += int(entry.get("samples", 0))
+            report.samples += entry.samples
             _check_round_trip(report, rel, entry)
             continue
         errors = rewrite_shard(path, tok)
         n = len(errors)
-        entry["samples"] = n
-        entry["bytes"] = path.stat().st_size
-        entry["sha256"] = sha256_file(path)
-        entry["tokenizer_checkpoint_sha256"] = ck
-        if n:
-            entry["round_trip_pos_mm"] = {
-                "mean": float(errors.mean()),
-                "p95": float(np.percentile(errors, 95)),
-                "max": float(errors.max()),
-            }
+        entry = ShardEntry(
+            name=rel,
+            samples=n,
+            bytes=path.stat().st_size,
+            sha256=sha256_file(path),
+            split=entry.split if entry is not None else split_of_shard(rel),
+            tokenizer_checkpoint_sha256=ck,
+            round_trip_pos_mm=(
+                RoundTrip(
+                    mean=float(errors.mean()),
+                    p95=float(np.percentile(errors, 95)),
+                    max=float(errors.max()),
+                )
+                if n
+                else (entry.round_trip_pos_mm if entry is not None else None)
+            ),
+        )
+        entries[rel] = entry
         _check_round_trip(report, rel, entry)
         report.samples += n
         report.written.append(rel)
-        write_text_atomic(manifest_path, json.dumps(manifest, indent=2) + "\n")
-    manifest["tokenizer"] = {
-        "name": name or ckpt_dir.resolve().name,
-        "checkpoint_sha256": ck,
-        "num_tokens": tok.num_tokens,
-        "codebook_size": tok.codebook_size,
-    }
-    write_text_atomic(manifest_path, json.dumps(manifest, indent=2) + "\n")
+        manifest = replace(manifest, shards=tuple(entries.values()))
+        write_manifest(manifest_path, manifest)
+    manifest = replace(
+        manifest,
+        tokenizer=TokenizerInfo(
+            name=name or ckpt_dir.resolve().name,
+            checkpoint_sha256=ck,
+            num_tokens=tok.num_tokens,
+            codebook_size=tok.codebook_size,
+        ),
+    )
+    write_manifest(manifest_path, manifest)
     if progress:
         progress("tokenize", len(shards), len(shards))
     return report

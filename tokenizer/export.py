@@ -17,7 +17,7 @@ import json
 from pathlib import Path
 
 from schemas.atomic import write_text_atomic
-from tokenizer.checkpoint import checkpoint_sha256, load_model, save_checkpoint
+from tokenizer.checkpoint import checkpoint_sha256, config_stats, load_model, save_checkpoint
 
 __all__ = ["export_checkpoint"]
 
@@ -65,7 +65,14 @@ def export_checkpoint(ckpt_dir: str | Path, out_dir: str | Path) -> Path:
     ckpt_dir, out_dir = Path(ckpt_dir), Path(out_dir)
     model, doc = load_model(ckpt_dir)
     progress = dict(doc.get("progress") or {})
-    save_checkpoint(out_dir, model, doc["stats"], progress, metrics=doc.get("metrics"))
+    save_checkpoint(
+        out_dir,
+        model,
+        config_stats(ckpt_dir, doc),
+        progress,
+        metrics=doc.get("metrics"),
+        held_out_episodes=doc.get("held_out_episodes"),
+    )
     ck = checkpoint_sha256(out_dir)
     if ck != checkpoint_sha256(ckpt_dir):
         raise RuntimeError(f"{out_dir}: exported checkpoint id differs from {ckpt_dir}")

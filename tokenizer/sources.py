@@ -7,15 +7,18 @@ an account of what was read and dropped.
 - Shards (``schemas/shard_format_v1.md``): only the ``{key}.action.npy`` and ``{key}.meta.json``
   members are read (``np.load(allow_pickle=False)``, ``json.loads``; images are skipped), from every
   ``shard-*.tar`` in the folder and in its split subfolders. ``stats.json`` of the folder is the
-  normaliser; the manifest's ``episodes[].split`` says which episodes are training data.
+  normaliser. The split is the shards' own, never computed again: ``manifest.json``'s ``splits``
+  (``schemas.shard_manifest``) when there is one (an episode with samples that it does not list is
+  an error), else the folders (``val/`` holds the held-out episodes).
 - Episodes: ``schemas.episode_read.read_episode`` then ``schemas.actions.action_chunks`` for every
-  frame whose whole chunk (frames t..t+24) has valid poses and widths on every arm; stats come from
-  the training episodes with ``schemas.actions.compute_action_stats``.
+  frame whose whole chunk (frames t..t+24) has valid poses and widths on every arm; the split is
+  ``schemas.split.assign_split`` (the rule ``umi shard`` uses, so the same episodes, fraction and
+  seed hold out the same episodes) and stats come from the training episodes
+  (``schemas.stats.StatsDocument.of_chunks``).
 """
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import tarfile
@@ -25,36 +28,27 @@ from pathlib import Path
 
 import numpy as np
 
-from schemas.actions import CHUNK_STEPS, action_chunks, compute_action_stats
+from schemas.actions import CHUNK_STEPS, action_chunks
 from schemas.episode_read import read_episode
 from schemas.shard_format import (
     ACTION_DTYPE,
     ACTION_EXT,
     ACTION_SHAPE,
-    MANIFEST_FILE,
     META_EXT,
     SHARD_GLOB,
-    STATS_FILE,
-    STATS_REQUIRED_KEYS,
 )
+from schemas.shard_manifest import MANIFEST_FILE, ManifestError, read_manifest
+from schemas.split import TRAIN, assign_split
+from schemas.stats import STATS_FILE, StatsDocument, StatsError, read_stats
 
 __all__ = [
     "SourceError",
     "ChunkSet",
     "find_shards",
-    "stats_document",
     "load_shards",
     "load_episodes",
     "load_source",
-    "split_episodes",
 ]
-
-NORMALIZATION = {
-    "position": "minmax",
-    "gripper": "minmax",
-    "rotation": "identity",
-    "range": [-1, 1],
-}
 
 
 class SourceError(ValueError):
@@ -65,15 +59,18 @@ class SourceError(ValueError):
 class ChunkSet:
     chunks: np.ndarray  # (N, 24, 20) float32, raw
     episode: np.ndarray  # (N,) int index into episode_ids
-    episode_ids: list[str]
-    stats: dict  # a stats.json document (its "action" object is what normalize() takes)
+    episode_ids: list[str]  # the episodes that have chunks
+    stats: StatsDocument  # its ``action`` is what normalize() takes
     train_episodes: list[str]  # the split the stats come from
+    # Held out: the validation split, also its episodes without chunks (what a checkpoint records).
     val_episodes: list[str] = field(default_factory=list)
     account: dict = field(default_factory=dict)
+    split_from: str = ""  # where the split came from, for the report
 
     def select(self, episodes: list[str]) -> np.ndarray:
-        """Chunks of the episodes listed."""
-        keep = np.isin(self.episode, [self.episode_ids.index(e) for e in episodes])
+        """Chunks of the episodes listed (an episode without chunks adds none)."""
+        wanted = set(episodes)
+        keep = np.isin(self.episode, [i for i, e in enumerate(self.episode_ids) if e in wanted])
         return self.chunks[keep]
 
     @property
@@ -85,31 +82,6 @@ class ChunkSet:
         return self.select(self.val_episodes)
 
 
-def stats_document(chunks: np.ndarray, episodes: list[str]) -> dict:
-    """A stats.json document (``schemas/shard_format_v1.md``) of raw chunks."""
-    return {
-        "schema_version": "1.0",
-        "action": compute_action_stats(chunks),
-        "normalization": dict(NORMALIZATION),
-        "episodes": sorted(episodes),
-    }
-
-
-def split_episodes(episode_ids: list[str], val_fraction: float) -> tuple[list[str], list[str]]:
-    """Deterministic episode split: the ``val_fraction`` with the lowest id hashes are held out.
-
-    At least one episode stays in training; with two or more, at least one is held out when
-    ``val_fraction > 0``.
-    """
-    ids = sorted(set(episode_ids))
-    n_val = 0
-    if val_fraction > 0 and len(ids) >= 2:
-        n_val = min(len(ids) - 1, max(1, round(val_fraction * len(ids))))
-    by_hash = sorted(ids, key=lambda e: hashlib.sha256(e.encode()).hexdigest())
-    val = sorted(by_hash[:n_val])
-    return [e for e in ids if e not in val], val
-
-
 def find_shards(shards_dir: Path) -> list[Path]:
     """``shard-*.tar`` in ``shards_dir`` and in its immediate subfolders (splits), sorted."""
     shards_dir = Path(shards_dir)
@@ -117,33 +89,6 @@ def find_shards(shards_dir: Path) -> list[Path]:
     for sub in sorted(p for p in shards_dir.iterdir() if p.is_dir()):
         found += sorted(sub.glob(SHARD_GLOB))
     return found
-
-
-def read_json_object(path: Path, what: str) -> dict:
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SourceError(f"{path}: no {what}") from None
-    except json.JSONDecodeError as exc:
-        raise SourceError(f"{path}: line {exc.lineno}: not valid JSON: {exc.msg}") from None
-    if not isinstance(doc, dict):
-        raise SourceError(f"{path}: expected a JSON object")
-    return doc
-
-
-def _check_stats(doc: dict, path: Path) -> None:
-    missing = [k for k in STATS_REQUIRED_KEYS if k not in doc]
-    action = doc.get("action")
-    if not missing and isinstance(action, dict):
-        missing = [f"action.{k}" for k in ("min", "max") if k not in action]
-    if missing:
-        raise SourceError(f"{path}: stats.json lacks {', '.join(missing)}")
-    for k in ("min", "max"):
-        v = np.asarray(action[k], dtype=np.float64)
-        if v.shape != (ACTION_SHAPE[1],) or not np.isfinite(v).all():
-            raise SourceError(
-                f"{path}: field 'action.{k}' must be {ACTION_SHAPE[1]} finite numbers"
-            )
 
 
 def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
@@ -193,36 +138,68 @@ def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
     return chunks, episodes, account
 
 
+def _folder_split(shards_dir: Path, shard: Path) -> str:
+    """The split a shard's folder holds: the top folder is training, ``val/`` validation."""
+    return TRAIN if shard.parent == shards_dir else shard.parent.name
+
+
+def _shards_split(shards_dir: Path, found: dict[str, set[str]]) -> tuple[list[str], list[str], str]:
+    """(train, held out, where from): the manifest's split, else the folders'.
+
+    ``found``: episode -> the splits (by folder) its samples were found in.
+    """
+    manifest_path = shards_dir / MANIFEST_FILE
+    if manifest_path.exists():
+        try:
+            split = read_manifest(manifest_path).episode_split
+        except ManifestError as exc:
+            raise SourceError(str(exc)) from None
+        unlisted = sorted(set(found) - set(split.train) - set(split.val))
+        if unlisted:
+            raise SourceError(
+                f"{manifest_path}: field 'splits': episode {unlisted[0]!r} has samples in the "
+                "shards but is in no split"
+            )
+        return sorted(split.train), sorted(split.val), MANIFEST_FILE
+    for e, where in sorted(found.items()):
+        if len(where) > 1:
+            raise SourceError(
+                f"{shards_dir}: episode {e!r} has samples in several split folders "
+                f"({', '.join(sorted(where))}) and there is no {MANIFEST_FILE} to say which"
+            )
+    train = sorted(e for e, w in found.items() if w == {TRAIN})
+    return train, sorted(set(found) - set(train)), "shard folders"
+
+
 def load_shards(shards_dir: str | Path) -> ChunkSet:
-    """Every action chunk of a shard folder; train/val split from the manifest when it has one."""
+    """Every action chunk of a shard folder, split as the shards are (module docstring)."""
     shards_dir = Path(shards_dir)
     shards = find_shards(shards_dir)
     if not shards:
         raise SourceError(f"{shards_dir}: no {SHARD_GLOB} files")
     stats_path = shards_dir / STATS_FILE
-    stats = read_json_object(stats_path, f"{STATS_FILE} (needed to normalise the actions)")
-    _check_stats(stats, stats_path)
+    if not stats_path.is_file():
+        raise SourceError(f"{stats_path}: no {STATS_FILE} (needed to normalise the actions)")
+    try:
+        stats = read_stats(stats_path)
+    except StatsError as exc:
+        raise SourceError(str(exc)) from None
     chunks: list[np.ndarray] = []
     episodes: list[str] = []
+    found: dict[str, set[str]] = {}
     account: Counter = Counter()
     for shard in shards:
         c, e, a = _read_shard(shard)
         chunks += c
         episodes += e
         account += a
+        for ep in e:
+            found.setdefault(ep, set()).add(_folder_split(shards_dir, shard))
     if not chunks:
         raise SourceError(f"{shards_dir}: the shards hold no {ACTION_EXT} members")
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
-    split: dict[str, str] = {}
-    manifest_path = shards_dir / MANIFEST_FILE
-    if manifest_path.exists():
-        manifest = read_json_object(manifest_path, MANIFEST_FILE)
-        for ep in manifest.get("episodes") or []:
-            if isinstance(ep, dict) and "episode" in ep:
-                split[str(ep["episode"])] = str(ep.get("split", "train"))
-    train = [e for e in ids if split.get(e, "train") == "train"]
-    val = [e for e in ids if split.get(e, "train") != "train"]
+    train, val, split_from = _shards_split(shards_dir, found)
     return ChunkSet(
         chunks=np.stack(chunks).astype(np.float32),
         episode=np.array([index[e] for e in episodes], dtype=np.int64),
@@ -231,6 +208,7 @@ def load_shards(shards_dir: str | Path) -> ChunkSet:
         train_episodes=train,
         val_episodes=val,
         account={"source": "shards", "shards": len(shards), **dict(account)},
+        split_from=split_from,
     )
 
 
@@ -269,8 +247,11 @@ def episode_chunks(path: str | Path) -> tuple[np.ndarray, str, Counter]:
     return chunks, ep.episode_id, account
 
 
-def load_episodes(path: str | Path, val_fraction: float = 0.1) -> ChunkSet:
-    """Chunks of every episode under ``path`` (a ``.mcap`` file or a folder searched recursively)."""
+def load_episodes(path: str | Path, val_fraction: float = 0.1, seed: int = 0) -> ChunkSet:
+    """Chunks of every episode under ``path`` (a ``.mcap`` file or a folder searched recursively).
+
+    Held out: ``schemas.split.assign_split(episodes, val_fraction, seed)``.
+    """
     path = Path(path)
     paths = _episode_paths(path)
     if not paths:
@@ -290,25 +271,30 @@ def load_episodes(path: str | Path, val_fraction: float = 0.1) -> ChunkSet:
         raise SourceError(f"{path}: no episode has a full valid {CHUNK_STEPS}-step chunk")
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
-    train, val = split_episodes(ids, val_fraction)
+    split = assign_split(ids, val_fraction, seed)
+    train, val = sorted(split.train), sorted(split.val)
     episode = np.array([index[e] for e in episodes], dtype=np.int64)
     keep = np.isin(episode, [index[e] for e in train])
     return ChunkSet(
         chunks=all_chunks.astype(np.float32),
         episode=episode,
         episode_ids=ids,
-        stats=stats_document(all_chunks[keep], train),
+        stats=StatsDocument.of_chunks(all_chunks[keep], train),
         train_episodes=train,
         val_episodes=val,
         account={"source": "episodes", "episodes": len(paths), **dict(account)},
+        split_from=f"assign_split(val_fraction={val_fraction}, seed={seed})",
     )
 
 
-def load_source(path: str | Path, val_fraction: float = 0.1) -> ChunkSet:
-    """A shard folder (has ``shard-*.tar``) or episodes (an ``.mcap`` file or a folder of them)."""
+def load_source(path: str | Path, val_fraction: float = 0.1, seed: int = 0) -> ChunkSet:
+    """A shard folder (has ``shard-*.tar``) or episodes (an ``.mcap`` file or a folder of them).
+
+    ``val_fraction`` and ``seed`` split episodes; shards keep their own split.
+    """
     path = Path(path)
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
     if path.is_dir() and find_shards(path):
         return load_shards(path)
-    return load_episodes(path, val_fraction)
+    return load_episodes(path, val_fraction, seed)

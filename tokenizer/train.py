@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from schemas.actions import normalize
+from schemas.stats import StatsDocument
 from tokenizer import distributed as D
 from tokenizer.api import Tokenizer
 from tokenizer.checkpoint import (
@@ -56,6 +57,9 @@ class TrainResult:
     metrics: dict = field(default_factory=dict)  # the last logged training metrics
     val: dict | None = None  # evaluate_rvq on the held-out episodes (or the training data)
     account: dict = field(default_factory=dict)
+    # Kept out of training (config.json "held_out_episodes"); a shard folder's validation split.
+    held_out_episodes: list[str] = field(default_factory=list)
+    split_from: str = ""  # where that split came from (the manifest, folders or assign_split)
 
 
 def resolve_device(name: str) -> str:
@@ -88,7 +92,9 @@ def _window_metrics(model: ActionRVQ, counts: torch.Tensor, restarts: list[int])
     }
 
 
-def _start(out_dir: Path, model_cfg: ModelConfig | None, stats: dict, resume: bool, device: str):
+def _start(
+    out_dir: Path, model_cfg: ModelConfig | None, stats: StatsDocument, resume: bool, device: str
+):
     """``(model, doc or None)``: the checkpoint's model when resuming, else a fresh one."""
     if resume and has_checkpoint(out_dir):
         doc = read_config(out_dir)
@@ -99,7 +105,7 @@ def _start(out_dir: Path, model_cfg: ModelConfig | None, stats: dict, resume: bo
                     f"{out_dir}: cannot resume, the checkpoint has another model config "
                     f"(asked != checkpoint): {'; '.join(diff)}; pick another --out or restart"
                 )
-        if config_diff(stats, doc["stats"]):
+        if config_diff(stats.to_json(), doc["stats"]):
             raise ConfigMismatchError(
                 f"{out_dir}: cannot resume, the checkpoint was trained with other stats.json "
                 "(different data); pick another --out or restart"
@@ -121,7 +127,11 @@ def train(
     """Train (or resume) a tokenizer on ``source`` into the checkpoint folder ``out_dir``."""
     tcfg = train_cfg or TrainConfig()
     out_dir = Path(out_dir)
-    data = source if isinstance(source, ChunkSet) else load_source(source, tcfg.val_fraction)
+    data = (
+        source
+        if isinstance(source, ChunkSet)
+        else load_source(source, tcfg.val_fraction, tcfg.seed)
+    )
     distributed, device = D.setup(resolve_device(tcfg.device))
     rank = D.rank()
     if tcfg.threads > 0:
@@ -129,7 +139,7 @@ def train(
     torch.manual_seed(tcfg.seed)
     model, doc = _start(out_dir, model_cfg, data.stats, resume, device)
     cfg = model.cfg
-    train_np = normalize(data.train, data.stats["action"])
+    train_np = normalize(data.train, data.stats.action.to_json())
     if len(train_np) == 0:
         raise ValueError("no training chunks (every episode is in the validation split)")
     x_all = torch.from_numpy(train_np).to(device)
@@ -181,6 +191,7 @@ def train(
             tcfg,
             opt,
             metrics={"train": metrics, **({"val": val} if val else {})},
+            held_out_episodes=data.val_episodes,
         )
 
     t0 = time.perf_counter()
@@ -227,4 +238,13 @@ def train(
     steps_done = max(start, tcfg.steps)
     save(steps_done, True, val)
     D.cleanup()
-    return TrainResult(out_dir, steps_done, start, metrics, val, data.account)
+    return TrainResult(
+        out_dir,
+        steps_done,
+        start,
+        metrics,
+        val,
+        data.account,
+        held_out_episodes=sorted(data.val_episodes),
+        split_from=data.split_from,
+    )

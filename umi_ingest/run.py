@@ -20,18 +20,10 @@ from pathlib import Path
 from schemas import catalog
 from schemas.atomic import write_text_atomic
 from schemas.mcap_format import read_episode_info
+from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.privacy import scrub_collector
 from umi_ingest.session import IngestOptions, ingest_session
-
-
-def software_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("umi-pipeline")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 @dataclass

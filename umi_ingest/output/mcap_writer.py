@@ -23,7 +23,6 @@ Conventions, stated once:
 from __future__ import annotations
 
 import heapq
-import importlib.metadata
 import itertools
 import json
 import os
@@ -44,7 +43,7 @@ from mcap_protobuf.writer import Writer
 from scipy.spatial.transform import Rotation
 
 from schemas import mcap_format as M
-from schemas.versioning import EPISODE_MCAP
+from schemas.versioning import EPISODE_MCAP, software_version
 from umi_ingest.camera.video import nal_unit_types
 
 __all__ = ["EpisodeWriter", "LOG_LEVELS", "best_compression", "tmp_path_for"]
@@ -73,13 +72,6 @@ def best_compression() -> CompressionType:
 def tmp_path_for(path: str | os.PathLike) -> Path:
     """Where an episode is written before it is complete: ``x.mcap`` -> ``x.mcap.tmp``."""
     return Path(path).with_suffix(".mcap.tmp")
-
-
-def _software_version() -> str:
-    try:
-        return importlib.metadata.version("umi-pipeline")
-    except importlib.metadata.PackageNotFoundError:
-        return "0+unknown"
 
 
 def _stamp(msg, t_ns: int):
@@ -506,7 +498,7 @@ class EpisodeWriter:
                     clock[f"{cam['name']}.source"] = known.get("source", "calibrated")
         software = {
             "software": M.SOFTWARE_NAME,
-            "software_version": _software_version(),
+            "software_version": software_version(),
             "schema_version": EPISODE_MCAP,
             "session_schema_version": str(doc.get("schema_version", "")),
         }
