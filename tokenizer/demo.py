@@ -28,7 +28,7 @@ def demo_tokenizer(
     """
     out_dir = Path(out_dir)
     tcfg = TrainConfig(steps=steps, warmup_steps=min(50, steps // 5), checkpoint_every=0)
-    data = load_source(source, tcfg.val_fraction)
+    data = load_source(source, tcfg.val_fraction, tcfg.seed)
 
     def on_step(step: int, total: int, metrics: dict) -> None:
         if progress:
