@@ -14,7 +14,8 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from curate.catalog_query import CatalogError, Filter, filter_episodes, load_catalog, summarize
+from curate.catalog_query import Filter, filter_episodes, load_catalog, summarize
+from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, user_errors
 
 catalog_app = typer.Typer(
     help="Query the Parquet episode catalog that `umi ingest` writes.", no_args_is_help=True
@@ -22,8 +23,6 @@ catalog_app = typer.Typer(
 qc_app = typer.Typer(
     help="QC detectors over ingested episodes, and an HTML report.", no_args_is_help=True
 )
-console = Console()
-
 LIST_COLUMNS = (
     "episode_id",
     "task_id",
@@ -37,14 +36,6 @@ LIST_COLUMNS = (
 CatalogPath = Annotated[
     Path, typer.Argument(help="Catalog folder (with episodes.parquet) or the file.")
 ]
-
-
-def _load(path: Path):
-    try:
-        return load_catalog(path)
-    except CatalogError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
 
 
 def _table(rows: list[dict], columns=LIST_COLUMNS, title: str = "") -> Table:
@@ -67,7 +58,7 @@ def _table(rows: list[dict], columns=LIST_COLUMNS, title: str = "") -> Table:
 
 def print_summary(path: Path, con: Console | None = None) -> dict:
     """Print the catalog summary as rich tables (what `make demo` shows); return it."""
-    con = con or console
+    con = con or out
     s = summarize(load_catalog(path))
     con.print(
         f"[bold]{s['episodes']}[/bold] episodes from {s['sessions']} sessions, "
@@ -92,12 +83,13 @@ def print_summary(path: Path, con: Console | None = None) -> dict:
 
 
 @catalog_app.command("list")
+@user_errors
 def list_cmd(
     path: CatalogPath,
     as_json: Annotated[bool, typer.Option("--json", help="One JSON object per line.")] = False,
 ) -> None:
     """List every episode of the catalog."""
-    cat = _load(path)
+    cat = load_catalog(path)
     _emit(cat.episodes, as_json, f"{len(cat.episodes)} episodes")
 
 
@@ -106,10 +98,11 @@ def _emit(rows, as_json, title):
         for r in rows:
             typer.echo(json.dumps(r, default=str))
     else:
-        console.print(_table(rows, title=title))
+        out.print(_table(rows, title=title))
 
 
 @catalog_app.command("filter")
+@user_errors
 def filter_cmd(
     path: CatalogPath,
     min_duration: Annotated[float | None, typer.Option(help="Shortest episode kept (s).")] = None,
@@ -146,7 +139,7 @@ def filter_cmd(
     show_dropped: Annotated[bool, typer.Option(help="Also list dropped episodes and why.")] = False,
 ) -> None:
     """Keep the episodes that pass every criterion given; report how many were dropped and why."""
-    cat = _load(path)
+    cat = load_catalog(path)
     f = Filter(
         min_duration,
         max_duration,
@@ -172,25 +165,25 @@ def filter_cmd(
     if show_dropped:
         for eid, why in dropped.items():
             console.print(f"dropped {eid}: {'; '.join(why)}", highlight=False)
-    console.stderr = True
     console.print(f"{len(cat.episodes)} in = {len(kept)} kept + {len(dropped)} dropped")
-    console.stderr = False
 
 
 @catalog_app.command("summary")
+@user_errors
 def summary_cmd(
     path: CatalogPath,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
 ) -> None:
     """Hours per task family and per site, % of raw data used, drop reasons, QC flags."""
-    _load(path)
+    catalog = load_catalog(path)
     if as_json:
-        typer.echo(json.dumps(summarize(load_catalog(path)), indent=2))
+        typer.echo(json.dumps(summarize(catalog), indent=2))
     else:
         print_summary(path)
 
 
 @qc_app.command("detect")
+@user_errors
 def detect_cmd(
     episodes: Annotated[list[Path], typer.Argument(help="Episode .mcap files or catalog folders.")],
     detector: Annotated[list[str] | None, typer.Option(help="Run only these (repeatable).")] = None,
@@ -200,21 +193,17 @@ def detect_cmd(
 
     from curate.detect import detect
 
-    try:
-        with Progress(console=console, transient=True) as bar:
-            task = bar.add_task("qc detect", total=None)
-            report = detect(
-                episodes,
-                detector,
-                lambda _n, done, total: bar.update(task, completed=done, total=total),
-            )
-    except (ValueError, FileNotFoundError) as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("qc detect", total=None)
+        report = detect(
+            episodes,
+            detector,
+            lambda _n, done, total: bar.update(task, completed=done, total=total),
+        )
     n_flags = sum(len(f) for f in report.flags.values())
     for eid, flags in report.flags.items():
         for f in flags:
-            console.print(
+            out.print(
                 f"{eid} [{f.severity}] {f.detector} frames {f.frame_start}..{f.frame_end - 1}: "
                 f"{f.reason}",
                 highlight=False,
@@ -225,7 +214,7 @@ def detect_cmd(
         f"{len(report.checked) + len(report.failed)} episodes in = {len(report.checked)} "
         f"checked ({n_flags} flags) + {len(report.failed)} unreadable"
     )
-    raise typer.Exit(1 if report.failed else 0)
+    raise typer.Exit(EXIT_FAILED if report.failed else EXIT_OK)
 
 
 def write_qc_html(path: Path, out: Path) -> Path:
@@ -236,19 +225,15 @@ def write_qc_html(path: Path, out: Path) -> Path:
 
 
 @qc_app.command("report")
+@user_errors
 def report_cmd(
     path: Annotated[Path, typer.Argument(help="Catalog folder, episodes.parquet or one .mcap.")],
-    out: Annotated[Path, typer.Option("-o", "--out", help="HTML file to write.")] = Path(
+    out_file: Annotated[Path, typer.Option("-o", "--out", help="HTML file to write.")] = Path(
         "report.html"
     ),
 ) -> None:
     """Self-contained HTML: timelines, distributions and thumbnails of flagged frames."""
     if not path.exists():
-        console.print(f"[red]error:[/red] {path}: no such file or folder")
-        raise typer.Exit(2)
-    try:
-        write_qc_html(path, out)
-    except CatalogError as exc:
-        console.print(f"[red]error:[/red] {exc}")
-        raise typer.Exit(2) from None
-    console.print(f"wrote {out}")
+        fail(f"{path}: no such file or folder")
+    write_qc_html(path, out_file)
+    console.print(f"wrote {out_file}")

@@ -20,6 +20,7 @@ from curate.episode_view import EpisodeView
 from curate.flags import CATALOG_DETECTORS, EPISODE_DETECTORS, FEATURES, NEEDS_IMAGES, Flag
 from schemas import catalog
 from schemas.episode_read import EpisodeReadError
+from schemas.errors import UserError
 
 DETECTOR_NAMES = (*EPISODE_DETECTORS, *CATALOG_DETECTORS)
 
@@ -102,7 +103,7 @@ def detect(
     """Check the episodes in ``paths`` and upsert their flags into each catalog folder."""
     unknown = sorted(set(detectors or []) - set(DETECTOR_NAMES))
     if unknown:
-        raise ValueError(f"unknown detector(s) {unknown}; known: {', '.join(DETECTOR_NAMES)}")
+        raise UserError(f"unknown detector(s) {unknown}; known: {', '.join(DETECTOR_NAMES)}")
     found = find_episodes(paths)
     report = DetectReport()
     by_dir: dict[Path, list[tuple[EpisodeResult, object]]] = {}

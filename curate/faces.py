@@ -18,13 +18,18 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from schemas.errors import MissingExtra
+
 MIN_FACE_PX = 24
 GROW = 0.25
 
 
 def _cascade():
-    from skimage import data
-    from skimage.feature import Cascade
+    try:
+        from skimage import data
+        from skimage.feature import Cascade
+    except ImportError:
+        raise MissingExtra("--blur-faces", "privacy", "scikit-image") from None
 
     return Cascade(data.lbp_frontal_face_cascade_filename())
 

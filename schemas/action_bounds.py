@@ -19,6 +19,7 @@ from os import PathLike
 from pathlib import Path
 
 from schemas.actions import ACTION_DIM, GRIPPER_DIMS, NORMALIZED_DIMS, POS_DIMS
+from schemas.errors import UserError
 from schemas.problems import Problem
 
 __all__ = ["DEFAULT_TOL", "StatsError", "load_stats", "bounds_cover", "dim_name"]
@@ -29,7 +30,7 @@ STATS_FILE = "stats.json"
 CONFIG_FILE = "config.json"
 
 
-class StatsError(ValueError):
+class StatsError(UserError, ValueError):
     """A stats source that cannot be read; the message names the file."""
 
 

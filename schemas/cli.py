@@ -1,19 +1,92 @@
-"""What every stage's command line shares.
+"""What every stage's command line shares, so that all of them behave alike.
 
-``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``.
+- ``console`` (stderr: diagnostics, progress, errors) and ``out`` (stdout: results; with ``--json``
+  only machine-readable output goes there).
+- Exit codes: ``EXIT_OK`` 0 done; ``EXIT_FAILED`` 1 the run completed but some items failed or were
+  rejected; ``EXIT_USAGE`` 2 bad input or usage; ``EXIT_BUG`` 70 (sysexits' EX_SOFTWARE) an
+  unexpected exception, which is a bug and is reported with its traceback.
+- ``fail(message)``: print ``error: message`` on stderr and exit 2.
+- ``@user_errors`` on a command: a :class:`schemas.errors.UserError` (or an ``OSError``: a path that
+  cannot be read or written) becomes ``fail(str(exc))``; any other exception becomes exit 70.
+- ``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``
+  (``total`` 0: not known yet).
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import functools
+import sys
+import traceback
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from typing import NoReturn, ParamSpec, TypeVar
 
+import click
+import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from schemas.errors import UserError
+
+__all__ = [
+    "EXIT_OK",
+    "EXIT_FAILED",
+    "EXIT_USAGE",
+    "EXIT_BUG",
+    "console",
+    "out",
+    "fail",
+    "user_errors",
+    "progress_bar",
+]
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_USAGE = 2
+EXIT_BUG = 70
+
+# soft_wrap: a message and the paths in it stay on one line, whatever the terminal's width.
+console = Console(stderr=True, soft_wrap=True)
+out = Console()
+
+P = ParamSpec("P")
+R = TypeVar("R")
+
+
+def fail(message: str, code: int = EXIT_USAGE) -> NoReturn:
+    """``error: message`` on stderr, then exit ``code`` (2: bad input or usage)."""
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False)
+    raise typer.Exit(code)
+
+
+def user_errors(command: Callable[P, R]) -> Callable[P, R]:
+    """Run a command so that bad input exits 2 with one message and a bug exits 70 with a trace."""
+
+    @functools.wraps(command)
+    def run(*args: P.args, **kwargs: P.kwargs) -> R:
+        try:
+            return command(*args, **kwargs)
+        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
+            raise  # typer.Exit and usage errors: click reports them and picks the exit code
+        except UserError as exc:
+            fail(str(exc))
+        except OSError as exc:  # a path the user gave that cannot be read or written
+            fail(str(exc))
+        except Exception:
+            traceback.print_exc(file=sys.stderr)
+            console.print(
+                "[bold red]error:[/] an unexpected error (a bug, not bad input): please report "
+                "it with the traceback above",
+                highlight=False,
+            )
+            raise typer.Exit(EXIT_BUG) from None
+
+    return run
 
 
 @contextmanager
-def progress_bar(console: Console) -> Iterator:
+def progress_bar(console: Console = console) -> Iterator[Callable[[str, int, int], None]]:
     with Progress(
         TextColumn("{task.description:>14}"),
         BarColumn(),
@@ -26,7 +99,7 @@ def progress_bar(console: Console) -> Iterator:
 
         def update(name: str, done: int, total: int) -> None:
             if name not in tasks:
-                tasks[name] = bar.add_task(name, total=total)
-            bar.update(tasks[name], completed=done, total=total)
+                tasks[name] = bar.add_task(name, total=total or None)
+            bar.update(tasks[name], completed=done, total=total or None)
 
         yield update

@@ -24,6 +24,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import mcap_format as M
+from schemas.errors import UserError
 from schemas.poses import T_from_pos_quat_xyzw
 
 __all__ = [
@@ -37,7 +38,7 @@ __all__ = [
 ]
 
 
-class EpisodeReadError(ValueError):
+class EpisodeReadError(UserError, ValueError):
     """An episode file that cannot be read as format v1; the message names the file and topic."""
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from schemas.errors import UserError
+
 
 @dataclass(frozen=True)
 class Problem:
@@ -25,7 +27,7 @@ class Problem:
         return f"{self.file}: {loc}: {self.message}" if loc else f"{self.file}: {self.message}"
 
 
-class ValidationError(ValueError):
+class ValidationError(UserError, ValueError):
     """Raised with every :class:`Problem` found, so a user fixes them in one pass."""
 
     def __init__(self, problems: list[Problem]):

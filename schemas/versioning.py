@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from os import PathLike
 
+from schemas.errors import UserError
+
 # One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.0"  # one episode as MCAP
@@ -16,7 +18,7 @@ LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
 
 
-class SchemaVersionError(ValueError):
+class SchemaVersionError(UserError, ValueError):
     """An artifact's ``schema_version`` is missing, malformed or of an unsupported major version."""
 
 

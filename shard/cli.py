@@ -1,9 +1,13 @@
 """``umi shard`` and ``umi bounds``: plain functions with typer annotations, and a local ``app``.
 
-``umi/cli.py`` mounts them with ``app.command(name="shard")(shard_command)`` and
-``app.command(name="bounds")(bounds_command)``. ``--tokenizer CKPT`` calls the module-level
-:data:`TOKENIZE` hook, ``TOKENIZE(ckpt, shards_dir)``, after the shards are written (the CLI sets it
-to the tokenizer stage's shard encoder; this stage never imports the tokenizer).
+``make_shard_command(tokenize=..., face_blurrer=...)`` builds the ``umi shard`` command; ``umi/``
+passes the two stages it joins (this stage never imports the tokenizer or curate):
+
+- ``tokenize(ckpt, shards_dir)`` runs after the shards are written (``--tokenizer CKPT``) and adds
+  ``action_token.npy`` to every sample;
+- ``face_blurrer()`` returns the image transform ``(side, rgb) -> rgb`` of ``--blur-faces``.
+
+Without them, those options are refused with a clear error (this package's own ``app``).
 """
 
 from __future__ import annotations
@@ -16,16 +20,17 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from schemas.action_bounds import DEFAULT_TOL, StatsError, bounds_cover, load_stats
+from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
+from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, progress_bar, user_errors
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
 
 __all__ = [
-    "TOKENIZE",
-    "FACE_BLURRER",
+    "Tokenize",
+    "FaceBlurrer",
+    "make_shard_command",
     "shard_command",
     "bounds_command",
     "app",
@@ -33,18 +38,10 @@ __all__ = [
     "parse_bytes",
 ]
 
-# Set by the umi CLI: (tokenizer checkpoint, shards dir) -> None, adds action_token.npy members.
-TOKENIZE: Callable[[Path, Path], None] | None = None
-# Set by the umi CLI: () -> an image transform (side, rgb) -> rgb that blurs faces (curate stage).
-FACE_BLURRER: Callable[[], Callable] | None = None
-
-console = Console(stderr=True)
-out = Console()
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code)
+# (tokenizer checkpoint, shards dir) -> None: adds action_token.npy members to every shard.
+Tokenize = Callable[[Path, Path], None]
+# () -> an image transform (side, rgb uint8 (H, W, 3)) -> rgb that blurs faces.
+FaceBlurrer = Callable[[], Callable]
 
 
 def parse_split(text: str) -> float:
@@ -100,56 +97,78 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
         )
 
 
-def _face_blurrer():
-    if FACE_BLURRER is None:
-        _fail("--blur-faces: the face blurrer is not available in this installation")
-    return FACE_BLURRER()
+def make_shard_command(
+    tokenize: Tokenize | None = None, face_blurrer: FaceBlurrer | None = None
+) -> Callable[..., None]:
+    """The ``umi shard`` command; ``tokenize`` enables ``--tokenizer``, ``face_blurrer``
+    ``--blur-faces`` (see the module docstring)."""
 
-
-def shard_command(
-    episodes: Annotated[
-        list[Path],
-        typer.Argument(help="Episode .mcap files, folders of them, or episodes.parquet catalogs."),
-    ],
-    out_dir: Annotated[
-        Path, typer.Option("-o", "--out", help="Shards folder (train shards; val/ for validation).")
-    ],
-    labels: Annotated[
-        Path | None,
-        typer.Option(help="Folder of DIR/{episode_id}.labels.json (default: beside each episode)."),
-    ] = None,
-    jobs: Annotated[int, typer.Option(min=1, help="Episodes encoded in parallel.")] = 1,
-    split: Annotated[
-        str, typer.Option(help="Validation share of episodes (split by episode): val=FRACTION.")
-    ] = "val=0.05",
-    where: Annotated[
-        str | None,
-        typer.Option(
-            help="Catalog filter, e.g. 'pose_valid_fraction>=0.95,task_family=surface_interaction'"
-            " (ops >= <= > < = !=; a|b alternatives)."
-        ),
-    ] = None,
-    seed: Annotated[int, typer.Option(help="Seed of the split and the episode shuffle.")] = 0,
-    shard_samples: Annotated[int, typer.Option(min=1, help="Most samples per shard.")] = 20_000,
-    shard_bytes: Annotated[str, typer.Option(help="Most bytes per shard (1GB, 500MiB).")] = "1GB",
-    jpeg_quality: Annotated[int, typer.Option(min=1, max=100, help="JPEG quality.")] = 90,
-    tokenizer: Annotated[
-        Path | None,
-        typer.Option(help="RVQ tokenizer checkpoint: add action_token.npy to every sample."),
-    ] = None,
-    blur_faces: Annotated[
-        bool,
-        typer.Option(help="Blur faces in the camera images (offline detector) before resizing."),
-    ] = False,
-) -> None:
-    """Write RDT2-layout WebDataset shards (image.jpg, action.npy, meta.json per frame) with
-    instructions.json, stats.json and manifest.json.
-
-    One sample per labelled frame whose 24 future steps are valid for both arms; every other frame
-    is counted by reason. Same inputs and seed give byte-identical shards; an interrupted run
-    resumes where it stopped. Exits 1 when episodes failed or nothing was written, 2 on bad input.
-    """
-    try:
+    @user_errors
+    def shard_command(
+        episodes: Annotated[
+            list[Path],
+            typer.Argument(
+                help="Episode .mcap files, folders of them, or episodes.parquet catalogs."
+            ),
+        ],
+        out_dir: Annotated[
+            Path,
+            typer.Option("-o", "--out", help="Shards folder (train shards; val/ for validation)."),
+        ],
+        labels_dir: Annotated[
+            Path | None,
+            typer.Option(
+                "--labels-dir",
+                help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
+            ),
+        ] = None,
+        labels_old: Annotated[
+            Path | None, typer.Option("--labels", hidden=True, help="Old name of --labels-dir.")
+        ] = None,
+        jobs: Annotated[int, typer.Option(min=1, help="Episodes encoded in parallel.")] = 1,
+        split: Annotated[
+            str,
+            typer.Option(help="Validation share of episodes (split by episode): val=FRACTION."),
+        ] = "val=0.05",
+        where: Annotated[
+            str | None,
+            typer.Option(
+                help="Catalog filter, e.g. "
+                "'pose_valid_fraction>=0.95,task_family=surface_interaction'"
+                " (ops >= <= > < = !=; a|b alternatives)."
+            ),
+        ] = None,
+        seed: Annotated[int, typer.Option(help="Seed of the split and the episode shuffle.")] = 0,
+        shard_samples: Annotated[int, typer.Option(min=1, help="Most samples per shard.")] = 20_000,
+        shard_bytes: Annotated[
+            str, typer.Option(help="Most bytes per shard (1GB, 500MiB).")
+        ] = "1GB",
+        jpeg_quality: Annotated[int, typer.Option(min=1, max=100, help="JPEG quality.")] = 90,
+        tokenizer: Annotated[
+            Path | None,
+            typer.Option(
+                "--tokenizer",
+                metavar="CKPT",
+                help="RVQ tokenizer checkpoint: add action_token.npy to every sample.",
+            ),
+        ] = None,
+        blur_faces: Annotated[
+            bool,
+            typer.Option(
+                help="Blur faces in the camera images (offline detector) before resizing."
+            ),
+        ] = False,
+    ) -> None:
+        if labels_old is not None:
+            console.print("[yellow]note[/]: --labels is now --labels-dir", highlight=False)
+            labels_dir = labels_dir or labels_old
+        transform = None
+        if blur_faces:
+            if face_blurrer is None:
+                fail(
+                    "--blur-faces: this command was built without the face blurrer; run `umi shard`"
+                )
+            transform = face_blurrer()
         options = ShardOptions(
             val_fraction=parse_split(split),
             seed=seed,
@@ -157,44 +176,42 @@ def shard_command(
             shard_bytes=parse_bytes(shard_bytes),
             jpeg_quality=jpeg_quality,
             where=where,
-            labels_dir=labels,
+            labels_dir=labels_dir,
             jobs=jobs,
-            image_transform=_face_blurrer() if blur_faces else None,
+            image_transform=transform,
         )
-    except InputError as exc:
-        _fail(str(exc))
-    after = None
-    if tokenizer is not None:
-        if TOKENIZE is None:
-            _fail("--tokenizer: the tokenizer stage is not available in this installation")
-        if not tokenizer.exists():
-            _fail(f"--tokenizer: {tokenizer}: no such checkpoint")
+        after = None
+        if tokenizer is not None:
+            if tokenize is None:
+                fail("--tokenizer: this command was built without the tokenizer; run `umi shard`")
+            if not tokenizer.exists():
+                fail(f"--tokenizer: {tokenizer}: no such checkpoint")
 
-        def after(shards_dir: Path) -> None:
-            TOKENIZE(tokenizer, shards_dir)
+            def after(shards_dir: Path) -> None:
+                tokenize(tokenizer, shards_dir)
 
-    try:
-        with Progress(
-            TextColumn("{task.description:>14}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=console,
-        ) as bar:
-            tasks: dict[str, int] = {}
-
-            def progress(name: str, done: int, total: int) -> None:
-                if name not in tasks:
-                    tasks[name] = bar.add_task(name, total=total or None)
-                bar.update(tasks[name], completed=done, total=total or None)
-
+        with progress_bar(console) as progress:
             account = run_shard(episodes, out_dir, options, progress=progress, after_write=after)
-    except InputError as exc:
-        _fail(str(exc))
-    print_summary(account)
-    raise typer.Exit(0 if account.ok else 1)
+        print_summary(account)
+        raise typer.Exit(EXIT_OK if account.ok else EXIT_FAILED)
+
+    shard_command.__doc__ = SHARD_HELP  # typer shows the docstring as the command's help
+    return shard_command
 
 
+SHARD_HELP = """Write RDT2-layout WebDataset shards (image.jpg, action.npy, meta.json per frame) with
+instructions.json, stats.json and manifest.json.
+
+One sample per labelled frame whose 24 future steps are valid for both arms; every other frame
+is counted by reason. Same inputs and seed give byte-identical shards; an interrupted run
+resumes where it stopped. Exits 1 when episodes failed or nothing was written, 2 on bad input.
+"""
+
+# Without the stages it joins: what this package's own app and tests mount.
+shard_command = make_shard_command()
+
+
+@user_errors
 def bounds_command(
     tokenizer_or_stats: Annotated[
         Path,
@@ -207,11 +224,8 @@ def bounds_command(
 
     Exits 0 when covered, 1 listing every dimension that is not, 2 when a file cannot be read.
     """
-    try:
-        trained, trained_file = load_stats(tokenizer_or_stats)
-        data, data_file = load_stats(shards_dir)
-    except StatsError as exc:
-        _fail(str(exc))
+    trained, trained_file = load_stats(tokenizer_or_stats)
+    data, data_file = load_stats(shards_dir)
     problems = bounds_cover(trained, data, tol=tol, file=str(data_file))
     if not problems:
         out.print(
@@ -220,11 +234,11 @@ def bounds_command(
             markup=False,
             soft_wrap=True,
         )
-        raise typer.Exit(0)
+        raise typer.Exit(EXIT_OK)
     out.print(f"[red]not covered[/]: {len(problems)} bound(s) of {trained_file} exceeded")
     for p in problems:
         out.print(f"  - {p}", highlight=False, markup=False, soft_wrap=True)
-    raise typer.Exit(1)
+    raise typer.Exit(EXIT_FAILED)
 
 
 app = typer.Typer(name="shard", no_args_is_help=True, pretty_exceptions_enable=False)

@@ -26,11 +26,12 @@ import pyarrow as pa
 
 from schemas import catalog
 from schemas import mcap_format as M
+from schemas.errors import UserError
 
 __all__ = ["EpisodeInput", "InputError", "Condition", "parse_where", "find_episodes", "matches"]
 
 
-class InputError(ValueError):
+class InputError(UserError, ValueError):
     """Bad usage or input (exit code 2): names the file or the filter term."""
 
 

@@ -74,6 +74,7 @@ import webdataset as wds
 from torch.utils.data import Dataset, IterableDataset
 
 from schemas import shard_format as S
+from schemas.errors import UserError
 
 __all__ = [
     "UnsafeSampleError",
@@ -92,7 +93,7 @@ __all__ = [
 SHUFFLE_BUFFER = 8192
 
 
-class UnsafeSampleError(ValueError):
+class UnsafeSampleError(UserError, ValueError):
     """A sample carries a pickle-based member; the message names the shard, the key and member."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from schemas.actions import normalizer_scale_offset
+from schemas.errors import UserError
 from tokenizer.checkpoint import checkpoint_sha256, load_model
 from tokenizer.config import ModelConfig
 from tokenizer.geometry import orthonormalize_rot6d
@@ -29,7 +30,7 @@ from tokenizer.model import ActionRVQ
 __all__ = ["Tokenizer", "TokenError", "to_vlm_ids", "from_vlm_ids"]
 
 
-class TokenError(ValueError):
+class TokenError(UserError, ValueError):
     """Chunks or tokens that the tokenizer cannot take; the message says which and where."""
 
 

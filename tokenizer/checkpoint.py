@@ -29,6 +29,7 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 
 from schemas.atomic import write_bytes_atomic, write_text_atomic
+from schemas.errors import UserError
 from tokenizer.config import (
     ConfigMismatchError,
     ModelConfig,
@@ -61,7 +62,7 @@ FORMAT = "umi-rvq-action-tokenizer"
 FORMAT_VERSION = "3.0"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint folder that cannot be used; the message names the folder and file."""
 
 

@@ -7,13 +7,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from tokenizer.checkpoint import CheckpointError
+from schemas.atomic import write_text_atomic
+from schemas.cli import console, fail, out, user_errors
 from tokenizer.config import ConfigMismatchError, TrainConfig
-from tokenizer.sources import SourceError
 
 app = typer.Typer(
     name="tokenizer",
@@ -25,15 +24,6 @@ app = typer.Typer(
     rich_markup_mode="rich",
     pretty_exceptions_enable=False,
 )
-console = Console(stderr=True)
-out = Console()
-
-USER_ERRORS = (SourceError, CheckpointError, ConfigMismatchError, FileNotFoundError, ValueError)
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
 
 
 def _bar() -> Progress:
@@ -70,12 +60,15 @@ def _levels_line(val: dict) -> str:
 
 
 @app.command()
+@user_errors
 def train(
     source: Annotated[
         Path,
         typer.Argument(help="A shard folder (shard-*.tar + stats.json) or episode .mcap files."),
     ],
-    out_dir: Annotated[Path, typer.Option("--out", help="Checkpoint folder (created or resumed).")],
+    out_dir: Annotated[
+        Path, typer.Option("-o", "--out", help="Checkpoint folder (created or resumed).")
+    ],
     steps: Annotated[int, typer.Option(min=1, help="Total optimiser steps.")] = TrainConfig.steps,
     batch_size: Annotated[
         int, typer.Option(min=1, help="Chunks per step (per rank).")
@@ -112,7 +105,7 @@ def train(
         try:
             mcfg = model_config_from_dict(json.loads(Path(model_config).read_text()))
         except (OSError, json.JSONDecodeError, TypeError, ConfigMismatchError) as exc:
-            _fail(f"{model_config}: not a model config ({exc})")
+            fail(f"{model_config}: not a model config ({exc})")
 
     tcfg = TrainConfig(
         steps=steps,
@@ -126,7 +119,7 @@ def train(
         seed=seed,
     )
     if not Path(source).exists():  # before the progress bar, which would sit above the error
-        _fail(f"{source}: no such file or folder")
+        fail(f"{source}: no such file or folder")
     with _bar() as bar:
         task = bar.add_task("train", total=steps, info="")
 
@@ -138,12 +131,7 @@ def train(
             )
             bar.update(task, completed=step, total=total, info=info)
 
-        try:
-            result = run_train(
-                source, out_dir, mcfg, train_cfg=tcfg, progress=progress, resume=resume
-            )
-        except USER_ERRORS as exc:
-            _fail(str(exc))
+        result = run_train(source, out_dir, mcfg, train_cfg=tcfg, progress=progress, resume=resume)
     if result.resumed_from:
         console.print(f"resumed from step {result.resumed_from}")
     acc = ", ".join(f"{k} {v}" for k, v in result.account.items())
@@ -155,11 +143,17 @@ def train(
 
 
 @app.command("eval")
+@user_errors
 def eval_(
     checkpoint: Annotated[Path, typer.Argument(help="Checkpoint folder.")],
     source: Annotated[Path, typer.Argument(help="Shard folder or episodes to evaluate on.")],
     split: Annotated[str, typer.Option(help="val, train or all chunks of the source.")] = "val",
-    json_out: Annotated[Path | None, typer.Option("--json", help="Write the figures here.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("-o", "--out", help="Write the figures (JSON) here.")
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the figures as JSON on stdout, not tables.")
+    ] = False,
 ) -> None:
     """Round-trip error per depth prefix and codebook usage on a source's chunks."""
     from tokenizer.api import Tokenizer
@@ -167,34 +161,46 @@ def eval_(
     from tokenizer.sources import load_source
 
     if split not in ("val", "train", "all"):
-        _fail(f"--split must be val, train or all, got {split!r}")
-    try:
-        tok = Tokenizer.load(checkpoint)
-        data = load_source(source)
-    except USER_ERRORS as exc:
-        _fail(str(exc))
+        fail(f"--split must be val, train or all, got {split!r}")
+    tok = Tokenizer.load(checkpoint)
+    data = load_source(source)
     chunks = {"val": data.val, "train": data.train, "all": data.chunks}[split]
     if split == "val" and len(chunks) == 0:
         console.print("no held-out episodes in the source: evaluating on all chunks")
         chunks = data.chunks
     res = evaluate_rvq(tok, chunks)
+    if out_file:
+        write_text_atomic(out_file, json.dumps(res, indent=2) + "\n")
+    if as_json:
+        typer.echo(json.dumps(res, indent=2))
+        return
     out.print(_eval_table(res, f"{len(chunks)} chunks ({split})"))
     out.print(f"levels (utilisation/perplexity): {_levels_line(res)}")
     out.print(
         f"decode failures: {res['decode_failures']}, on random tokens: {res['random_decode_failures']}"
     )
-    if json_out:
-        json_out.write_text(json.dumps(res, indent=2) + "\n", encoding="utf-8")
 
 
 @app.command()
+@user_errors
 def encode(
     shards_dir: Annotated[Path, typer.Argument(help="Shard folder with manifest.json.")],
-    checkpoint: Annotated[Path, typer.Option("--checkpoint", "-c", help="Checkpoint folder.")],
+    tokenizer: Annotated[
+        Path | None,
+        typer.Option("--tokenizer", metavar="CKPT", help="Tokenizer checkpoint folder."),
+    ] = None,
+    checkpoint: Annotated[
+        Path | None,
+        typer.Option("--checkpoint", "-c", hidden=True, help="Old name of --tokenizer."),
+    ] = None,
     name: Annotated[str | None, typer.Option(help="Tokenizer name for the manifest.")] = None,
 ) -> None:
     """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent)."""
     from tokenizer.encode_shards import UNLIKE_TRAINING_FACTOR, encode_shards
+
+    tokenizer = tokenizer or checkpoint
+    if tokenizer is None:
+        fail("Missing option '--tokenizer CKPT'")
 
     with _bar() as bar:
         task = bar.add_task("tokenize", total=None, info="")
@@ -202,10 +208,7 @@ def encode(
         def progress(_: str, done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        try:
-            rep = encode_shards(shards_dir, checkpoint, progress=progress, name=name)
-        except USER_ERRORS as exc:
-            _fail(str(exc))
+        rep = encode_shards(shards_dir, tokenizer, progress=progress, name=name)
     out.print(
         f"{rep.shards} shard(s): {len(rep.written)} written, {len(rep.skipped)} already tokenized "
         f"by this checkpoint; {rep.samples} samples; checkpoint {rep.checkpoint_sha256}"
@@ -226,15 +229,22 @@ def encode(
 
 
 @app.command()
+@user_errors
 def export(
     checkpoint: Annotated[Path, typer.Argument(help="Checkpoint folder.")],
-    out_dir: Annotated[Path, typer.Argument(help="Folder to write (weights, config, README).")],
+    out_dir: Annotated[
+        Path | None,
+        typer.Option("-o", "--out", help="Folder to write (weights, config, README)."),
+    ] = None,
+    out_old: Annotated[
+        Path | None, typer.Argument(hidden=True, help="Old place of --out.", show_default=False)
+    ] = None,
 ) -> None:
     """A standalone inference folder: model.safetensors, config.json, README.md (token layout)."""
     from tokenizer.export import export_checkpoint
 
-    try:
-        export_checkpoint(checkpoint, out_dir)
-    except USER_ERRORS as exc:
-        _fail(str(exc))
+    out_dir = out_dir or out_old
+    if out_dir is None:
+        fail("Missing option '-o' / '--out'")
+    export_checkpoint(checkpoint, out_dir)
     out.print(f"exported to {out_dir}")

@@ -12,6 +12,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from schemas.actions import ACTION_DIM, CHUNK_STEPS, GRIPPER_DIMS, POS_DIMS, ROT_DIMS
+from schemas.errors import UserError
 
 __all__ = [
     "GroupConfig",
@@ -27,7 +28,7 @@ __all__ = [
 ]
 
 
-class ConfigMismatchError(ValueError):
+class ConfigMismatchError(UserError, ValueError):
     """A checkpoint or a config that does not match the one expected; the message lists fields."""
 
 

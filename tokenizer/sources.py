@@ -27,6 +27,7 @@ import numpy as np
 
 from schemas.actions import CHUNK_STEPS, action_chunks, compute_action_stats
 from schemas.episode_read import read_episode
+from schemas.errors import UserError
 from schemas.shard_format import (
     ACTION_DTYPE,
     ACTION_EXT,
@@ -57,7 +58,7 @@ NORMALIZATION = {
 }
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """Training data that cannot be read; the message names the file and member."""
 
 

@@ -41,7 +41,7 @@ from tokenizer.config import (
 )
 from tokenizer.evaluate import evaluate_rvq
 from tokenizer.model import ActionRVQ
-from tokenizer.sources import ChunkSet, load_source
+from tokenizer.sources import ChunkSet, SourceError, load_source
 
 __all__ = ["TrainResult", "train", "lr_at", "resolve_device"]
 
@@ -62,7 +62,7 @@ def resolve_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but CUDA is not available")
+        raise ConfigMismatchError(f"--device {name}: CUDA is not available here")
     return name
 
 
@@ -131,7 +131,7 @@ def train(
     cfg = model.cfg
     train_np = normalize(data.train, data.stats["action"])
     if len(train_np) == 0:
-        raise ValueError("no training chunks (every episode is in the validation split)")
+        raise SourceError("no training chunks (every episode is in the validation split)")
     x_all = torch.from_numpy(train_np).to(device)
 
     decay, no_decay = [], []

@@ -2,7 +2,8 @@
 
 Each stage exports its typer app (a command group) or a typer-annotated function (one command)
 from ``<package>/cli.py``; the ``umi`` group lists them by name and summary, and imports a stage
-only when its command runs or its own ``--help`` is asked for.
+only when its command runs or its own ``--help`` is asked for. An entry ending in ``()`` names a
+factory, called on load to build the command: that is how :mod:`umi.wiring` joins two stages.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import click
 import typer
 from typer.core import TyperGroup
 
-# name -> ("module:attribute", one-line summary), in pipeline order; umi.wiring joins two stages.
+# name -> ("module:attribute" or "module:factory()", one-line summary), in pipeline order.
 STAGES: dict[str, tuple[str, str]] = {
     "simulate": (
         "umi_sim.cli:simulate_command",
@@ -36,7 +37,7 @@ STAGES: dict[str, tuple[str, str]] = {
         "Task clips, steps, human review, language augmentation and instruction de-duplication.",
     ),
     "shard": (
-        "shard.cli:shard_command",
+        "umi.wiring:shard_command()",
         "Write RDT2-layout WebDataset shards, stats and manifest.",
     ),
     "bounds": (
@@ -49,13 +50,16 @@ STAGES: dict[str, tuple[str, str]] = {
     ),
     "catalog": ("curate.cli:catalog_app", "List, filter and summarise the episode catalog."),
     "qc": ("curate.cli:qc_app", "Run the QC detectors and write the HTML QC report."),
-    "view": ("umi.wiring:view_command", "Browse sessions, episodes and shards in Rerun."),
+    "view": ("umi.wiring:view_command()", "Browse sessions, episodes and shards in Rerun."),
 }
 
 
 def load(name: str) -> click.Command:
-    module, attribute = STAGES[name][0].split(":")
+    spec = STAGES[name][0]
+    module, attribute = spec.removesuffix("()").split(":")
     target = getattr(importlib.import_module(module), attribute)
+    if spec.endswith("()"):
+        target = target()
     if isinstance(target, typer.Typer):
         command = typer.main.get_command(target)
     else:

@@ -1,4 +1,8 @@
-"""Commands that join two stages; only the CLI may (a stage imports ``schemas/``, never another).
+"""Commands that join two stages; only ``umi/`` may (a stage imports ``schemas/``, never another).
+
+Each ``*_command()`` here is a factory that :data:`umi.lazy.STAGES` calls when the command runs:
+it imports the stage that owns the command and hands it the other stage through that stage's own
+factory, so nothing is set on a module and the joins exist in every process that runs ``umi``.
 
 - ``umi shard --tokenizer CKPT``: the shard stage writes the shards, then the tokenizer adds
   ``action_token.npy`` to each (``tokenizer.encode_shards``).
@@ -8,10 +12,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-
-import shard.cli
-from viewer.cli import make_view_command
 
 
 def _tokenize(ckpt: Path, shards_dir: Path) -> None:
@@ -32,7 +34,15 @@ def _face_blurrer():
     return FaceBlurrer()
 
 
-shard.cli.TOKENIZE = _tokenize
-shard.cli.FACE_BLURRER = _face_blurrer
-shard_command = shard.cli.shard_command
-view_command = make_view_command(_load_decoder)
+def shard_command() -> Callable[..., None]:
+    """``umi shard`` with ``--tokenizer`` and ``--blur-faces`` joined to their stages."""
+    from shard.cli import make_shard_command
+
+    return make_shard_command(tokenize=_tokenize, face_blurrer=_face_blurrer)
+
+
+def view_command() -> Callable[..., None]:
+    """``umi view`` with ``--tokenizer`` joined to the tokenizer's decoder."""
+    from viewer.cli import make_view_command
+
+    return make_view_command(_load_decoder)

@@ -11,6 +11,7 @@ import hashlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from schemas.errors import UserError
 from schemas.problems import Problem, ValidationError
 from schemas.raw_logs import (
     CameraTimestamps,
@@ -24,7 +25,7 @@ from schemas.session import load_session
 from schemas.versioning import SchemaVersionError
 
 
-class IngestError(RuntimeError):
+class IngestError(UserError, RuntimeError):
     """A session that cannot be ingested; the message says which file and why."""
 
     def __init__(self, message: str, problems: list[Problem] | None = None):
@@ -32,7 +33,7 @@ class IngestError(RuntimeError):
         self.problems = list(problems or [])
 
 
-class OutputError(RuntimeError):
+class OutputError(UserError, RuntimeError):
     """The output folder cannot be written (full, read-only, not a folder): no session is at
     fault, so the run stops instead of quarantining sessions."""
 

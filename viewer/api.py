@@ -27,6 +27,7 @@ import rerun.blueprint as rrb
 from mcap.exceptions import McapError
 
 from schemas import mcap_format as M
+from schemas.errors import UserError
 from schemas.labels import labels_path_for, load_labels
 from schemas.session import load_session
 from schemas.shard_format import SHARD_GLOB
@@ -54,7 +55,7 @@ APPLICATION_ID = "umi_view"
 DecodeTokens = Callable[[np.ndarray], np.ndarray]
 
 
-class ViewError(ValueError):
+class ViewError(UserError, ValueError):
     """A PATH (or labels file) that cannot be viewed; the message names the file."""
 
 

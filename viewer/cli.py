@@ -19,11 +19,10 @@ from typing import Annotated
 
 import rerun as rr
 import typer
-from rich.console import Console
 
+from schemas.cli import console, fail, user_errors
 from viewer.api import (
     DecodeTokens,
-    ViewError,
     ViewSummary,
     default_rrd_path,
     log_source,
@@ -40,13 +39,11 @@ LoadDecoder = Callable[[Path], DecodeTokens]
 HELP = "\n\n".join(
     [
         "Browse an episode, a raw session or a shard folder in Rerun.",
-        "Without --save or --web: opens the native viewer when a display exists (DISPLAY or "
+        "Without -o/--out or --web: opens the native viewer when a display exists (DISPLAY or "
         "WAYLAND_DISPLAY), else writes PATH's .rrd beside it (or in the current folder) and "
         "says where; open it later with `rerun FILE.rrd`.",
     ]
 )
-
-console = Console(stderr=True, soft_wrap=True)  # paths stay whole, on one line
 
 
 def has_display() -> bool:
@@ -95,14 +92,10 @@ def serve(
     return url, summary
 
 
-def _fail(message: str) -> typer.Exit:
-    console.print(f"[red]error:[/] {message}")
-    return typer.Exit(2)
-
-
 def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., None]:
     """The ``umi view`` command; ``load_decoder`` enables ``--tokenizer``."""
 
+    @user_errors
     def view_command(
         path: Annotated[
             Path,
@@ -114,7 +107,10 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
         ],
         save: Annotated[
             Path | None,
-            typer.Option("--save", help="Write the recording to this .rrd file and exit."),
+            typer.Option("-o", "--out", help="Write the recording to this .rrd file and exit."),
+        ] = None,
+        save_old: Annotated[
+            Path | None, typer.Option("--save", hidden=True, help="Old name of --out.")
         ] = None,
         web: Annotated[
             bool,
@@ -136,6 +132,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             Path | None,
             typer.Option(
                 "--tokenizer",
+                metavar="CKPT",
                 help="Tokenizer checkpoint: show each shard sample's decoded action tokens.",
             ),
         ] = None,
@@ -145,42 +142,40 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
         ] = 9876,
     ) -> None:
         decode_tokens = None
-        try:
-            source = open_source(path, labels, session)
-            if tokenizer is not None:
-                if load_decoder is None:
-                    raise ViewError(f"{tokenizer}: --tokenizer is not available in this build")
-                if source.kind != "shards":
-                    console.print("[yellow]note[/] --tokenizer only applies to shard folders")
-                else:
-                    decode_tokens = load_decoder(tokenizer)
-            if web:
-                if save is not None:
-                    _report(
-                        save_rrd(
-                            path, save, labels=labels, decode_tokens=decode_tokens, session=session
-                        )
+        save = save or save_old
+        source = open_source(path, labels, session)
+        if tokenizer is not None:
+            if load_decoder is None:
+                fail("--tokenizer: this command was built without the tokenizer; run `umi view`")
+            if source.kind != "shards":
+                console.print("[yellow]note[/] --tokenizer only applies to shard folders")
+            else:
+                decode_tokens = load_decoder(tokenizer)
+        if web:
+            if save is not None:
+                _report(
+                    save_rrd(
+                        path, save, labels=labels, decode_tokens=decode_tokens, session=session
                     )
-                serve(source, decode_tokens, web_port, grpc_port)
-                return
-            if save is None and has_display():
-                exe = _rerun_executable()
-                rec = new_recording(source)
-                rec.spawn(executable_path=exe, default_blueprint=source.blueprint)
-                summary = log_source(rec, source, decode_tokens)
-                rec.flush()
-                _report(summary)
-                return
-            out = save if save is not None else default_rrd_path(path)
-            with console.status(f"logging {path} ..."):
-                summary = save_rrd(
-                    path, out, labels=labels, decode_tokens=decode_tokens, session=session
                 )
+            serve(source, decode_tokens, web_port, grpc_port)
+            return
+        if save is None and has_display():
+            exe = _rerun_executable()
+            rec = new_recording(source)
+            rec.spawn(executable_path=exe, default_blueprint=source.blueprint)
+            summary = log_source(rec, source, decode_tokens)
+            rec.flush()
             _report(summary)
-            if save is None:
-                console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")
-        except (ValueError, OSError) as exc:  # user errors: bad path, bad file, bad labels
-            raise _fail(str(exc)) from None
+            return
+        out = save if save is not None else default_rrd_path(path)
+        with console.status(f"logging {path} ..."):
+            summary = save_rrd(
+                path, out, labels=labels, decode_tokens=decode_tokens, session=session
+            )
+        _report(summary)
+        if save is None:
+            console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")
 
     view_command.__doc__ = HELP  # typer shows the docstring as the command's help
     return view_command

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas.atomic import write_text_atomic
 from schemas.charuco import DEFAULT_BOARD, CharucoSpec
+from schemas.errors import UserError
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import SESSION_FILE, calibration_hash, load_session
@@ -92,7 +93,7 @@ MIN_FRAMES_PER_WINDOW = 3
 MIN_REFERENCE_SAMPLES = 10
 
 
-class CalibrationRejected(ValueError):
+class CalibrationRejected(UserError, ValueError):
     """A calibration that did not pass was asked to be written."""
 
 
