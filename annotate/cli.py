@@ -9,7 +9,6 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from annotate.backends import RuleLabeler, VLMLabeler
@@ -21,6 +20,7 @@ from annotate.sidecar import episode_paths, labels_target
 from annotate.textsim import NEAR_THRESHOLD
 from annotate.vlm import config_from_env
 from schemas.atomic import write_text_atomic
+from schemas.cli import EXIT_FAILED, EXIT_USAGE, console, fail, user_errors
 from schemas.episode_read import EpisodeReadError, read_episode
 from schemas.problems import ValidationError
 from schemas.versioning import SchemaVersionError
@@ -31,8 +31,6 @@ app = typer.Typer(
     "Labels are JSON sidecars (schemas/labels_v1.md); MCAPs are never rewritten.",
     no_args_is_help=True,
 )
-console = Console(stderr=True)
-
 EPISODES = typer.Argument(..., help="EPISODE.mcap files or folders of *.mcap.")
 LABELS_DIR = typer.Option(
     None,
@@ -77,20 +75,19 @@ def _finish(acc: Account, what: str) -> None:
         f"{len(acc.failed)} failed; {acc.clips} clips, {acc.steps} steps, {acc.variants} variants"
     )
     if acc.episodes_in == 0:
-        console.print("[red]error[/]: no episodes given or found")
-        raise typer.Exit(2)
+        fail("no episodes given or found")
     if acc.failed:
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_FAILED)
 
 
 def _check_exist(paths: list[Path]) -> None:
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
-        console.print(f"[red]error[/]: not found: {', '.join(missing)}")
-        raise typer.Exit(2)
+        fail(f"not found: {', '.join(missing)}")
 
 
 @app.command()
+@user_errors
 def tasks(
     episodes: list[Path] = EPISODES, labels_dir: Path | None = LABELS_DIR, force: bool = FORCE
 ):
@@ -103,6 +100,7 @@ def tasks(
 
 
 @app.command()
+@user_errors
 def steps(
     episodes: list[Path] = EPISODES,
     labels_dir: Path | None = LABELS_DIR,
@@ -125,21 +123,20 @@ def steps(
     elif backend == "vlm":
         cfg = config_from_env(vlm_base_url, vlm_model, vlm_api_key)
         if not cfg["base_url"] or not cfg["model"]:
-            console.print(
-                "[red]error[/]: --backend vlm needs --vlm-base-url and --vlm-model "
+            fail(
+                "--backend vlm needs --vlm-base-url and --vlm-model "
                 "(or UMI_VLM_BASE_URL / UMI_VLM_MODEL)"
             )
-            raise typer.Exit(2)
         labeler = VLMLabeler(**cfg)
     else:
-        console.print(f"[red]error[/]: unknown backend {backend!r} (rule or vlm)")
-        raise typer.Exit(2)
+        fail(f"unknown backend {backend!r} (rule or vlm)")
     with _Bar() as bar:
         acc = run_steps(episodes, labels_dir, force, labeler, progress=bar)
     _finish(acc, "steps")
 
 
 @app.command()
+@user_errors
 def augment(
     paths: list[Path] = typer.Argument(..., help="Sidecars (*.labels.json), episodes, or folders."),
     labels_dir: Path | None = LABELS_DIR,
@@ -155,6 +152,7 @@ def augment(
 
 
 @app.command("export")
+@user_errors
 def export_cmd(
     episodes: list[Path] = EPISODES,
     labels_dir: Path | None = LABELS_DIR,
@@ -180,12 +178,13 @@ def export_cmd(
             console.print(f"[red]failed[/] {ep}: {exc}")
     console.print(f"export: {len(eps)} in, {len(eps) - failed} written, {failed} failed")
     if not eps:
-        raise typer.Exit(2)
+        raise typer.Exit(EXIT_USAGE)
     if failed:
-        raise typer.Exit(1 if failed < len(eps) else 2)
+        raise typer.Exit(EXIT_FAILED if failed < len(eps) else EXIT_USAGE)
 
 
 @app.command("import")
+@user_errors
 def import_cmd(
     reviews: list[Path] = typer.Argument(..., help="Review files written by export."),
     reviewer: str | None = typer.Option(None, help="Pseudonymous reviewer id to record."),
@@ -205,10 +204,11 @@ def import_cmd(
             bad += 1
             console.print(f"[red]failed[/] {r}: {exc}")
     if bad:
-        raise typer.Exit(2)
+        raise typer.Exit(EXIT_USAGE)
 
 
 @app.command("dedup")
+@user_errors
 def dedup_cmd(
     train: list[Path] = typer.Option([], "--train", help="Training instruction files (repeat)."),
     test: list[Path] = typer.Option(..., "--test", help="Evaluation instruction files (repeat)."),
@@ -221,14 +221,9 @@ def dedup_cmd(
     with one instruction per line."""
     _check_exist([*train, *test])
     if not 0.0 < threshold <= 1.0:
-        console.print("[red]error[/]: --threshold must be in (0, 1]")
-        raise typer.Exit(2)
-    try:
-        tr = [i for f in train for i in read_instructions(f)]
-        te = [i for f in test for i in read_instructions(f)]
-    except ValidationError as exc:
-        console.print(f"[red]invalid[/] {exc}")
-        raise typer.Exit(2) from None
+        fail("--threshold must be in (0, 1]")
+    tr = [i for f in train for i in read_instructions(f)]
+    te = [i for f in test for i in read_instructions(f)]
     result = run_dedup(tr, te, threshold)
     report = result.report()
     report["train_in"] = len(tr)

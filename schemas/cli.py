@@ -50,6 +50,16 @@ EXIT_BUG = 70
 console = Console(stderr=True, soft_wrap=True)
 out = Console()
 
+# What a command raises on purpose: exits with a code, Ctrl-C, usage errors (typer's own Exit and
+# Abort are not click's).
+_PASS_THROUGH = (
+    typer.Exit,
+    typer.Abort,
+    click.exceptions.Exit,
+    click.exceptions.Abort,
+    click.ClickException,
+)
+
 P = ParamSpec("P")
 R = TypeVar("R")
 
@@ -67,8 +77,8 @@ def user_errors(command: Callable[P, R]) -> Callable[P, R]:
     def run(*args: P.args, **kwargs: P.kwargs) -> R:
         try:
             return command(*args, **kwargs)
-        except (click.exceptions.Exit, click.exceptions.Abort, click.ClickException):
-            raise  # typer.Exit and usage errors: click reports them and picks the exit code
+        except _PASS_THROUGH:
+            raise  # exits and usage errors: typer and click report them and pick the code
         except UserError as exc:
             fail(str(exc))
         except OSError as exc:  # a path the user gave that cannot be read or written

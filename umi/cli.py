@@ -11,8 +11,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
+from schemas.cli import console, out, user_errors
 from umi.lazy import LazyGroup
 
 app = typer.Typer(
@@ -26,8 +26,6 @@ app = typer.Typer(
     rich_markup_mode="rich",
     pretty_exceptions_enable=False,
 )
-console = Console(stderr=True)
-out = Console()
 
 
 @app.callback()
@@ -36,9 +34,10 @@ def _umi() -> None:
 
 
 @app.command()
+@user_errors
 def demo(
     out_dir: Annotated[
-        Path, typer.Option("--out", help="Folder for everything the demo writes.")
+        Path, typer.Option("-o", "--out", help="Folder for everything the demo writes.")
     ] = Path("demo_out"),
     seed: Annotated[int, typer.Option(help="Seed of the simulated session.")] = 0,
     minutes: Annotated[float, typer.Option(min=0.1, help="Length of the simulated session.")] = 2.0,

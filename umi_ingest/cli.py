@@ -6,19 +6,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
-from schemas.cli import progress_bar
-
-console = Console(stderr=True)
-out = Console()
+from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, progress_bar, user_errors
+from schemas.errors import UserError
 
 
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
-
-
+@user_errors
 def validate_command(
     session: Annotated[list[Path], typer.Argument(help="Raw session folder(s) to check.")],
 ) -> None:
@@ -35,9 +28,10 @@ def validate_command(
                 out.print(f"  - {p}", highlight=False, markup=False)
         else:
             out.print(f"[green]{path}: valid raw session v1[/]")
-    raise typer.Exit(1 if bad else 0)
+    raise typer.Exit(EXIT_FAILED if bad else EXIT_OK)
 
 
+@user_errors
 def ingest_command(
     sessions: Annotated[
         list[Path], typer.Argument(help="Raw session folders, or folders of sessions.")
@@ -70,33 +64,29 @@ def ingest_command(
     session was quarantined, 2 when the output cannot be written.
     """
     from umi_ingest.report import print_outcome, print_summary
-    from umi_ingest.run import OutputError, find_sessions, ingest_many
+    from umi_ingest.run import find_sessions, ingest_many
     from umi_ingest.session import IngestOptions
 
     if image_codec not in ("video", "jpeg"):
-        _fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
+        fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
     sources = find_sessions(sessions)
     options = IngestOptions(
         image_codec=image_codec, offset_ms=offset_ms, pseudonym_secret=pseudonym_secret
     )
-    try:
-        with progress_bar(console) as bar:
-            outcomes = ingest_many(
-                sources,
-                out_dir,
-                options,
-                jobs=jobs,
-                progress=lambda src, name, done, total: bar(
-                    f"{Path(src).name} {name}", done, total
-                ),
-                on_done=lambda o: print_outcome(console, o),
-            )
-    except OutputError as exc:
-        _fail(str(exc))
+    with progress_bar(console) as bar:  # the output folder cannot be written: exit 2
+        outcomes = ingest_many(
+            sources,
+            out_dir,
+            options,
+            jobs=jobs,
+            progress=lambda src, name, done, total: bar(f"{Path(src).name} {name}", done, total),
+            on_done=lambda o: print_outcome(console, o),
+        )
     print_summary(out_console=out, outcomes=outcomes, out_dir=out_dir)
-    raise typer.Exit(1 if any(o.status == "quarantined" for o in outcomes) else 0)
+    raise typer.Exit(EXIT_FAILED if any(o.status == "quarantined" for o in outcomes) else EXIT_OK)
 
 
+@user_errors
 def calibrate_command(
     recording: Annotated[Path, typer.Argument(help="A calibration recording (raw session v1).")],
     write_to: Annotated[
@@ -109,13 +99,10 @@ def calibrate_command(
     """Tracker-to-camera (hand-eye) and tracker-to-TCP (pivot) extrinsics from a recording.
 
     Accepted only when the held-out residuals are <= 2 mm and <= 1 deg; then written, with its
-    hash, into each --write-to session's session.json. Exits 1 when rejected.
+    hash, into each --write-to session's session.json. Exits 1 when rejected, 2 when the recording
+    is not a valid calibration recording.
     """
-    from umi_ingest.calibration.calibrate import (
-        CalibrationRejected,
-        calibrate_session,
-        write_calibration,
-    )
+    from umi_ingest.calibration.calibrate import calibrate_session, write_calibration
 
     result = calibrate_session(recording, holdout=holdout)
     for side, g in result.grippers.items():
@@ -128,7 +115,7 @@ def calibrate_command(
     for target in write_to or []:
         try:
             path = write_calibration(target, result, force=force)
-        except (CalibrationRejected, ValueError) as exc:
-            _fail(f"{target}: not written: {exc}", code=1)
+        except UserError as exc:  # rejected, or not a session that has these grippers
+            fail(f"{target}: not written: {exc}", code=EXIT_FAILED)
         out.print(f"wrote the extrinsics into {path}")
-    raise typer.Exit(0 if result.accepted else 1)
+    raise typer.Exit(EXIT_OK if result.accepted else EXIT_FAILED)

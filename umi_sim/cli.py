@@ -6,17 +6,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
-from schemas.cli import progress_bar
-
-console = Console(stderr=True)
-out = Console()
-
-
-def _fail(message: str, code: int = 2) -> None:
-    console.print(f"[bold red]error:[/] {message}", highlight=False)
-    raise typer.Exit(code)
+from schemas.cli import EXIT_OK, console, fail, out, progress_bar, user_errors
 
 
 def _parse_resolution(text: str) -> tuple[int, int]:
@@ -29,10 +20,15 @@ def _parse_resolution(text: str) -> tuple[int, int]:
     return w, h
 
 
+@user_errors
 def simulate_command(
     out_dir: Annotated[
-        Path, typer.Argument(help="Folder to write the session into (new or empty).")
-    ],
+        Path | None,
+        typer.Option("-o", "--out", help="Folder to write the session into (new or empty)."),
+    ] = None,
+    out_old: Annotated[
+        Path | None, typer.Argument(hidden=True, help="Old place of --out.", show_default=False)
+    ] = None,
     seed: Annotated[
         int, typer.Option(help="Random seed; the same seed gives byte-identical files.")
     ] = 0,
@@ -77,9 +73,12 @@ def simulate_command(
     if list_faults:
         for name, (where, what) in FAULTS.items():
             out.print(f"{name:26s} [dim]{where:8s}[/] {what}")
-        raise typer.Exit(0)
+        raise typer.Exit(EXIT_OK)
+    out_dir = out_dir or out_old
+    if out_dir is None:
+        fail("Missing option '-o' / '--out': the folder to write the session into")
     if task is not None and task not in BRIEFS:
-        _fail(f"unknown task {task!r}; known: {', '.join(sorted(BRIEFS))}")
+        fail(f"unknown task {task!r}; known: {', '.join(sorted(BRIEFS))}")
     if calibration:
         from umi_sim.calibration import simulate_calibration
 
@@ -89,13 +88,13 @@ def simulate_command(
                     out_dir, seed=seed, resolution=_parse_resolution(resolution), progress=progress
                 )
         except FileExistsError as exc:
-            _fail(str(exc))
+            fail(str(exc))
         out.print(f"Calibration recording in {path}: run `umi calibrate {path}`.")
-        raise typer.Exit(0)
+        raise typer.Exit(EXIT_OK)
     faults = tuple(fault or ())
     unknown = sorted(set(faults) - set(FAULTS))
     if unknown:
-        _fail(f"unknown fault(s) {', '.join(unknown)}; see `umi simulate --list-faults`")
+        fail(f"unknown fault(s) {', '.join(unknown)}; see `umi simulate --list-faults`")
     config = SimConfig(
         seed=seed,
         minutes=minutes,
@@ -108,7 +107,7 @@ def simulate_command(
         with progress_bar(console) as progress:
             result = run(out_dir, config, progress=progress)
     except FileExistsError as exc:
-        _fail(str(exc))
+        fail(str(exc))
     _print_sim_result(result)
 
 

@@ -93,6 +93,10 @@ MIN_FRAMES_PER_WINDOW = 3
 MIN_REFERENCE_SAMPLES = 10
 
 
+class NotCalibrationInput(UserError, ValueError):
+    """A recording that is not a calibration recording, or options that do not fit it."""
+
+
 class CalibrationRejected(UserError, ValueError):
     """A calibration that did not pass was asked to be written."""
 
@@ -187,13 +191,21 @@ def calibrate_session(
     ``holdout``: fraction of windows held out (at least 2); ``seed`` makes the split and RANSAC
     deterministic. ``board``: the printed board. ``R_camera_tcp``: the TCP frame's orientation in
     the camera frame, a constant of the gripper design (default: ours, ``NOMINAL_R_CAMERA_TCP``).
-    Raises :class:`~schemas.problems.ValidationError` when the session itself does not validate;
-    a recording that cannot be calibrated gives a rejected result with its reasons instead.
+    Raises :class:`~schemas.problems.ValidationError` when the session itself does not validate,
+    :class:`NotCalibrationInput` when it is not a calibration recording (``purpose``); a
+    calibration recording that cannot be calibrated gives a rejected result with its reasons.
     """
     if not 0.0 < holdout <= 0.5:
-        raise ValueError(f"holdout must be in (0, 0.5], got {holdout}")
+        raise NotCalibrationInput(f"holdout must be in (0, 0.5], got {holdout}")
     session_dir = Path(session_dir)
     doc = load_session(session_dir)
+    if doc.get("purpose") != "calibration":
+        raise NotCalibrationInput(
+            f"{session_dir / SESSION_FILE}: not a calibration recording (purpose is "
+            f"{doc.get('purpose', 'demonstration')!r}, not 'calibration'): record the gripper "
+            "held still at a ChArUco board and pivoting in the divot (`umi simulate --calibration` "
+            "writes one)"
+        )
     trackers = {t["role"]: t for t in doc["trackers"]}
     reference = None
     if "static_reference" in trackers:
@@ -202,7 +214,9 @@ def calibrate_session(
     present = {c["side"] for c in doc["cameras"]}
     wanted = present if sides is None else set(sides)
     if not wanted <= present:
-        raise ValueError(f"no camera for side(s) {sorted(wanted - present)} in {session_dir}")
+        raise NotCalibrationInput(
+            f"no camera for side(s) {sorted(wanted - present)} in {session_dir}"
+        )
     result: dict[str, GripperCalibration] = {}
     for camera in doc["cameras"]:
         side = camera["side"]
