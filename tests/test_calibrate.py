@@ -8,7 +8,10 @@ The recording is simulated once per module and only read; tests that break it wo
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -173,3 +176,21 @@ def test_mount_that_slipped_mid_recording_is_rejected(recording, tmp_path):
 def test_bad_holdout_is_refused(recording):
     with pytest.raises(ValueError, match="holdout"):
         calibrate_session(recording, holdout=0.9)
+
+
+def test_cli_on_recordings_it_cannot_use(recording, tmp_path):
+    """``umi calibrate`` from a shell: a recording without enough still windows is rejected with
+    its reasons (exit 1); one with no still window at all, likewise; never a traceback."""
+    exe = shutil.which("umi") or str(Path(sys.executable).parent / "umi")
+    env = {**os.environ, "COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}
+    broken = tmp_path / "rec"
+    shutil.copytree(recording, broken)
+    log = tracker_log_path(broken, "right_gripper")
+    lines = log.read_text().splitlines()
+    log.write_text("\n".join(lines[:50]) + "\n")  # a quarter of a second: no still window
+    done = subprocess.run(
+        [exe, "calibrate", str(broken)], capture_output=True, text=True, timeout=300, env=env
+    )
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "right gripper" in done.stdout and "rejected" in done.stdout
+    assert "still windows" in done.stdout and "Traceback" not in done.stderr

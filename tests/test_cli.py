@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -59,7 +60,7 @@ def test_console_script_is_installed():
 
 def test_simulate_then_validate(tmp_path):
     out = tmp_path / "s"
-    result = runner.invoke(app, ["simulate", str(out), "--minutes", "0.1", "--seed", "2"])
+    result = runner.invoke(app, ["simulate", "-o", str(out), "--minutes", "0.1", "--seed", "2"])
     assert result.exit_code == 0, result.output
     assert "right_camera frames" in result.output
     assert (out / "session.json").exists() and (out / "ground_truth" / "truth.json").exists()
@@ -76,21 +77,24 @@ def test_simulate_then_validate(tmp_path):
 
 
 def test_simulate_refuses_bad_arguments(tmp_path):
-    r = runner.invoke(app, ["simulate", str(tmp_path / "a"), "--fault", "melted_lens"])
+    r = runner.invoke(app, ["simulate", "-o", str(tmp_path / "a"), "--fault", "melted_lens"])
     assert r.exit_code == 2 and "melted_lens" in r.output and "--list-faults" in r.output
-    r = runner.invoke(app, ["simulate", str(tmp_path / "b"), "--resolution", "big"])
+    r = runner.invoke(app, ["simulate", "-o", str(tmp_path / "b"), "--resolution", "big"])
     assert r.exit_code == 2 and "WIDTHxHEIGHT" in r.output
-    r = runner.invoke(app, ["simulate", str(tmp_path / "c"), "--task", "Z999"])
+    r = runner.invoke(app, ["simulate", "-o", str(tmp_path / "c"), "--task", "Z999"])
     assert r.exit_code == 2 and "Z999" in r.output
     (tmp_path / "d").mkdir()
     (tmp_path / "d" / "x").write_text("")
+    # the old spelling, the folder as an argument, still works
     r = runner.invoke(app, ["simulate", str(tmp_path / "d"), "--minutes", "0.1"])
     assert r.exit_code == 2 and "not empty" in r.output
+    r = runner.invoke(app, ["simulate", "--minutes", "0.1"])
+    assert r.exit_code == 2 and "--out" in r.output
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_list_faults():
-    r = runner.invoke(app, ["simulate", "unused", "--list-faults"])
+    r = runner.invoke(app, ["simulate", "--list-faults"])
     assert r.exit_code == 0 and "truncated_video" in r.output and "swapped_trackers" in r.output
 
 
@@ -120,7 +124,7 @@ def test_demo_writes_and_reports(tmp_path):
 
 def test_calibrate_command_writes_an_accepted_calibration(tmp_path):
     rec = tmp_path / "cal"
-    r = runner.invoke(app, ["simulate", str(rec), "--calibration", "--seed", "4"])
+    r = runner.invoke(app, ["simulate", "-o", str(rec), "--calibration", "--seed", "4"])
     assert r.exit_code == 0, r.output
     target = simulate_short(tmp_path / "s", seed=4)
     before = json.loads((target / "session.json").read_text())
@@ -141,12 +145,50 @@ def simulate_short(path, seed):
     return simulate(path, SimConfig(seed=seed, minutes=0.1)).session_dir
 
 
-def test_shard_blur_faces_and_tokenizer_are_wired_to_their_stages():
-    import shard.cli
-    import umi.wiring  # noqa: F401 - sets the hooks
-    from shard.run import ShardOptions
+def test_calibrate_on_a_bad_recording_is_a_clear_error(tmp_path, valid_session_dir):
+    """A shell's view: one ``error:`` line on stderr, exit 2, never a traceback."""
+    exe = shutil.which("umi") or str(Path(sys.executable).parent / "umi")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for recording, message in (
+        (empty, "session.json not found"),
+        (tmp_path / "missing", "session.json not found"),
+        (valid_session_dir, "not a calibration recording"),  # a normal session
+    ):
+        done = subprocess.run(
+            [exe, "calibrate", str(recording)],
+            capture_output=True, text=True, timeout=120, env={**os.environ, "COLUMNS": "300"},
+        )  # fmt: skip
+        assert done.returncode == 2, done.stderr
+        assert done.stderr.startswith("error: ") and message in done.stderr
+        assert "Traceback" not in done.stderr and not done.stdout
 
-    blur = shard.cli.FACE_BLURRER()
-    assert type(blur).__name__ == "FaceBlurrer" and shard.cli.TOKENIZE is not None
-    key = ShardOptions(image_transform=blur).key()  # what resume compares: names the transform
-    assert key["image_transform"] == "curate.faces.FaceBlurrer"
+
+def test_user_errors_exit_2_in_one_line_and_bugs_exit_70_with_a_traceback(tmp_path):
+    import typer
+
+    from schemas.cli import EXIT_BUG, EXIT_USAGE, user_errors
+    from schemas.errors import UserError
+
+    cli = typer.Typer()
+
+    @cli.command()
+    @user_errors
+    def run(what: str) -> None:
+        if what == "bad-input":
+            raise UserError(f"{tmp_path / 'x.json'}: line 3, field 'fps': not a number")
+        if what == "missing-file":
+            (tmp_path / "none.txt").read_text()
+        if what == "exit":
+            raise typer.Exit(1)
+        raise KeyError(what)  # a bug: no user input could have caused it
+
+    r = runner.invoke(cli, ["bad-input"])
+    assert r.exit_code == EXIT_USAGE
+    assert r.output == f"error: {tmp_path / 'x.json'}: line 3, field 'fps': not a number\n"
+    r = runner.invoke(cli, ["missing-file"])
+    assert r.exit_code == EXIT_USAGE and "none.txt" in r.output and "Traceback" not in r.output
+    assert runner.invoke(cli, ["exit"]).exit_code == 1
+    r = runner.invoke(cli, ["oops"])
+    assert r.exit_code == EXIT_BUG and "Traceback" in r.output and "KeyError: 'oops'" in r.output
+    assert "a bug" in r.output

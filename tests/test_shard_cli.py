@@ -7,6 +7,7 @@ import copy
 import json
 
 import pytest
+import typer
 from test_shard_support import labelled_episodes, written_shards  # noqa: F401 (fixtures)
 from typer.testing import CliRunner
 
@@ -17,18 +18,17 @@ from shard import cli
 runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
 
 
-def test_cli_writes_small_shards_and_calls_the_tokenizer_hook(
-    labelled_episodes, tmp_path, monkeypatch
-):
+def test_cli_writes_small_shards_and_calls_the_tokenizer_it_is_given(labelled_episodes, tmp_path):
     _, episodes, labels = labelled_episodes
     seen = []
-    monkeypatch.setattr(cli, "TOKENIZE", lambda ckpt, out: seen.append((ckpt, out)))
+    joined = typer.Typer()
+    joined.command()(cli.make_shard_command(tokenize=lambda ckpt, out: seen.append((ckpt, out))))
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     out = tmp_path / "shards"
-    args = ["shard", str(episodes), "-o", str(out), "--labels", str(labels), "--split", "val=0"]
+    args = [str(episodes), "-o", str(out), "--labels-dir", str(labels), "--split", "val=0"]
     args += ["--where", "frames<=100", "--jpeg-quality", "80", "--tokenizer", str(ckpt)]
-    result = runner.invoke(cli.app, args)
+    result = runner.invoke(joined, args)
     assert result.exit_code == 0, result.output
     assert "dropped: chunk_past_end" in result.output and "filtered" in result.output
     assert seen == [(ckpt, out)]
@@ -44,6 +44,10 @@ def test_cli_writes_small_shards_and_calls_the_tokenizer_hook(
         assert r.exit_code == 2 and message in r.output, r.output
     r = runner.invoke(cli.app, ["shard", str(tmp_path / "missing"), "-o", str(tmp_path / "x")])
     assert r.exit_code == 2 and "no such file" in r.output
+    # this stage alone has neither the tokenizer nor the face blurrer: it says so, exit 2
+    for option in (["--tokenizer", str(ckpt)], ["--blur-faces"]):
+        r = runner.invoke(cli.app, ["shard", str(episodes), "-o", str(tmp_path / "z"), *option])
+        assert r.exit_code == 2 and "built without" in r.output and "umi shard" in r.output
 
     # no labels at all: every frame is dropped with a reason, and the run says it wrote nothing
     r = runner.invoke(

@@ -279,13 +279,15 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     )  # fmt: skip
     assert r.exit_code == 0, r.output
     assert (ck / "model.safetensors").exists() and "checkpoint" in r.output
-    r = runner.invoke(app, ["eval", str(ck), str(shards), "--json", str(tmp_path / "e.json")])
+    r = runner.invoke(app, ["eval", str(ck), str(shards), "-o", str(tmp_path / "e.json")])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "e.json").read_text())["num_chunks"] == 30  # val episode
-    r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(ck)])
+    r = runner.invoke(app, ["eval", str(ck), str(shards), "--json"])  # JSON alone on stdout
+    assert r.exit_code == 0 and json.loads(r.stdout)["num_chunks"] == 30, r.output
+    r = runner.invoke(app, ["encode", str(shards), "--tokenizer", str(ck)])
     assert r.exit_code == 0, r.output
     assert "2 written" in r.output and "round trip: position p95" in r.output
-    r = runner.invoke(app, ["export", str(ck), str(tmp_path / "exp")])
+    r = runner.invoke(app, ["export", str(ck), "-o", str(tmp_path / "exp")])
     assert r.exit_code == 0, r.output
     assert checkpoint_sha256(tmp_path / "exp") == checkpoint_sha256(ck)
     assert "| 0..17 | position |" in (tmp_path / "exp" / "README.md").read_text()
@@ -302,7 +304,7 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert r.exit_code == 2 and "not a model config" in r.output and "latent_dims" in r.output
     r = runner.invoke(app, ["train", str(tmp_path / "nope"), "--out", str(ck)])
     assert r.exit_code == 2 and "no such file" in " ".join(r.output.split())
-    r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])
+    r = runner.invoke(app, ["encode", str(shards), "--checkpoint", str(tmp_path)])  # old name
     assert r.exit_code == 2 and "not a tokenizer checkpoint" in " ".join(r.output.split())
 
 

@@ -461,7 +461,7 @@ def test_cli_tokenizer_is_wired_through_a_loader(sim_episodes, tmp_path):
     out = tmp_path / "s.rrd"
     ckpt = tmp_path / "tok.safetensors"
     r = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"}).invoke(
-        cli, [str(folder), "--save", str(out), "--tokenizer", str(ckpt)]
+        cli, [str(folder), "-o", str(out), "--tokenizer", str(ckpt)]
     )
     assert r.exit_code == 0, r.output
     assert loaded == [ckpt]
