@@ -21,7 +21,6 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import NoReturn, ParamSpec, TypeVar
 
-import click
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -50,15 +49,10 @@ EXIT_BUG = 70
 console = Console(stderr=True, soft_wrap=True)
 out = Console()
 
-# What a command raises on purpose: exits with a code, Ctrl-C, usage errors (typer's own Exit and
-# Abort are not click's).
-_PASS_THROUGH = (
-    typer.Exit,
-    typer.Abort,
-    click.exceptions.Exit,
-    click.exceptions.Abort,
-    click.ClickException,
-)
+# What a command raises on purpose: exits with a code, Ctrl-C, usage errors (typer.BadParameter and
+# the like derive from the ClickException of the click that typer runs on, its own copy today).
+_CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+_PASS_THROUGH = (typer.Exit, typer.Abort, _CLICK_EXCEPTION)
 
 P = ParamSpec("P")
 R = TypeVar("R")
