@@ -24,7 +24,14 @@ from typing import NoReturn, ParamSpec, TypeVar
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
 
 from schemas.errors import UserError
 
@@ -51,8 +58,10 @@ out = Console()
 
 # What a command raises on purpose: exits with a code, Ctrl-C, usage errors (typer.BadParameter and
 # the like derive from the ClickException of the click that typer runs on, its own copy today).
-_CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
-_PASS_THROUGH = (typer.Exit, typer.Abort, _CLICK_EXCEPTION)
+_CLICK_EXCEPTION: type[Exception] = next(
+    c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException"
+)
+_PASS_THROUGH: tuple[type[Exception], ...] = (typer.Exit, typer.Abort, _CLICK_EXCEPTION)
 
 P = ParamSpec("P")
 R = TypeVar("R")
@@ -99,7 +108,7 @@ def progress_bar(console: Console = console) -> Iterator[Callable[[str, int, int
         console=console,
         transient=False,
     ) as bar:
-        tasks: dict[str, int] = {}
+        tasks: dict[str, TaskID] = {}
 
         def update(name: str, done: int, total: int) -> None:
             if name not in tasks:
