@@ -13,9 +13,10 @@ from pathlib import Path
 
 from schemas import catalog
 from schemas import catalog_filter as F
+from schemas.errors import UserError
 
 
-class CatalogError(ValueError):
+class CatalogError(UserError, ValueError):
     """A catalog that cannot be read; the message names the file."""
 
 

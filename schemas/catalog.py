@@ -32,6 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from schemas.atomic import atomic_path
+from schemas.errors import UserError
 from schemas.qc import canonical_flags
 from schemas.versioning import CATALOG, check_version
 
@@ -90,7 +91,7 @@ SESSION_COLUMNS = pa.schema(
 SCHEMA_VERSION_KEY = b"schema_version"
 
 
-class CatalogFormatError(ValueError):
+class CatalogFormatError(UserError, ValueError):
     """A catalog table that cannot be used: newer major version, or a row missing a column."""
 
 

@@ -42,6 +42,7 @@ import pyarrow as pa
 from schemas import catalog
 from schemas import qc as Q
 from schemas.catalog import EPISODE_COLUMNS
+from schemas.errors import UserError
 
 __all__ = [
     "FilterError",
@@ -64,7 +65,7 @@ KEYWORDS = frozenset({"and", "or", "not", "in", "has"})
 FUNCTIONS = ("flag", "no_flag")
 
 
-class FilterError(ValueError):
+class FilterError(UserError, ValueError):
     """A filter expression that does not parse; the message names the source and the column."""
 
 

@@ -23,6 +23,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from schemas.errors import UserError
+
 __all__ = ["DISTORTION_MODELS", "Intrinsics", "IntrinsicsError", "metadata_key"]
 
 # Model -> number of coefficients (``none`` takes none, or zeros).
@@ -33,7 +35,7 @@ DISTORTION_MODELS: dict[str, int] = {"none": 0, "plumb_bob": 5, "fisheye": 4}
 _PLUMB_BOB_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
 
 
-class IntrinsicsError(ValueError):
+class IntrinsicsError(UserError, ValueError):
     """An intrinsics object that does not fit the format; the message names where and the field."""
 
 

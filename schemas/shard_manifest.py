@@ -18,6 +18,7 @@ from pathlib import Path
 
 from schemas._fields import Fields, read_json_object
 from schemas.atomic import write_text_atomic
+from schemas.errors import UserError
 from schemas.split import SPLITS, TRAIN, VAL, EpisodeSplit
 from schemas.versioning import SHARD, SOFTWARE_NAME, SchemaVersionError, check_version
 
@@ -46,7 +47,7 @@ MANIFEST_FILE = "manifest.json"
 JSONDict = dict[str, object]
 
 
-class ManifestError(ValueError):
+class ManifestError(UserError, ValueError):
     """A manifest.json that cannot be used; the message names the file and the field."""
 
 

@@ -19,6 +19,7 @@ import numpy as np
 
 from schemas._fields import Fields, read_json_object
 from schemas.actions import ACTION_DIM, compute_action_stats
+from schemas.errors import UserError
 from schemas.versioning import SHARD, SchemaVersionError, check_version
 
 __all__ = [
@@ -35,7 +36,7 @@ STATS_FILE = "stats.json"
 JSONDict = dict[str, object]
 
 
-class StatsError(ValueError):
+class StatsError(UserError, ValueError):
     """A stats document that cannot be used; the message names the file and the field."""
 
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 from importlib.metadata import PackageNotFoundError, version
 from os import PathLike
 
+from schemas.errors import UserError
+
 __all__ = [
     "SESSION",
     "EPISODE_MCAP",
@@ -22,6 +24,7 @@ __all__ = [
     "parse_version",
     "check_version",
 ]
+
 
 # One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
@@ -43,7 +46,7 @@ def software_version() -> str:
         return UNKNOWN_SOFTWARE_VERSION
 
 
-class SchemaVersionError(ValueError):
+class SchemaVersionError(UserError, ValueError):
     """An artifact's ``schema_version`` is missing, malformed or of an unsupported major version."""
 
 

@@ -24,12 +24,13 @@ from pathlib import Path
 from schemas import catalog
 from schemas import catalog_filter as F
 from schemas import mcap_format as M
+from schemas.errors import UserError
 from schemas.qc import canonical_flags
 
 __all__ = ["EpisodeInput", "InputError", "parse_where", "find_episodes", "matches"]
 
 
-class InputError(ValueError):
+class InputError(UserError, ValueError):
     """Bad usage or input (exit code 2): names the file or the filter term."""
 
 

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from schemas.actions import normalizer_scale_offset
+from schemas.errors import UserError
 from schemas.stats import StatsDocument
 from tokenizer.checkpoint import checkpoint_sha256, config_stats, load_model
 from tokenizer.config import ModelConfig
@@ -30,7 +31,7 @@ from tokenizer.model import ActionRVQ
 __all__ = ["Tokenizer", "TokenError", "to_vlm_ids", "from_vlm_ids"]
 
 
-class TokenError(ValueError):
+class TokenError(UserError, ValueError):
     """Chunks or tokens that the tokenizer cannot take; the message says which and where."""
 
 

@@ -30,6 +30,7 @@ import numpy as np
 
 from schemas.actions import CHUNK_STEPS, action_chunks
 from schemas.episode_read import read_episode
+from schemas.errors import UserError
 from schemas.shard_format import (
     ACTION_DTYPE,
     ACTION_EXT,
@@ -51,7 +52,7 @@ __all__ = [
 ]
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """Training data that cannot be read; the message names the file and member."""
 
 
