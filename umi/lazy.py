@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import importlib
 
-import click
 import typer
-from typer.core import TyperGroup
+from typer.core import TyperCommand, TyperGroup
 
 # name -> ("module:attribute" or "module:factory()", one-line summary), in pipeline order.
 STAGES: dict[str, tuple[str, str]] = {
@@ -54,7 +53,7 @@ STAGES: dict[str, tuple[str, str]] = {
 }
 
 
-def load(name: str) -> click.Command:
+def load(name: str) -> TyperCommand | TyperGroup:
     spec = STAGES[name][0]
     module, attribute = spec.removesuffix("()").split(":")
     target = getattr(importlib.import_module(module), attribute)
@@ -95,5 +94,6 @@ class LazyGroup(TyperGroup):
         if name not in STAGES:
             return super().get_command(ctx, name)
         if self._listing:
-            return click.Command(name, help=STAGES[name][1], short_help=STAGES[name][1])
+            # typer's own command class: typer 0.29 vendors click, so click itself may be absent.
+            return TyperCommand(name, help=STAGES[name][1], short_help=STAGES[name][1])
         return load(name)
