@@ -133,7 +133,11 @@ def _convert(strs: Sequence[str], kind: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _parse_rows(
-    raw: _Raw, index: dict[str, int], kinds: dict[str, str], report: _Report, expected=None
+    raw: _Raw,
+    index: dict[str, int],
+    kinds: dict[str, str],
+    report: _Report,
+    expected: dict[str, str] | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Parse the named columns of every data line: (column values, kept positions in raw.lines).
 

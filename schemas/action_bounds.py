@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 from schemas.actions import ACTION_DIM, GRIPPER_DIMS, NORMALIZED_DIMS, POS_DIMS
 from schemas.problems import Problem
@@ -44,7 +45,7 @@ def dim_name(d: int) -> str:
     return f"{arm}.rot6d[{i - 3}]"
 
 
-def _read(path: Path) -> dict:
+def _read(path: Path) -> dict[str, Any]:
     try:
         doc = json.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
@@ -56,7 +57,7 @@ def _read(path: Path) -> dict:
     return doc
 
 
-def load_stats(source: str | PathLike) -> tuple[dict, Path]:
+def load_stats(source: str | PathLike[str]) -> tuple[dict[str, Any], Path]:
     """(the stats.json document, the file it came from) for any source in the module docstring."""
     p = Path(source)
     if p.is_dir():
@@ -80,7 +81,10 @@ def load_stats(source: str | PathLike) -> tuple[dict, Path]:
 
 
 def bounds_cover(
-    trained_stats: dict, data_stats: dict, tol: float = DEFAULT_TOL, file: str = ""
+    trained_stats: dict[str, Any],
+    data_stats: dict[str, Any],
+    tol: float = DEFAULT_TOL,
+    file: str = "",
 ) -> list[Problem]:
     """Every position / gripper dim where the data leaves the trained limits by more than ``tol``.
 

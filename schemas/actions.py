@@ -104,7 +104,7 @@ def _check_arm(name: str, T: np.ndarray | None, width: np.ndarray | None) -> int
     # Invalid spans must be cut out before chunking; a NaN here would poison normaliser stats.
     if not (np.isfinite(T).all() and np.isfinite(width).all()):
         raise ValueError(f"{name} arm: poses and widths must be finite")
-    return T.shape[0]
+    return int(T.shape[0])
 
 
 def valid_chunk_starts(n_frames: int) -> np.ndarray:
@@ -156,7 +156,7 @@ def action_chunks(
     future = ts[:, None] + np.arange(1, CHUNK_STEPS + 1)  # (M, 24)
     for name, (T, w) in arrays.items():
         arm = out[..., ARM_SLICES[name]]  # a view: writes land in `out`
-        if T is None:
+        if T is None or w is None:  # _check_arm: both or neither
             arm[...] = ABSENT_ARM_STEP
             continue
         T_rel = relative_poses(T[ts], T[future])  # (M, 24, 4, 4), float64 until the end
@@ -174,7 +174,9 @@ def action_chunk(
     t: int,
 ) -> np.ndarray:
     """The ``(24, 20)`` float32 chunk of frame ``t``; see :func:`action_chunks`."""
-    return action_chunks(T_world_tcp_right, width_right, T_world_tcp_left, width_left, [t])[0]
+    chunks = action_chunks(T_world_tcp_right, width_right, T_world_tcp_left, width_left, [t])
+    chunk: np.ndarray = chunks[0]
+    return chunk
 
 
 def decode_action_chunk(
@@ -268,15 +270,30 @@ def normalizer_scale_offset(
     return scale, offset
 
 
-def normalize(actions: np.ndarray, stats: Mapping[str, object], **kwargs: object) -> np.ndarray:
+def normalize(
+    actions: np.ndarray,
+    stats: Mapping[str, object],
+    *,
+    low: str = "min",
+    high: str = "max",
+    eps: float = 1e-7,
+) -> np.ndarray:
     """Normalise ``(..., 20)`` actions (float32 out). Values outside the limits are not clipped."""
-    scale, offset = normalizer_scale_offset(stats, **kwargs)
-    return (np.asarray(actions, dtype=np.float64) * scale + offset).astype(np.float32)
+    scale, offset = normalizer_scale_offset(stats, low, high, eps)
+    out: np.ndarray = (np.asarray(actions, dtype=np.float64) * scale + offset).astype(np.float32)
+    return out
 
 
 def denormalize(
-    normalized: np.ndarray, stats: Mapping[str, object], **kwargs: object
+    normalized: np.ndarray,
+    stats: Mapping[str, object],
+    *,
+    low: str = "min",
+    high: str = "max",
+    eps: float = 1e-7,
 ) -> np.ndarray:
     """Inverse of :func:`normalize` (float32 out)."""
-    scale, offset = normalizer_scale_offset(stats, **kwargs)
-    return ((np.asarray(normalized, dtype=np.float64) - offset) / scale).astype(np.float32)
+    scale, offset = normalizer_scale_offset(stats, low, high, eps)
+    actions = (np.asarray(normalized, dtype=np.float64) - offset) / scale
+    out: np.ndarray = actions.astype(np.float32)
+    return out

@@ -13,7 +13,7 @@ from os import PathLike
 from pathlib import Path
 
 
-def write_bytes_atomic(path: str | PathLike, data: bytes) -> None:
+def write_bytes_atomic(path: str | PathLike[str], data: bytes) -> None:
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -31,5 +31,5 @@ def write_bytes_atomic(path: str | PathLike, data: bytes) -> None:
         raise
 
 
-def write_text_atomic(path: str | PathLike, text: str) -> None:
+def write_text_atomic(path: str | PathLike[str], text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -73,11 +74,13 @@ SESSION_COLUMNS = pa.schema(
 )
 
 
-def read_rows(path: Path) -> list[dict]:
+def read_rows(path: Path) -> list[dict[str, Any]]:
     return pq.read_table(path).to_pylist() if path.exists() else []
 
 
-def upsert(path: Path, schema: pa.Schema, key: str, rows: list[dict], replace: set[str]) -> None:
+def upsert(
+    path: Path, schema: pa.Schema, key: str, rows: list[dict[str, Any]], replace: set[str]
+) -> None:
     """Rewrite ``path`` with ``rows``, dropping old rows whose ``key`` is in ``replace`` or ``rows``."""
     new_keys = {r[key] for r in rows} | replace
     kept = [r for r in read_rows(path) if r[key] not in new_keys]
@@ -88,7 +91,7 @@ def upsert(path: Path, schema: pa.Schema, key: str, rows: list[dict], replace: s
     os.replace(tmp, path)
 
 
-def session_row(**values) -> dict:
+def session_row(**values: Any) -> dict[str, Any]:
     values = dict(values)
     values["drops_json"] = json.dumps(values.pop("drops"), sort_keys=True)
     return values

@@ -16,6 +16,7 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import av
 import cv2
@@ -57,7 +58,8 @@ class ArmTrack:
     @property
     def valid(self) -> np.ndarray:
         """Frames whose pose and width are both valid: the ones an action may use."""
-        return self.pose_valid & self.width_valid
+        valid: np.ndarray = self.pose_valid & self.width_valid
+        return valid
 
 
 @dataclass
@@ -91,7 +93,7 @@ def _frame_index(t_ns: np.ndarray, log_time: int, path: Path, topic: str) -> int
     return k
 
 
-def read_episode(path: str | PathLike) -> Episode:
+def read_episode(path: str | PathLike[str]) -> Episode:
     """Per-frame poses, widths and validity of every arm, the metadata and the log of one episode.
 
     Refuses another major schema version (via :func:`mcap_format.read_episode_info`). Reads every
@@ -106,9 +108,9 @@ def read_episode(path: str | PathLike) -> Episode:
     pose_topics = {M.topic(s, "tcp_pose"): s for s in sides}
     grip_topics = {M.topic(s, "gripper"): s for s in sides}
     qual_topics = {M.topic(s, "tracking"): s for s in sides}
-    poses: dict[str, list] = {s: [] for s in sides}
-    grips: dict[str, list] = {s: [] for s in sides}
-    quals: dict[str, list] = {s: [] for s in sides}
+    poses: dict[str, list[Any]] = {s: [] for s in sides}
+    grips: dict[str, list[Any]] = {s: [] for s in sides}
+    quals: dict[str, list[Any]] = {s: [] for s in sides}
     logs: list[tuple[int, str]] = []
     topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC]
     with path.open("rb") as f:
@@ -169,7 +171,7 @@ def read_episode(path: str | PathLike) -> Episode:
 
 
 def iter_camera_frames(
-    path: str | PathLike,
+    path: str | PathLike[str],
     side: str,
     t_ns: np.ndarray,
     frames: Iterable[int] | None = None,
@@ -191,7 +193,7 @@ def iter_camera_frames(
     codec = None
     pending: deque[int | None] = deque()  # frame index (None: decode-only) of each packet sent
 
-    def frames_out(decoded) -> Iterator[tuple[int, np.ndarray]]:
+    def frames_out(decoded: Iterable[av.VideoFrame]) -> Iterator[tuple[int, np.ndarray]]:
         for frame in decoded:
             k = pending.popleft()
             if k is not None and (wanted is None or k in wanted):
@@ -223,7 +225,7 @@ def iter_camera_frames(
             yield from frames_out(codec.decode(None))
 
 
-def read_attachment(path: str | PathLike, name: str) -> bytes | None:
+def read_attachment(path: str | PathLike[str], name: str) -> bytes | None:
     """The bytes of the episode's attachment called ``name`` (e.g. ``session.json``), or None."""
     with Path(path).open("rb") as f:
         for att in make_reader(f).iter_attachments():
@@ -232,7 +234,7 @@ def read_attachment(path: str | PathLike, name: str) -> bytes | None:
     return None
 
 
-def read_session_doc(path: str | PathLike) -> dict:
+def read_session_doc(path: str | PathLike[str]) -> dict[str, Any]:
     """The raw session's ``session.json`` attached to an episode, parsed; ``{}`` when absent.
 
     Raises :class:`EpisodeReadError` when the attachment is there but is not a JSON object.

@@ -14,7 +14,8 @@ NAL_IDR, NAL_SPS, NAL_PPS = 5, 7, 8
 
 def nal_unit_types(data: bytes) -> list[int]:
     """H.264 NAL unit types of an Annex B buffer, in order."""
-    types, i = [], 0
+    types: list[int] = []
+    i = 0
     while True:
         j = data.find(b"\x00\x00\x01", i)
         if j < 0 or j + 3 >= len(data):

@@ -8,7 +8,7 @@ from os import PathLike
 __all__ = ["sha256_file", "sha256_bytes"]
 
 
-def sha256_file(path: str | PathLike) -> str:
+def sha256_file(path: str | PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):

@@ -11,7 +11,7 @@ import json
 from functools import lru_cache
 from os import PathLike
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jsonschema
 
@@ -72,7 +72,7 @@ SCHEMA_PATH = Path(__file__).parent / "json" / "labels_v1.schema.json"
 _KIND = "labels"
 
 
-def labels_path_for(episode_path: str | PathLike) -> Path:
+def labels_path_for(episode_path: str | PathLike[str]) -> Path:
     """The sidecar of an episode: ``dir/EPISODE.mcap`` -> ``dir/EPISODE.labels.json``."""
     p = Path(episode_path)
     return p.with_name(p.stem + ".labels.json")
@@ -96,7 +96,8 @@ def _schema_problem(err: jsonschema.ValidationError, file: str) -> Problem:
         missing = message.split("'")[1] if message.count("'") >= 2 else ""
         field, message = missing or field, f"missing required field '{missing}'"
     elif err.validator == "enum":
-        message = f"{err.instance!r} is not one of: {', '.join(map(str, err.validator_value))}"
+        allowed = cast(list[Any], err.validator_value)  # the stubs also allow "Unset"
+        message = f"{err.instance!r} is not one of: {', '.join(map(str, allowed))}"
     elif err.validator == "pattern" and err.validator_value == "\\S":
         message = "empty text"
     elif err.validator == "pattern" and err.validator_value == "^[A-Za-z0-9_-]+$":
@@ -104,14 +105,16 @@ def _schema_problem(err: jsonschema.ValidationError, file: str) -> Problem:
     return Problem(file, _json_path(path), field, message)
 
 
-def _frame_range(rec: dict) -> tuple[int, int] | None:
+def _frame_range(rec: dict[str, Any]) -> tuple[int, int] | None:
     a, b = rec.get("frame_start"), rec.get("frame_end")
-    ok = all(isinstance(v, int) and not isinstance(v, bool) for v in (a, b))
-    return (a, b) if ok else None
+    if isinstance(a, int) and isinstance(b, int):
+        return None if isinstance(a, bool) or isinstance(b, bool) else (a, b)
+    return None
 
 
-def _check_ids(records: list, kind: str, id_key: str, file: str) -> list[Problem]:
-    problems, seen = [], {}
+def _check_ids(records: list[Any], kind: str, id_key: str, file: str) -> list[Problem]:
+    problems: list[Problem] = []
+    seen: dict[str, int] = {}
     for i, rec in enumerate(records):
         rid = rec.get(id_key) if isinstance(rec, dict) else None
         if not isinstance(rid, str):
@@ -130,8 +133,10 @@ def _check_ids(records: list, kind: str, id_key: str, file: str) -> list[Problem
     return problems
 
 
-def _check_ranges(records: list, kind: str, frame_count: int | None, file: str) -> list[Problem]:
-    problems = []
+def _check_ranges(
+    records: list[Any], kind: str, frame_count: int | None, file: str
+) -> list[Problem]:
+    problems: list[Problem] = []
     for i, rec in enumerate(records):
         rng = _frame_range(rec) if isinstance(rec, dict) else None
         if rng is None:
@@ -158,14 +163,14 @@ def _check_ranges(records: list, kind: str, frame_count: int | None, file: str) 
     return problems
 
 
-def _check_overlaps(records: list, kind: str, id_key: str, file: str) -> list[Problem]:
-    spans = []
+def _check_overlaps(records: list[Any], kind: str, id_key: str, file: str) -> list[Problem]:
+    spans: list[tuple[int, int, int, Any]] = []
     for i, rec in enumerate(records):
         rng = _frame_range(rec) if isinstance(rec, dict) else None
         if rng is not None and rng[1] > rng[0]:
             spans.append((rng[0], rng[1], i, rec.get(id_key)))
     spans.sort()
-    problems = []
+    problems: list[Problem] = []
     for j, (a, b, i, rid) in enumerate(spans):
         for c, d, k, other in spans[j + 1 :]:
             if c >= b:  # sorted by start: nothing later can overlap [a, b)
@@ -182,8 +187,10 @@ def _check_overlaps(records: list, kind: str, id_key: str, file: str) -> list[Pr
     return problems
 
 
-def _check_edited_fields(records: list, kind: str, allowed: tuple, file: str) -> list[Problem]:
-    problems = []
+def _check_edited_fields(
+    records: list[Any], kind: str, allowed: tuple[str, ...], file: str
+) -> list[Problem]:
+    problems: list[Problem] = []
     for i, rec in enumerate(records):
         prov = rec.get("provenance") if isinstance(rec, dict) else None
         fields = prov.get("edited_fields") if isinstance(prov, dict) else None
@@ -204,7 +211,7 @@ def _check_edited_fields(records: list, kind: str, allowed: tuple, file: str) ->
     return problems
 
 
-def validate_labels(doc: Any, file: str | PathLike) -> list[Problem]:
+def validate_labels(doc: Any, file: str | PathLike[str]) -> list[Problem]:
     """Every problem with a labels document, JSON Schema first, then the semantic rules.
 
     Raises :class:`~schemas.versioning.SchemaVersionError` for a missing or unknown major
@@ -221,8 +228,8 @@ def validate_labels(doc: Any, file: str | PathLike) -> list[Problem]:
     errors = sorted(_validator().iter_errors(doc), key=lambda e: list(map(str, e.absolute_path)))
     problems = [_schema_problem(e, file) for e in errors]
 
-    clips = doc.get("clips") if isinstance(doc.get("clips"), list) else []
-    steps = doc.get("steps") if isinstance(doc.get("steps"), list) else []
+    clips: list[Any] = doc["clips"] if isinstance(doc.get("clips"), list) else []
+    steps: list[Any] = doc["steps"] if isinstance(doc.get("steps"), list) else []
     fc = doc.get("frame_count")
     frame_count = fc if isinstance(fc, int) and not isinstance(fc, bool) and fc > 0 else None
 
@@ -261,7 +268,7 @@ def validate_labels(doc: Any, file: str | PathLike) -> list[Problem]:
     return problems
 
 
-def load_labels(path: str | PathLike) -> dict:
+def load_labels(path: str | PathLike[str]) -> dict[str, Any]:
     """Read and validate a sidecar; raises :class:`ValidationError` listing every problem."""
     file = str(path)
     text = Path(path).read_text(encoding="utf-8")
@@ -270,12 +277,12 @@ def load_labels(path: str | PathLike) -> dict:
     except json.JSONDecodeError as exc:
         raise ValidationError([Problem(file, f"line {exc.lineno}", "", exc.msg)]) from None
     problems = validate_labels(doc, file)
-    if problems:
+    if problems or not isinstance(doc, dict):  # not an object: one of the problems
         raise ValidationError(problems)
     return doc
 
 
-def save_labels(path: str | PathLike, doc: dict, validate: bool = True) -> None:
+def save_labels(path: str | PathLike[str], doc: dict[str, Any], validate: bool = True) -> None:
     """Write a sidecar atomically (temp file + ``os.replace``), as sorted, indented JSON.
 
     Sorted keys and a fixed layout make re-saving an unchanged document byte-identical, so edits
@@ -290,9 +297,10 @@ def save_labels(path: str | PathLike, doc: dict, validate: bool = True) -> None:
     write_text_atomic(path, json.dumps(doc, indent=2, sort_keys=True, ensure_ascii=False) + "\n")
 
 
-def step_at_frame(doc: dict, frame: int) -> dict | None:
+def step_at_frame(doc: dict[str, Any], frame: int) -> dict[str, Any] | None:
     """The step covering ``frame`` (steps do not overlap), or None for an unlabelled frame."""
-    for step in doc.get("steps", []):
+    steps: list[dict[str, Any]] = doc.get("steps", [])
+    for step in steps:
         if step["frame_start"] <= frame < step["frame_end"]:
             return step
     return None

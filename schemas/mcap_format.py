@@ -156,7 +156,9 @@ _TIMESTAMP = "." + timestamp_pb2.Timestamp.DESCRIPTOR.full_name
 _TIMESTAMP_FILE = timestamp_pb2.Timestamp.DESCRIPTOR.file.name
 
 
-def _field(name: str, number: int, kind: int, type_name: str = "", repeated: bool = False) -> _F:
+def _field(
+    name: str, number: int, kind: _F.Type.ValueType, type_name: str = "", repeated: bool = False
+) -> _F:
     label = _F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
     f = _F(name=name, number=number, type=kind, label=label)
     if type_name:  # an explicitly set empty type_name is still "set" and fails the pool's check
@@ -292,7 +294,7 @@ class EpisodeInfo:
     attachments: tuple[str, ...] = ()
 
 
-def read_episode_info(path: str | PathLike) -> EpisodeInfo:
+def read_episode_info(path: str | PathLike[str]) -> EpisodeInfo:
     """Open an episode MCAP and check that this reader understands it.
 
     Refuses (:class:`~schemas.versioning.SchemaVersionError`, naming the file and both versions) a
@@ -312,7 +314,8 @@ def read_episode_info(path: str | PathLike) -> EpisodeInfo:
             )
         summary = reader.get_summary()
 
-    channels, counts, start, end, attachments = {}, {}, None, None, ()
+    channels, counts, start, end = {}, {}, None, None
+    attachments: tuple[str, ...] = ()
     if summary is not None:
         for cid, ch in summary.channels.items():
             schema = summary.schemas.get(ch.schema_id)

@@ -120,4 +120,5 @@ def is_rotation(R: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     eye = np.eye(3)
     ortho = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max(axis=(-1, -2)) <= tol
-    return ortho & (np.abs(np.linalg.det(R) - 1.0) <= tol)
+    ok: np.ndarray = ortho & (np.abs(np.linalg.det(R) - 1.0) <= tol)
+    return ok

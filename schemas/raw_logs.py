@@ -169,9 +169,10 @@ class TrackerLog:
     @property
     def trustworthy(self) -> np.ndarray:
         """bool (N,): ``pose_valid and connected and tracking_result == Running_OK``."""
-        return (
+        ok: np.ndarray = (
             self.pose_valid & self.connected & (self.tracking_result == TrackingResult.Running_OK)
         )
+        return ok
 
 
 @dataclass(frozen=True, eq=False)
@@ -210,7 +211,7 @@ class EncoderLog:
 # Readers
 
 
-def read_timestamps_csv(path: str | os.PathLike) -> CameraTimestamps:
+def read_timestamps_csv(path: str | os.PathLike[str]) -> CameraTimestamps:
     """Read a camera timestamps CSV (``frame_counter,device_time_ns,host_time_ns``).
 
     ``frame_counter`` and ``device_time_ns`` must strictly increase: a row that breaks that is
@@ -268,7 +269,7 @@ def _detect_pose_format(header: Sequence[str]) -> str | None:
     return None
 
 
-def read_tracker_log(path: str | os.PathLike, pose_format: str | None = None) -> TrackerLog:
+def read_tracker_log(path: str | os.PathLike[str], pose_format: str | None = None) -> TrackerLog:
     """Read a tracker pose log.
 
     ``pose_format`` is session.json's ``trackers[].pose_format``; a header of the other format is
@@ -402,7 +403,7 @@ def read_tracker_log(path: str | os.PathLike, pose_format: str | None = None) ->
     )
 
 
-def read_events_csv(path: str | os.PathLike) -> EventLog:
+def read_events_csv(path: str | os.PathLike[str]) -> EventLog:
     """Read an events CSV (``host_time_ns,event``); unknown event names are dropped and reported."""
     path = Path(path)
     report = _Report(str(path))
@@ -426,7 +427,7 @@ def read_events_csv(path: str | os.PathLike) -> EventLog:
     )
 
 
-def read_encoder_csv(path: str | os.PathLike) -> EncoderLog:
+def read_encoder_csv(path: str | os.PathLike[str]) -> EncoderLog:
     """Read an encoder CSV (``host_time_ns,width_m``); NaN/inf widths are dropped and reported."""
     path = Path(path)
     report = _Report(str(path))

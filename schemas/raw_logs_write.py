@@ -10,8 +10,10 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from schemas.atomic import write_text_atomic
 from schemas.poses import is_rotation
@@ -30,14 +32,14 @@ from schemas.raw_logs_format import (
 )
 
 
-def _atomic_write(path: str | os.PathLike, header: Sequence[str], rows: list[str]) -> None:
+def _atomic_write(path: str | os.PathLike[str], header: Sequence[str], rows: list[str]) -> None:
     """Write header + rows to ``path`` through a temporary file in the same directory."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(path, "\n".join([",".join(header), *rows]) + "\n")
 
 
-def _int_column(values, name: str, n: int | None = None) -> np.ndarray:
+def _int_column(values: ArrayLike, name: str, n: int | None = None) -> np.ndarray:
     a = np.asarray(values)
     if a.ndim != 1:
         raise ValueError(f"{name} must be 1-D, got shape {a.shape}")
@@ -52,13 +54,16 @@ def _int_column(values, name: str, n: int | None = None) -> np.ndarray:
     return a.astype(np.int64)
 
 
-def _rows(fmt: str, columns: Sequence[list]) -> list[str]:
+def _rows(fmt: str, columns: Sequence[list[Any]]) -> list[str]:
     # One %-format per row over Python scalars: the fastest exact formatting numpy offers us.
     return list(map(fmt.__mod__, zip(*columns, strict=True)))
 
 
 def write_timestamps_csv(
-    path: str | os.PathLike, frame_counter, device_time_ns, host_time_ns
+    path: str | os.PathLike[str],
+    frame_counter: ArrayLike,
+    device_time_ns: ArrayLike,
+    host_time_ns: ArrayLike,
 ) -> None:
     """Write a camera timestamps CSV: one row per video frame, in video order (ints, ns)."""
     fc = _int_column(frame_counter, "frame_counter")
@@ -83,12 +88,12 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def write_tracker_log(
-    path: str | os.PathLike,
-    host_time_ns,
-    T,
-    pose_valid,
-    connected,
-    tracking_result,
+    path: str | os.PathLike[str],
+    host_time_ns: ArrayLike,
+    T: ArrayLike,
+    pose_valid: ArrayLike,
+    connected: ArrayLike,
+    tracking_result: ArrayLike,
     pose_format: str = "openvr_3x4",
     quat_order: str = "wxyz",
 ) -> None:
@@ -130,7 +135,9 @@ def write_tracker_log(
     _atomic_write(path, header, _rows(fmt, columns))
 
 
-def write_events_csv(path: str | os.PathLike, host_time_ns, events: Sequence[str]) -> None:
+def write_events_csv(
+    path: str | os.PathLike[str], host_time_ns: ArrayLike, events: Sequence[str]
+) -> None:
     """Write an events CSV; ``events`` are ``"START"``, ``"STOP"`` or ``"ABORT"``."""
     ht = _int_column(host_time_ns, "host_time_ns")
     events = [str(e) for e in events]
@@ -142,7 +149,9 @@ def write_events_csv(path: str | os.PathLike, host_time_ns, events: Sequence[str
     _atomic_write(path, EVENTS_COLUMNS, _rows("%d,%s", [ht.tolist(), events]))
 
 
-def write_encoder_csv(path: str | os.PathLike, host_time_ns, width_m) -> None:
+def write_encoder_csv(
+    path: str | os.PathLike[str], host_time_ns: ArrayLike, width_m: ArrayLike
+) -> None:
     """Write an encoder CSV: gripper width in metres per host timestamp."""
     ht = _int_column(host_time_ns, "host_time_ns")
     w = np.asarray(width_m, dtype=np.float64)

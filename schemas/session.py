@@ -58,7 +58,7 @@ SESSION_FILE = "session.json"
 # Public API
 
 
-def _version_gate(doc: dict, file: str) -> tuple[list[Problem], bool]:
+def _version_gate(doc: dict[str, Any], file: str) -> tuple[list[Problem], bool]:
     """(problems, newer_minor): a wrong major version is the only problem worth reporting."""
     version = doc.get("schema_version")
     if not isinstance(version, str):
@@ -77,7 +77,7 @@ def _version_gate(doc: dict, file: str) -> tuple[list[Problem], bool]:
     return [], minor > s_minor
 
 
-def validate_session_json(doc: dict, file: str, session_dir: Path | None = None) -> list[Problem]:
+def validate_session_json(doc: Any, file: str, session_dir: Path | None = None) -> list[Problem]:
     """Every problem of a parsed session.json: version, JSON Schema, then semantic checks.
 
     ``file`` names the document in the Problems. With ``session_dir``, referenced files must
@@ -118,7 +118,7 @@ def _read_session_json(file: Path) -> tuple[Any, list[Problem]]:
         return None, [Problem(name, "", "", "invalid JSON: nested too deeply")]
 
 
-def load_session(session_dir: str | Path) -> dict:
+def load_session(session_dir: str | Path) -> dict[str, Any]:
     """Read and validate ``SESSION_DIR/session.json``; return it as a dict.
 
     Raises :class:`~schemas.versioning.SchemaVersionError` for a missing, malformed or other-major
@@ -134,7 +134,7 @@ def load_session(session_dir: str | Path) -> dict:
     if isinstance(doc, dict):
         check_version(doc.get("schema_version"), SESSION, file, "session.json")
     problems = validate_session_json(doc, str(file), session_dir)
-    if problems:
+    if problems or not isinstance(doc, dict):  # not an object: one of the problems
         raise ValidationError(problems)
     return doc
 

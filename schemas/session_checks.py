@@ -9,7 +9,7 @@ from __future__ import annotations
 import re
 from datetime import datetime
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -27,17 +27,17 @@ _GRIPPER_ROLE_SIDE = {"right_gripper": "right", "left_gripper": "left"}
 _HASH = re.compile(r"sha256:[0-9a-f]{64}")
 
 
-def _is_num(x: Any) -> bool:
+def _is_num(x: Any) -> TypeGuard[int | float]:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
-def _str(entry: dict, key: str) -> str | None:
+def _str(entry: dict[str, Any], key: str) -> str | None:
     """``entry[key]`` when it is a string (the schema reports it otherwise), else None."""
     value = entry.get(key)
     return value if isinstance(value, str) else None
 
 
-def _items(doc: dict, key: str) -> list[tuple[int, dict]]:
+def _items(doc: dict[str, Any], key: str) -> list[tuple[int, dict[str, Any]]]:
     """(index, entry) of the dict entries of list field ``key``; anything else is skipped."""
     seq = doc.get(key)
     if not isinstance(seq, list):
@@ -63,11 +63,11 @@ def _is_safe_relpath(rel: str) -> bool:
 
 
 class _Semantic:
-    def __init__(self, doc: dict, file: str, session_dir: Path | None):
+    def __init__(self, doc: dict[str, Any], file: str, session_dir: Path | None):
         self.doc, self.file, self.session_dir = doc, file, session_dir
         self.problems: list[Problem] = []
 
-    def add(self, parts: list, message: str, field: str | None = None) -> None:
+    def add(self, parts: list[Any], message: str, field: str | None = None) -> None:
         f = _field_of(parts) if field is None else field
         self.problems.append(Problem(self.file, json_path(parts), f, message))
 
@@ -143,7 +143,7 @@ class _Semantic:
             if isinstance(ext, dict):
                 self.extrinsics(["trackers", i, "extrinsics"], ext)
 
-    def extrinsics(self, parts: list, ext: dict) -> None:
+    def extrinsics(self, parts: list[Any], ext: dict[str, Any]) -> None:
         matrices = {}
         for key in ("T_tracker_tcp", "T_tracker_camera"):
             T = _matrix(ext.get(key))
@@ -209,12 +209,12 @@ class _Semantic:
     def sides(self) -> None:
         cams = {_str(c, "side"): i for i, c in _items(self.doc, "cameras")}
         grips = {_str(g, "side"): i for i, g in _items(self.doc, "grippers")}
-        trackers = {
+        trackers: dict[str | None, int] = {
             _GRIPPER_ROLE_SIDE[t["role"]]: i
             for i, t in _items(self.doc, "trackers")
             if _str(t, "role") in _GRIPPER_ROLE_SIDE
         }
-        parts = {
+        parts: dict[str, tuple[dict[str | None, int], str]] = {
             "cameras": (cams, "a camera"),
             "trackers": (trackers, "a tracker with role '{side}_gripper'"),
             "grippers": (grips, "a grippers[] entry"),
@@ -241,9 +241,9 @@ class _Semantic:
             if name not in names:
                 self.add(["clock_offsets", name], f"no camera is named {name!r}")
 
-    def file_refs(self) -> list[tuple[list, str]]:
+    def file_refs(self) -> list[tuple[list[Any], str]]:
         """(JSON path parts, relative path) of every file session.json names."""
-        refs: list[tuple[list, str]] = []
+        refs: list[tuple[list[Any], str]] = []
         named = {
             "cameras": ("video_file", "timestamps_file"),
             "trackers": ("pose_log",),
@@ -257,7 +257,7 @@ class _Semantic:
         return [(p, r) for p, r in refs if isinstance(r, str) and r]
 
     def files(self) -> None:
-        first: dict[str, list] = {}
+        first: dict[str, list[Any]] = {}
         for parts, rel in self.file_refs():
             if not _is_safe_relpath(rel):
                 self.add(parts, f"{rel!r} must be a relative path inside the session directory")

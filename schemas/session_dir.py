@@ -19,7 +19,7 @@ ENCODER_RANGE_SLACK_M = 0.01
 
 
 class _CsvChecks:
-    def __init__(self, doc: dict, session_dir: Path):
+    def __init__(self, doc: dict[str, Any], session_dir: Path):
         self.doc, self.dir = doc, session_dir
         self.problems: list[Problem] = []
         self.camera_span: dict[str, tuple[str, int, int]] = {}  # side -> (name, t0, t1)
@@ -86,7 +86,8 @@ class _CsvChecks:
                     f"no trustworthy pose (pose_valid=1, connected=1, tracking_result=200) "
                     f"in {len(log)} rows of the {role} tracker",
                 )
-            self.overlap(path, log.host_time_ns, _GRIPPER_ROLE_SIDE.get(role), "pose log")
+            side = None if role is None else _GRIPPER_ROLE_SIDE.get(role)
+            self.overlap(path, log.host_time_ns, side, "pose log")
 
     def encoders(self) -> None:
         for _, g in _items(self.doc, "grippers"):

@@ -9,9 +9,10 @@ import functools
 import json
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from jsonschema import Draft202012Validator
+from jsonschema.exceptions import ValidationError
 
 from schemas.problems import Problem
 from schemas.versioning import SESSION
@@ -22,9 +23,10 @@ _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 
 
 @functools.cache
-def session_schema() -> dict:
+def session_schema() -> dict[str, Any]:
     """The JSON Schema of session.json (parsed once)."""
-    return json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+    schema: dict[str, Any] = json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
+    return schema
 
 
 @functools.cache
@@ -79,8 +81,9 @@ def _json_type(value: Any) -> str:
     return _JSON_TYPE.get(type(value), type(value).__name__)
 
 
-def _schema_message(err) -> str:
-    v, vv, inst = err.validator, err.validator_value, err.instance
+def _schema_message(err: ValidationError) -> str:
+    # The stubs allow "Unset" for errors built by hand; iter_errors sets both to the JSON values.
+    v, vv, inst = err.validator, cast(Any, err.validator_value), cast(Any, err.instance)
     if v == "type":
         wanted = " or ".join(vv) if isinstance(vv, list) else vv
         return f"expected {wanted}, got {_json_type(inst)} {_short(inst)}"
@@ -108,7 +111,7 @@ def _schema_problems(doc: Any, file: str, tolerate_unknown: bool) -> list[Proble
     problems: list[Problem] = []
     seen: set[str] = set()
 
-    def named(parts: list, message: str) -> None:
+    def named(parts: list[str | int], message: str) -> None:
         # "required" and "additionalProperties" errors concern keys of an object: report each key
         # once, at its own path (jsonschema repeats a required error per missing key).
         where = json_path(parts)
@@ -139,7 +142,7 @@ def _schema_problems(doc: Any, file: str, tolerate_unknown: bool) -> list[Proble
     return problems
 
 
-def _nonfinite_problems(doc: Any, file: str, path: list | None = None) -> list[Problem]:
+def _nonfinite_problems(doc: Any, file: str, path: list[str | int] | None = None) -> list[Problem]:
     path = path or []
     if isinstance(doc, _NonFinite):
         return [Problem(file, json_path(path), _field_of(path), f"{doc} is not valid JSON")]

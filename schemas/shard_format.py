@@ -149,7 +149,8 @@ def _is_forbidden(ext: str) -> bool:
 
 
 def _load_npy(data: bytes) -> np.ndarray:
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    array: np.ndarray = np.load(io.BytesIO(data), allow_pickle=False)
+    return array
 
 
 def _check_image(data: bytes) -> list[str]:

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import io
 import tarfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from os import PathLike
 from typing import BinaryIO
 
@@ -53,7 +53,7 @@ def member_info(name: str, size: int) -> tarfile.TarInfo:
     return info
 
 
-def ordered_exts(exts) -> list[str]:
+def ordered_exts(exts: Iterable[str]) -> list[str]:
     """Extensions of one sample in member order: :data:`MEMBER_ORDER`, then the rest sorted."""
     exts = list(exts)
     known = [e for e in MEMBER_ORDER if e in exts]
@@ -78,7 +78,7 @@ class ShardTarWriter:
     def write(self, sample: Mapping[str, object]) -> None:
         key = sample["__key__"]
         for ext in ordered_exts(k for k in sample if not k.startswith("__")):
-            data = bytes(sample[ext])
+            data = bytes(_member(sample, ext))
             self._tar.addfile(member_info(f"{key}.{ext}", len(data)), io.BytesIO(data))
         self.samples += 1
 
@@ -86,12 +86,23 @@ class ShardTarWriter:
         self._tar.close()
 
 
+def _member(sample: Mapping[str, object], ext: str) -> bytes | bytearray | memoryview:
+    """One member's data; anything but bytes is a programming error, named here."""
+    value = sample[ext]
+    if not isinstance(value, bytes | bytearray | memoryview):
+        raise TypeError(
+            f"sample {sample.get('__key__')!r}: .{ext} is {type(value).__name__}, not bytes"
+        )
+    return value
+
+
 def sample_tar_size(sample: Mapping[str, object]) -> int:
     """Bytes one sample adds to a shard: a 512-byte header per member plus data padded to 512."""
-    return sum(512 + -(-len(v) // 512) * 512 for k, v in sample.items() if not k.startswith("__"))
+    sizes = (len(_member(sample, k)) for k in sample if not k.startswith("__"))
+    return sum(512 + -(-n // 512) * 512 for n in sizes)
 
 
-def iter_samples(path: str | PathLike) -> Iterator[dict[str, object]]:
+def iter_samples(path: str | PathLike[str]) -> Iterator[dict[str, object]]:
     """Samples of a shard, raw, in file order: ``{"__key__": key, ext: bytes, ...}``.
 
     Splits a member name at its first dot, as webdataset does.

@@ -28,7 +28,7 @@ def parse_version(version: str) -> tuple[int, int]:
     return int(major), int(minor)
 
 
-def check_version(found: object, supported: str, path: str | PathLike, kind: str) -> None:
+def check_version(found: object, supported: str, path: str | PathLike[str], kind: str) -> None:
     """Refuse ``found`` unless its major version equals ``supported``'s.
 
     ``kind`` names the artifact ("session.json", "labels", ...) for the message.
