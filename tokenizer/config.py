@@ -10,8 +10,12 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from schemas.actions import ACTION_DIM, CHUNK_STEPS, GRIPPER_DIMS, POS_DIMS, ROT_DIMS
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 __all__ = [
     "GroupConfig",
@@ -166,7 +170,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
 
 
-def config_to_dict(cfg: object) -> dict:
+def config_to_dict(cfg: DataclassInstance) -> dict:
     """JSON-ready dict of a config dataclass (tuples become lists)."""
     return dataclasses.asdict(cfg)
 

@@ -28,6 +28,7 @@ import json
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 from pathlib import Path
 
 import numpy as np
@@ -88,7 +89,7 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
         if ACTION_EXT not in sample:
             raise SourceError(f"{path}: sample {key} has no {ACTION_EXT}")
         try:
-            a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
+            a = np.load(io.BytesIO(cast(bytes, sample[ACTION_EXT])), allow_pickle=False)
         except ValueError as exc:
             raise SourceError(
                 f"{path}: member {key}.{ACTION_EXT}: not a plain .npy: {exc}"
@@ -153,6 +154,7 @@ def encode_shards(
     manifest = _read_manifest(manifest_path)
     tok = Tokenizer.load(ckpt_dir, device=device)
     ck = tok.checkpoint_id
+    assert ck is not None  # Tokenizer.load records the checkpoint's hash
     shards = find_shards(shards_dir)
     if not shards:
         raise SourceError(f"{shards_dir}: no shard-*.tar files")

@@ -9,6 +9,7 @@ rotation, gripper), within a group latent-major then depth, so RDT2's 27 are
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -34,7 +35,7 @@ class ModelOutput:
 
 def token_layout(cfg: ModelConfig) -> list[dict]:
     """One entry per token position: ``{"index", "group", "latent", "depth"}``."""
-    out = []
+    out: list[dict[str, Any]] = []
     for g in cfg.groups:
         for latent in range(cfg.num_latents):
             for depth in range(g.depth):
@@ -61,9 +62,17 @@ class ActionRVQ(nn.Module):
         for g in cfg.groups:
             self.register_buffer(f"dims_{g.name}", torch.tensor(g.dims), persistent=False)
 
+    def group_models(self) -> list[GroupVQVAE]:
+        """The groups' models, typed (an ``nn.ModuleList`` is typed as holding any module)."""
+        return cast(list[GroupVQVAE], list(self.groups))
+
     def levels(self) -> list[tuple[str, int, VectorQuantizer]]:
         """``(group name, depth, quantiser)`` for every level, in group then depth order."""
-        return [(gm.group.name, d, q) for gm in self.groups for d, q in enumerate(gm.rvq.levels)]
+        return [
+            (gm.group.name, d, q)
+            for gm in self.group_models()
+            for d, q in enumerate(gm.rvq.quantizers())
+        ]
 
     def _dims(self, gm: GroupVQVAE) -> torch.Tensor:
         return getattr(self, f"dims_{gm.group.name}")
@@ -85,7 +94,7 @@ class ActionRVQ(nn.Module):
         losses: dict[str, torch.Tensor] = {}
         loss = x.new_zeros(())
         commit = x.new_zeros(())
-        for gm in self.groups:
+        for gm in self.group_models():
             dims = self._dims(gm)
             target = x[..., dims]
             r, idx, c, n = gm(target, update=update)
@@ -102,7 +111,7 @@ class ActionRVQ(nn.Module):
     @torch.no_grad()
     def init_codebooks(self, x: torch.Tensor) -> None:
         """Input standardisation and every level's codebook from normalised chunks ``x``."""
-        for gm in self.groups:
+        for gm in self.group_models():
             g = x[..., self._dims(gm)]
             gm.init_from_data(g)
             gm.rvq.init_from(gm._in(g))
@@ -110,7 +119,11 @@ class ActionRVQ(nn.Module):
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised chunks ``(B, T, D)`` -> tokens ``(B, num_tokens)`` int64."""
         return torch.cat(
-            [gm.encode(x[..., self._dims(gm)]).reshape(x.shape[0], -1) for gm in self.groups], 1
+            [
+                gm.encode(x[..., self._dims(gm)]).reshape(x.shape[0], -1)
+                for gm in self.group_models()
+            ],
+            1,
         )
 
     def decode(self, tokens: torch.Tensor, depth: int | None = None) -> torch.Tensor:
@@ -125,7 +138,7 @@ class ActionRVQ(nn.Module):
             (tokens.shape[0], cfg.chunk_steps, cfg.action_dim), dtype=torch.float32
         )
         start = 0
-        for gm in self.groups:
+        for gm in self.group_models():
             k = n * gm.group.depth
             idx = tokens[:, start : start + k].reshape(-1, n, gm.group.depth)
             out[..., self._dims(gm)] = gm.decode(idx, depth)

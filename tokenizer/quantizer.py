@@ -136,6 +136,14 @@ class VectorQuantizer(nn.Module):
     # 1.43 vs 1.61 mm at depth 6 on fixed principal-component latents)
     RADIUS = 0.3
 
+    # Buffers (register_buffer): typed here, as nn.Module's attribute lookup cannot know them.
+    codebook: torch.Tensor
+    embed_avg: torch.Tensor
+    cluster_size: torch.Tensor
+    steps_unused: torch.Tensor
+    initted: torch.Tensor
+    gain: torch.Tensor
+
     def __init__(self, dim: int, cfg: QuantizerConfig):
         super().__init__()
         if cfg.anchor <= 0:

@@ -9,6 +9,8 @@ commitment ``beta * |z - sg(sum)|^2``.
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -25,6 +27,10 @@ class ResidualVQ(nn.Module):
         self.dropout = cfg.dropout
         self.commitment = cfg.commitment
         self.levels = nn.ModuleList(VectorQuantizer(dim, cfg) for _ in range(depth))
+
+    def quantizers(self) -> list[VectorQuantizer]:
+        """The levels, typed (an ``nn.ModuleList`` is typed as holding any module)."""
+        return cast(list[VectorQuantizer], list(self.levels))
 
     @property
     def depth(self) -> int:
@@ -65,7 +71,7 @@ class ResidualVQ(nn.Module):
     def init_from(self, z: torch.Tensor) -> None:
         """Initialise every level from data, level by level on the residual left so far."""
         residual = z
-        for level in self.levels:
+        for level in self.quantizers():
             level.init_from(residual)
             q, _, _, _ = level(residual, update=False)
             residual = residual - q
@@ -75,7 +81,7 @@ class ResidualVQ(nn.Module):
         """Inference: indices ``(..., depth)`` of latents ``z`` (..., dim) (exact fast search)."""
         residual = z
         idx = []
-        for level in self.levels:
+        for level in self.quantizers():
             i, q = level.quantize(residual)
             residual = residual - q
             idx.append(i)
@@ -84,7 +90,8 @@ class ResidualVQ(nn.Module):
     def decode(self, idx: torch.Tensor, depth: int | None = None) -> torch.Tensor:
         """Latents from indices ``(..., depth)``; ``depth`` uses only the first levels (a prefix)."""
         depth = self.depth if depth is None else min(depth, self.depth)
-        out = self.levels[0].decode_indices(idx[..., 0])
+        levels = self.quantizers()
+        out = levels[0].decode_indices(idx[..., 0])
         for level_i in range(1, depth):
-            out = out + self.levels[level_i].decode_indices(idx[..., level_i])
+            out = out + levels[level_i].decode_indices(idx[..., level_i])
         return out

@@ -138,6 +138,8 @@ def _check_stats(doc: dict, path: Path) -> None:
         missing = [f"action.{k}" for k in ("min", "max") if k not in action]
     if missing:
         raise SourceError(f"{path}: stats.json lacks {', '.join(missing)}")
+    if not isinstance(action, dict):
+        raise SourceError(f"{path}: field 'action' must be an object")
     for k in ("min", "max"):
         v = np.asarray(action[k], dtype=np.float64)
         if v.shape != (ACTION_SHAPE[1],) or not np.isfinite(v).all():
@@ -160,7 +162,9 @@ def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
                 key, _, ext = base.partition(".")
                 if ext not in (ACTION_EXT, META_EXT):
                     continue
-                data = tar.extractfile(member).read()
+                f = tar.extractfile(member)
+                assert f is not None  # a regular file (isfile above) always has data
+                data = f.read()
                 where = f"{path}: member {member.name}"
                 if ext == ACTION_EXT:
                     try:

@@ -134,7 +134,8 @@ def train(
         raise ValueError("no training chunks (every episode is in the validation split)")
     x_all = torch.from_numpy(train_np).to(device)
 
-    decay, no_decay = [], []
+    decay: list[torch.nn.Parameter] = []
+    no_decay: list[torch.nn.Parameter] = []
     for name, p in model.named_parameters():
         if not p.requires_grad:  # fixed at their data initialisation (ModelConfig.train_encoder)
             continue

@@ -86,6 +86,12 @@ def linear_basis(xc: torch.Tensor, n: int, latent: int, kind: str) -> torch.Tens
 
 
 class GroupVQVAE(nn.Module):
+    # Buffers (register_buffer; ``lin`` only on the linear path), typed for the checker.
+    lin: torch.Tensor
+    shift: torch.Tensor
+    scale: torch.Tensor
+    mse_scale: torch.Tensor
+
     def __init__(
         self,
         group: GroupConfig,
@@ -125,6 +131,7 @@ class GroupVQVAE(nn.Module):
         if linear:  # the networks start as the (fixed) linear path's corrections: zero
             heads = [self.decoder.net[-1].proj] + ([self.encoder.net[-1]] if self.encoder else [])
             for head in heads:
+                assert isinstance(head, nn.Linear)  # TimeConv.proj, and the Encoder's last layer
                 nn.init.zeros_(head.weight)
         if encoder_fixed:
             self.rvq.requires_grad_(False)
@@ -136,7 +143,8 @@ class GroupVQVAE(nn.Module):
         self.scale.copy_(x.std(0).clamp(min=1e-3))
         self.mse_scale.copy_(1.0 / x.var(0).mean().clamp(min=1e-12))
         if self.linear:
-            self.lin.copy_(linear_basis(x - self.shift, *self.lin.shape[1:], self.group.linear))
+            n, latent = self.lin.shape[1:]
+            self.lin.copy_(linear_basis(x - self.shift, n, latent, self.group.linear))
 
     def _in(self, x: torch.Tensor) -> torch.Tensor:
         z = 0.0 if self.encoder is None else self.encoder((x - self.shift) / self.scale)
@@ -146,6 +154,7 @@ class GroupVQVAE(nn.Module):
             # (tokens must not depend on how chunks are batched).
             xc = (x - self.shift).flatten(1).double()
             z = z + torch.einsum("bf,fnl->bnl", xc, self.lin.double()).to(x.dtype)
+        assert isinstance(z, torch.Tensor)  # no encoder only on the linear path (__init__)
         return z
 
     def _out(self, zq: torch.Tensor) -> torch.Tensor:
