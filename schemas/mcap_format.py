@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, timestamp_pb2
@@ -231,7 +232,8 @@ def _tracking_quality_file() -> descriptor_pb2.FileDescriptorProto:
 FILE_DESCRIPTORS = (_gripper_state_file(), _tracking_quality_file())
 
 
-def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> type:
+def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> Any:
+    # Any: a class built from a descriptor at run time; a checker cannot know its fields or enums.
     # The default pool already holds google/protobuf/timestamp.proto (imported above), and
     # mcap_protobuf's writer walks `DESCRIPTOR.file.dependencies`, so register there.
     pool = descriptor_pool.Default()

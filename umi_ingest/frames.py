@@ -35,7 +35,7 @@ def usable_frames(ts: CameraTimestamps, clock: ClockAlignment, n_video: int) -> 
     has_row[clock.frame_index] = True
     has_video = np.arange(n) < n_video
     bad = ts.out_of_order_frames(n)
-    drops = Counter()
+    drops: Counter[str] = Counter()
     drops["lost_on_rig"] = ts.n_lost_frames
     drops["no_timestamp_row"] = int(np.sum(has_video & ~has_row))
     drops["no_video_frame"] = int(np.sum(~has_video))

@@ -30,7 +30,7 @@ def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     table = Table(title=f"umi ingest -> {out_dir}")
     for col in ("session", "status", "episodes", "frames in", "written", "dropped", "% used"):
         table.add_column(col, justify="left" if col in ("session", "status") else "right")
-    drops = Counter()
+    drops: Counter[str] = Counter()
     for o in outcomes:
         drops.update(o.drops)
         table.add_row(

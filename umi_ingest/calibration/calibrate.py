@@ -286,7 +286,7 @@ def _board_views(
     frames = decode_gray_frames(session_dir / camera["video_file"], wanted)
     detector = cv2.aruco.CharucoDetector(board.cv_board())
     model = CameraModel.from_session(camera["intrinsics"])
-    views = []
+    views: list[BoardView | None] = []
     for idx in picks:
         images = [frames[i] for i in idx.tolist() if i in frames]
         if len(images) < MIN_FRAMES_PER_WINDOW:
@@ -370,7 +370,7 @@ def _hand_eye(
         )
         return None, None
     A = np.stack([windows[i].T_base_tracker for i in seen])
-    seen_views = [views[i] for i in seen]
+    seen_views = [v for i in seen if (v := views[i]) is not None]  # seen: views not None
     spread = _orientation_spread_deg(A[:, :3, :3])
     if spread < MIN_SPREAD_DEG:
         reasons.append(

@@ -148,9 +148,12 @@ class H264Passthrough:
         if len(entries) and (s.frames in (0, len(entries))):
             self._keyframes = tuple(i for i, e in enumerate(entries) if e.is_keyframe)
             return [e.timestamp for e in entries]
-        dts, keys = [], []
+        dts: list[int] = []
+        keys: list[int] = []
         for p in self._container.demux(s):
             if p.size:
+                if p.dts is None:
+                    raise RuntimeError(f"{self.path}: packet {len(dts)} has no decode timestamp")
                 if p.is_keyframe:
                     keys.append(len(dts))
                 dts.append(p.dts)
@@ -217,6 +220,8 @@ class H264Passthrough:
             index = 0
         for frame in self._container.decode(s):
             if index is None:
+                if frame.dts is None:
+                    raise RuntimeError(f"{self.path}: a frame has no decode timestamp")
                 index = bisect.bisect_left(self._dts, frame.dts)
             if index >= stop:
                 break
@@ -243,6 +248,8 @@ class H264Passthrough:
             last_pts = p.pts
             if index is None:
                 # The seek lands on a keyframe at or before the target: find where we are.
+                if p.dts is None:
+                    raise RuntimeError(f"{self.path}: a packet has no decode timestamp")
                 index = bisect.bisect_left(self._dts, p.dts)
                 if index >= len(self._dts) or self._dts[index] != p.dts:
                     raise RuntimeError(f"{self.path}: packet dts {p.dts} not in the index")
@@ -323,7 +330,8 @@ def _image(frame: av.VideoFrame, mode: str) -> np.ndarray:
         return frame.to_ndarray(format="rgb24")
     if frame.format.name in _LUMA_FIRST:
         plane = frame.planes[0]
-        luma = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)
+        # A plane is a buffer; PyAV's stubs do not say so.
+        luma = np.frombuffer(plane, np.uint8).reshape(plane.height, plane.line_size)  # type: ignore[call-overload]
         # A read-only view into the decoded frame (which it keeps alive), not a copy: OpenCV
         # takes the row stride as it is, and the copy cost 5 % of a 1440x1080 ingest.
         view = luma[:, : plane.width]
@@ -361,6 +369,7 @@ class _Decoder:
 
     def _pair(self, frame: av.VideoFrame) -> VideoFrame:
         vf = self._pending.popleft()
+        assert self.mode is not None  # only decoding decoders pair frames
         return VideoFrame(vf.index, vf.data, vf.keyframe, vf.lead_in, _image(frame, self.mode))
 
 

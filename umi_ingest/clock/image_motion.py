@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import os
 from collections.abc import Iterable, Iterator, Mapping
+from typing import Any
 
 import av
 import cv2
@@ -102,7 +103,8 @@ class _PairTracker:
         inl = inliers.ravel() == 1
         x0 = np.c_[b0[inl], np.ones(inl.sum())]
         n_sol, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
-        out, seen = [], []
+        out: list[Any] = []
+        seen: list[int] = []
         for k in range(n_sol):
             if any(np.abs(Rs[k] - Rs[j]).max() < 1e-9 for j in seen):
                 continue
@@ -213,13 +215,18 @@ def camera_rotation_rate(
     """
     t_ns = np.asarray(t_ns, dtype=np.int64)
     select = np.ones(len(t_ns), dtype=bool) if select is None else np.asarray(select, dtype=bool)
-    if isinstance(frames, (str, os.PathLike)):
-        frames = decode_gray(frames, work_width, select)
+    images: Iterable[np.ndarray | None] = (
+        decode_gray(frames, work_width, select) if isinstance(frames, str | os.PathLike) else frames
+    )
     tracker: _PairTracker | None = None
     prev, t_prev = None, 0
-    mids, dts, cands, quality, new_chain = [], [], [], [], []
+    mids: list[int] = []
+    dts: list[int] = []
+    cands: list[Any] = []
+    quality: list[float] = []
+    new_chain: list[bool] = []
     chained = False  # whether the previous pair ended on the frame now in ``prev``
-    for i, image in enumerate(frames):
+    for i, image in enumerate(images):
         if i >= len(t_ns):
             break
         if not select[i] or image is None:

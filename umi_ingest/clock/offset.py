@@ -173,7 +173,8 @@ class _Scorer:
         else:
             lo, hi = np.arange(n), np.arange(n) + 1
         rows = np.repeat(np.arange(n), hi - lo)
-        cols = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)] or [[]])
+        spans = [np.arange(a, b) for a, b in zip(lo, hi, strict=True)]
+        cols = np.concatenate(spans or [np.zeros(0)])
         cols = cols.astype(np.int64)
         d = (cam_t[cols] - cam_t[rows]) / smooth_ns if smooth_ns > 0 else np.zeros(len(rows))
         self.kernel = sparse.csr_matrix((np.exp(-0.5 * d * d), (rows, cols)), shape=(n, n))
@@ -390,7 +391,9 @@ def estimate_offset(
     t, dt, omega = cam_t[order].astype(np.float64), cam_dt[order], cam_omega[order]
     integral = _Integral(np.asarray(trk_t_ns), np.asarray(trk_omega, dtype=np.float64))
     smooth_ns = smooth_ms * MS
-    scorer, found, method = None, None, "xcorr_rotation_translation"
+    scorer: _Scorer | None = None
+    found: _Search | None = None
+    method = "xcorr_rotation_translation"
     if cam_translation is not None and cam_normal is not None and trk_poses is not None:
         trans = np.asarray(cam_translation, dtype=np.float64).reshape(-1, 3)[order]
         normal = np.asarray(cam_normal, dtype=np.float64).reshape(-1, 3)[order]
@@ -409,7 +412,8 @@ def estimate_offset(
             joint = _Scorer(t, dt, features, joint_at, lags, smooth_ns)
             if joint.keep.sum() < min_samples:
                 break
-            scorer, found = joint, _search(joint, lags, None if attempt == 0 else found.lag_ns)
+            # The second attempt starts at the first one's estimate.
+            scorer, found = joint, _search(joint, lags, None if found is None else found.lag_ns)
     if scorer is None:
         scorer, method = (
             _Scorer(t, dt, omega, integral.mean_rate, lags, smooth_ns),
@@ -419,6 +423,7 @@ def estimate_offset(
             return none("too_few_samples", int(scorer.keep.sum()), scorer.motion_rms(0.0))
         found = _search(scorer, lags)
 
+    assert found is not None  # set with scorer
     n = int(scorer.keep.sum())
     motion = scorer.motion_rms(found.lag_ns)
     if motion < min_motion:
@@ -528,7 +533,9 @@ def estimate_drift(
     if n_windows < 3:  # two points always fit a line
         return DriftEstimate(0.0, float("inf"), False, t_ref, empty, empty, empty)
     edges = np.linspace(t0, t1 + 1, n_windows + 1)
-    ts, offs, confs = [], [], []
+    t_list: list[int] = []
+    off_list: list[float] = []
+    conf_list: list[float] = []
     for a, b in zip(edges[:-1], edges[1:], strict=True):
         m = (cam.t_ns >= a) & (cam.t_ns < b)
         est = estimate_offset(
@@ -542,10 +549,10 @@ def estimate_drift(
             cam_normal=None if cam.normal is None else cam.normal[m],
             trk_poses=trk_poses,
         )
-        ts.append(int(np.median(cam.t_ns[m])) if m.any() else int((a + b) / 2))
-        offs.append(est.offset_ns)
-        confs.append(est.confidence)
-    ts, offs, confs = np.array(ts), np.array(offs, dtype=np.float64), np.array(confs)
+        t_list.append(int(np.median(cam.t_ns[m])) if m.any() else int((a + b) / 2))
+        off_list.append(est.offset_ns)
+        conf_list.append(est.confidence)
+    ts, offs, confs = np.array(t_list), np.array(off_list, dtype=np.float64), np.array(conf_list)
     good = confs >= min_confidence
     if good.sum() < 3:
         return DriftEstimate(0.0, float("inf"), False, t_ref, ts, offs, confs)

@@ -11,6 +11,8 @@ conventions (:mod:`umi_ingest.fusion.fuse`).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
@@ -83,8 +85,11 @@ def kf_forward(
     order = np.lexsort((ev_i < 0, ev_t))
     out = np.full((len(q_ns), 4, 4), np.nan)
     valid = np.zeros(len(q_ns), dtype=bool)
-    pos = rot = nominal = None
-    t_last = t_prev = None
+    # None until the first trusted sample (filterpy's filters are untyped); times set with them.
+    pos: Any = None
+    rot: Any = None
+    nominal: Any = None
+    t_last = t_prev = 0
     for e in order.tolist():
         te, i = int(ev_t[e]), int(ev_i[e])
         if pos is not None and (te - t_last) * 1e-9 > max_gap_s and i >= 0:

@@ -221,7 +221,7 @@ class FusedSamples:
             n_samples=n,
             n_trusted=int(self.trusted.sum()),
             n_accepted=int(accepted.sum()),
-            rejected={f.name: int((gate.reason & f).astype(bool).sum()) for f in Reject},
+            rejected={str(f.name): int((gate.reason & f).astype(bool).sum()) for f in Reject},
             n_tracks=len(tracks),
             n_switches=gate.n_switches,
             n_dropped_tracks=gate.n_dropped_tracks,

@@ -256,6 +256,7 @@ def gate_samples(
             f, b = _Filter(cfg, Track(start), i, ti, ps[i], qs[i]), None
             continue
         if to_burst:
+            assert b is not None  # assign() sends a pose to the burst only when there is one
             b.update(i, pb)
         else:
             b = _Filter(cfg, Track(SWITCH), i, ti, ps[i], qs[i])

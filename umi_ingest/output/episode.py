@@ -12,6 +12,7 @@ at a frame's time.
 from __future__ import annotations
 
 import heapq
+from functools import partial
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +22,7 @@ import numpy as np
 from schemas import mcap_format as M
 from schemas.poses import pos_quat_xyzw_from_T
 from umi_ingest.camera.video import H264Passthrough, encode_jpeg
-from umi_ingest.output.mcap_writer import EpisodeWriter
+from umi_ingest.output.mcap_writer import EpisodeWriter, Pose
 
 Event = tuple[int, int, Callable[[EpisodeWriter], None]]
 
@@ -65,8 +66,10 @@ def _video_events(cam: CameraStream, grid_t: np.ndarray, start: int, stop: int) 
                 t = shown[frame.index]
             else:
                 # Never at a frame's time: a reader tells frames from decode-only messages by it.
-                t = cam.t_of_video.get(frame.index)
-                if t is None:
+                t_video = cam.t_of_video.get(frame.index)
+                if t_video is not None:
+                    t = t_video
+                else:
                     t = t_prev + 1 if t_prev is not None else shown[first] - (first - frame.index)
                 if t_prev is not None:
                     t = max(t, t_prev + 1)
@@ -74,8 +77,13 @@ def _video_events(cam: CameraStream, grid_t: np.ndarray, start: int, stop: int) 
             yield (
                 t,
                 -1 if decode_only else 0,
-                lambda w, f=frame, t=t, d=decode_only: w.add_video_frame(
-                    cam.side, t, f.data, f.keyframe, decode_only=d
+                partial(
+                    EpisodeWriter.add_video_frame,
+                    side=cam.side,
+                    t_ns=t,
+                    data=frame.data,
+                    keyframe=frame.keyframe,
+                    decode_only=decode_only,
                 ),
             )
 
@@ -88,13 +96,17 @@ def _jpeg_events(
         for index, image in video.decoded(min(shown), max(shown) + 1):
             if index in shown:
                 t, data = shown[index], encode_jpeg(image, quality)
-                yield t, 0, lambda w, t=t, d=data: w.add_jpeg(cam.side, t, d)
+                yield t, 0, partial(EpisodeWriter.add_jpeg, side=cam.side, t_ns=t, jpeg_bytes=data)
 
 
 def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) -> Iterator[Event]:
     t0 = int(grid_t[start])
     for side in arms:
-        yield t0, 1, lambda w, s=side: w.add_calibration(s, t0, intrinsics[s])
+        yield (
+            t0,
+            1,
+            partial(EpisodeWriter.add_calibration, side=side, t_ns=t0, intrinsics=intrinsics[side]),
+        )
     # Positions and quaternions of the whole episode at once (see mcap_writer.Pose).
     tracker = {s: pos_quat_xyzw_from_T(a.T_world_tracker[start:stop]) for s, a in arms.items()}
     tcp = {s: pos_quat_xyzw_from_T(a.T_world_tcp[start:stop]) for s, a in arms.items()}
@@ -102,7 +114,7 @@ def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) ->
         t = int(grid_t[k])
 
         def write(w: EpisodeWriter, k=k, t=t) -> None:
-            tf = {}
+            tf: dict[str, tuple[str, Pose]] = {}
             i = k - start
             for side, arm in arms.items():
                 p, q = tracker[side]

@@ -196,25 +196,25 @@ class EpisodeWriter:
         if self._closed:
             return
         try:
-            self._require_open()
+            writer, file = self._require_open()
             self._flush_logs(None)
             frames = self._frame_times()
             if self.strict:
                 self._check_frames(frames)
             t0 = frames[0]
             for name, values in self._auto_metadata(frames).items():
-                self._writer.add_metadata(name, M.metadata_strings(values))
-            self._writer.add_attachment(
+                writer.add_metadata(name, M.metadata_strings(values))
+            writer.add_attachment(
                 create_time=t0,
                 log_time=t0,
                 name=M.SESSION_ATTACHMENT,
                 media_type=M.SESSION_ATTACHMENT_MEDIA_TYPE,
                 data=self.session_json,
             )
-            self._writer.finish()
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
+            writer.finish()
+            file.flush()
+            os.fsync(file.fileno())
+            file.close()
             os.replace(self.tmp_path, self.path)
             _fsync_dir(self.path.parent)
         except BaseException:
@@ -229,18 +229,19 @@ class EpisodeWriter:
             self._file.close()
         self.tmp_path.unlink(missing_ok=True)
 
-    def _require_open(self) -> None:
-        if self._writer is None or self._closed:
+    def _require_open(self) -> tuple[Writer, IO[bytes]]:
+        if self._writer is None or self._file is None or self._closed:
             raise RuntimeError(f"{self.path}: the writer is not open (use it as a context manager)")
+        return self._writer, self._file
 
     # --- messages ---------------------------------------------------------------------------
 
     def _write(self, topic: str, msg, t_ns: int, frame: bool = True) -> None:
-        self._require_open()
+        writer, _ = self._require_open()
         t_ns = int(t_ns)
         self._flush_logs(t_ns)
         self._check_time(topic, t_ns)
-        self._writer.write_message(topic, msg, log_time=t_ns, publish_time=t_ns)
+        writer.write_message(topic, msg, log_time=t_ns, publish_time=t_ns)
         if frame and topic != M.LOG_TOPIC and not topic.endswith("/calibration"):
             self._times.setdefault(topic, []).append(t_ns)
 
@@ -384,14 +385,15 @@ class EpisodeWriter:
                 f"{self.path}: log at {t_ns} ns is earlier than the last message written "
                 f"({self._last_t} ns)"
             )
-        msg = _stamp(Log(level=int(level), message=message, name=name), t_ns)
+        msg = _stamp(Log(level=Log.Level.ValueType(int(level)), message=message, name=name), t_ns)
         heapq.heappush(self._logs, (t_ns, next(self._log_order), msg))
 
     def _flush_logs(self, until_ns: int | None) -> None:
         while self._logs and (until_ns is None or self._logs[0][0] <= until_ns):
             t_ns, _, msg = heapq.heappop(self._logs)
             self._check_time(M.LOG_TOPIC, t_ns)
-            self._writer.write_message(M.LOG_TOPIC, msg, log_time=t_ns, publish_time=t_ns)
+            writer, _ = self._require_open()
+            writer.write_message(M.LOG_TOPIC, msg, log_time=t_ns, publish_time=t_ns)
 
     # --- metadata ---------------------------------------------------------------------------
 

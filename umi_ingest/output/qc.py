@@ -7,6 +7,8 @@ jitter is sub-millimetre, so several mm of high-frequency motion on a fused pose
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from umi_ingest.camera.image_stats import frozen
@@ -51,7 +53,7 @@ def episode_qc(
     A frozen frame is one whose image did not change while its camera moved: a still camera's
     frames can be near-identical after H.264 compression, a moving one's never are."""
     coverage = min(float(np.mean(a["pose_gap_ms"] <= MEASURED_GAP_MS)) for a in arms.values())
-    qc = {
+    qc: dict[str, Any] = {
         "pose_valid_fraction": coverage,
         "gripper_valid_fraction": min(float(np.mean(a["width_valid"])) for a in arms.values()),
         "max_pose_gap_ms": max(float(np.max(a["pose_gap_ms"], initial=0.0)) for a in arms.values()),

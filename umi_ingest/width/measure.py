@@ -186,10 +186,10 @@ class TagWidthMeter:
             # cell or two per threshold window of 3 and 13 px; ArUco's third default window (23
             # px) costs half the call there and merges candidates on so small a canvas (on the
             # benchmark's frames it found 860 of 926 tags against 922 without it).
-            track = cv2.aruco.DetectorParameters()
-            track.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-            track.adaptiveThreshWinSizeMax = 13
-            self._track_detector = cv2.aruco.ArucoDetector(dictionary, track)
+            track_params = cv2.aruco.DetectorParameters()
+            track_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            track_params.adaptiveThreshWinSizeMax = 13
+            self._track_detector = cv2.aruco.ArucoDetector(dictionary, track_params)
         self._cells = int(dictionary.markerSize) + 2 * int(params.markerBorderBits)
         self._patterns = {
             t: MarkerPattern(dictionary, t, int(params.markerBorderBits)) for t in self.tag_ids
