@@ -402,7 +402,7 @@ def estimate_offset(
         # The plane hardly depends on the lag (it is static; the lag only blurs the distance
         # scale), so the first fit is at the middle of the range and the second at the estimate.
         lag0 = 0.5 * (lags[0] + lags[-1])
-        for attempt in range(2):
+        for _attempt in range(2):
             plane = _fit_plane(
                 a, b, trans, normal, trk_poses, lag0 if found is None else found.lag_ns
             )

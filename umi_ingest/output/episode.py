@@ -12,9 +12,9 @@ at a frame's time.
 from __future__ import annotations
 
 import heapq
-from functools import partial
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
