@@ -129,7 +129,7 @@ def generate_variants(
     ]
     rng.shuffle(rewrites)
     chosen = _pick(rewrites, [], n_rewrites, [sentence])
-    simple = []
+    simple: list[str] = []
     # Drop the hand, the attributes, or both; each kind first so all three appear.
     kinds = [(full, None), (head, "h"), (head, None)] if head != full else [(full, None)]
     for o, keep_hand in kinds:

@@ -121,7 +121,7 @@ def steps(
     existing sidecar (stage 1 runs first where there is none)."""
     _check_exist(episodes)
     if backend == "rule":
-        labeler = RuleLabeler()
+        labeler: RuleLabeler | VLMLabeler = RuleLabeler()
     elif backend == "vlm":
         cfg = config_from_env(vlm_base_url, vlm_model, vlm_api_key)
         if not cfg["base_url"] or not cfg["model"]:

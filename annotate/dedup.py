@@ -49,7 +49,7 @@ def _from_json(doc, file: str) -> list[Item]:
             key = f"{ep}/{s.get('step_id', i)}"
             if isinstance(s.get("sentence"), str):
                 items.append(Item(key, s["sentence"], f"$.steps[{i}].sentence"))
-            variants = s.get("variants") if isinstance(s.get("variants"), dict) else {}
+            variants = s["variants"] if isinstance(s.get("variants"), dict) else {}
             for kind in ("rewrites", "simplified"):
                 for k, t in enumerate(variants.get(kind, []) or []):
                     if isinstance(t, str):

@@ -101,7 +101,7 @@ def tasks_doc(ctx: EpisodeContext, labels_path: Path, params: Params = Params())
 def with_steps(doc: dict, ctx: EpisodeContext, params: Params = Params()) -> dict:
     """Stage 2: ``doc`` with its steps replaced by rule-based steps inside each of its clips."""
     sig = ctx.signals(params)
-    steps = []
+    steps: list[dict] = []
     for clip in doc["clips"]:
         for sp in find_steps(
             sig, clip["frame_start"], clip["frame_end"], ctx.objects, ctx.family, params

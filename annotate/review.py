@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 import cv2
 
@@ -149,7 +150,7 @@ def _parse(review: Path) -> tuple[dict, list[dict], list[dict], list[Problem]]:
             continue
         # The last column is free text and may hold a '|'.
         cols = cols[: len(names) - 1] + [" | ".join(cols[len(names) - 1 :])]
-        rec = dict(zip(names, cols, strict=True))
+        rec: dict[str, Any] = dict(zip(names, cols, strict=True))
         rec["line"] = n
         bad = False
         for f in ("frame_start", "frame_end"):
@@ -358,6 +359,7 @@ def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, dict
     for r in clips:
         old = old_clips.get(r["clip_id"])
         rec = {k: r[k] for k in ("clip_id", "frame_start", "frame_end", "task_id", "instruction")}
+        prov: dict[str, Any]
         if old is None:
             fields = [k for k in rec if k != "clip_id"]
             prov = {"labeler": "human"}
@@ -376,6 +378,7 @@ def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, dict
     for r in sorted(steps, key=lambda s: s["frame_start"]):
         old = old_steps.get(r["step_id"])
         rec = {k: r[k] for k in _STEP_COLS[1:]}
+        variants: dict[str, list[str]]
         if old is None:
             fields = [k for k in rec if k != "step_id"]
             variants = {"rewrites": [], "simplified": []}

@@ -127,6 +127,6 @@ def image_features(view: EpisodeView) -> dict:
     out = {}
     for side in _sides(view):
         dh = view.images(side).dhash
-        picks = np.linspace(0, len(dh) - 1, 8).round().astype(int) if len(dh) else []
+        picks = np.linspace(0, len(dh) - 1, 8).round().astype(int) if len(dh) else np.zeros(0, int)
         out[side] = [str(int(dh[k])) for k in picks]
     return out

@@ -73,7 +73,7 @@ def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
         w[idx] = Rotation.from_matrix(rel).as_rotvec() * scale[idx, None]
     n = v.shape[0]
     dp, dr = np.zeros(n), np.zeros(n)
-    for k in np.flatnonzero(ok):
+    for k in np.flatnonzero(ok).tolist():
         before = [j for j in range(max(0, k - half), k) if ok[j]]
         after = [j for j in range(k + 1, min(n, k + half + 1)) if ok[j]]
         if len(before) < 2 or len(after) < 2:

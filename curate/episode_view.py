@@ -63,8 +63,10 @@ class EpisodeView:
 
     def intrinsics(self, side: str) -> tuple[np.ndarray | None, int | None]:
         raw = self.meta(M.META_CALIBRATION).get(f"{self.camera_name(side)}.intrinsics")
+        if not raw:
+            return None, None
         try:
-            d = json.loads(raw) if raw else None
+            d = json.loads(raw)
             K = np.array([[d["fx"], 0, d["cx"]], [0, d["fy"], d["cy"]], [0, 0, 1.0]])
             return K, int(d["width"])
         except (ValueError, KeyError, TypeError):

@@ -26,7 +26,8 @@ HOME_RE = re.compile(rb"/(?:home|Users)/[A-Za-z0-9_.-]+")
 
 def jpeg_metadata_segments(data: bytes) -> list[str]:
     """Names of APP segments that carry personal metadata (``Exif``, ``XMP``) in a JPEG."""
-    found, i = [], 2
+    found: list[str] = []
+    i = 2
     if data[:2] != b"\xff\xd8":
         return found
     while i + 4 <= len(data) and data[i] == 0xFF:
@@ -99,7 +100,9 @@ class _Scanner:
                     str(path), f"member {m.name} (header)", f"{m.uname} {m.gname} {m.name}".encode()
                 )
                 if m.isfile():
-                    data = tf.extractfile(m).read()
+                    member = tf.extractfile(m)
+                    assert member is not None  # a regular file (isfile above) has data
+                    data = member.read()
                     self.bytes_(
                         str(path), f"member {m.name}", data, jpeg=m.name.endswith((".jpg", ".jpeg"))
                     )
@@ -116,7 +119,7 @@ def _strings(v) -> Iterator[str]:
             yield from _strings(x)
 
 
-def _files(paths: Iterable[Path]) -> Iterator[Path]:
+def _files(paths: Iterable[str | Path]) -> Iterator[Path]:
     for p in map(Path, paths):
         if p.is_dir():
             yield from sorted(f for f in p.rglob("*") if f.is_file())

@@ -64,7 +64,10 @@ class CharucoSpec:
         """(H, W) uint8 print of the board (0 black, 255 white), ``margin_px`` of white around."""
         w = self.squares_x * px_per_square + 2 * margin_px
         h = self.squares_y * px_per_square + 2 * margin_px
-        return self.cv_board().generateImage((w, h), marginSize=margin_px, borderBits=1)
+        image: np.ndarray = self.cv_board().generateImage(
+            (w, h), marginSize=margin_px, borderBits=1
+        )
+        return image
 
 
 @lru_cache(maxsize=8)

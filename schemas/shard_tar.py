@@ -21,7 +21,7 @@ import io
 import tarfile
 from collections.abc import Iterable, Iterator, Mapping
 from os import PathLike
-from typing import BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 __all__ = [
     "TAR_FORMAT",
@@ -60,6 +60,14 @@ def ordered_exts(exts: Iterable[str]) -> list[str]:
     return known + sorted(e for e in exts if e not in MEMBER_ORDER)
 
 
+class WritableFile(Protocol):
+    """All a :class:`ShardTarWriter` uses of its file (tarfile's mode "w"): write and tell."""
+
+    def write(self, data: bytes, /) -> int: ...
+
+    def tell(self) -> int: ...
+
+
 class ShardTarWriter:
     """Write samples (``{"__key__": key, ext: bytes}``) into an open binary file.
 
@@ -67,8 +75,10 @@ class ShardTarWriter:
     which is what a writer needs to cap a shard's size.
     """
 
-    def __init__(self, fileobj: BinaryIO):
-        self._tar = tarfile.open(fileobj=fileobj, mode="w", format=TAR_FORMAT)
+    def __init__(self, fileobj: BinaryIO | WritableFile):
+        # typeshed's tarfile wants read, seek and close too, which mode "w" never calls.
+        tar = tarfile.open(fileobj=fileobj, mode="w", format=TAR_FORMAT)  # type: ignore[call-overload]
+        self._tar: tarfile.TarFile = tar
         self.samples = 0
 
     @property
@@ -102,12 +112,14 @@ def sample_tar_size(sample: Mapping[str, object]) -> int:
     return sum(512 + -(-n // 512) * 512 for n in sizes)
 
 
-def iter_samples(path: str | PathLike[str]) -> Iterator[dict[str, object]]:
+def iter_samples(path: str | PathLike[str]) -> Iterator[dict[str, Any]]:
     """Samples of a shard, raw, in file order: ``{"__key__": key, ext: bytes, ...}``.
+
+    (``Any``: the key is a str, every other value bytes, which a dict type cannot say.)
 
     Splits a member name at its first dot, as webdataset does.
     """
-    current: dict[str, object] | None = None
+    current: dict[str, Any] | None = None
     with tarfile.open(path, mode="r:") as tar:
         for info in tar:
             if not info.isfile():

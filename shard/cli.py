@@ -11,12 +11,19 @@ from __future__ import annotations
 import re
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, NoReturn
 
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeElapsedColumn,
+)
 from rich.table import Table
 
 from schemas.action_bounds import DEFAULT_TOL, StatsError, bounds_cover, load_stats
@@ -42,7 +49,7 @@ console = Console(stderr=True)
 out = Console()
 
 
-def _fail(message: str, code: int = 2) -> None:
+def _fail(message: str, code: int = 2) -> NoReturn:
     console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
@@ -170,8 +177,10 @@ def shard_command(
         if not tokenizer.exists():
             _fail(f"--tokenizer: {tokenizer}: no such checkpoint")
 
+        tokenize = TOKENIZE  # checked above; a closure would see the module global unchecked
+
         def after(shards_dir: Path) -> None:
-            TOKENIZE(tokenizer, shards_dir)
+            tokenize(tokenizer, shards_dir)
 
     try:
         with Progress(
@@ -181,7 +190,7 @@ def shard_command(
             TimeElapsedColumn(),
             console=console,
         ) as bar:
-            tasks: dict[str, int] = {}
+            tasks: dict[str, TaskID] = {}
 
             def progress(name: str, done: int, total: int) -> None:
                 if name not in tasks:

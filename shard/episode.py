@@ -39,7 +39,7 @@ import numpy as np
 from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
 from schemas.atomic import write_text_atomic
-from schemas.episode_read import EpisodeReadError, iter_camera_frames, read_episode
+from schemas.episode_read import Episode, EpisodeReadError, iter_camera_frames, read_episode
 from schemas.labels import load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
@@ -212,7 +212,7 @@ class EpisodePlan:
     """An episode's samples before the images: which frames, their chunks, meta and account."""
 
     job: EpisodeJob
-    episode: object  # schemas.episode_read.Episode
+    episode: Episode
     keep: np.ndarray  # frames that become samples, increasing
     chunks: np.ndarray  # (len(keep), 24, 20) float32
     metas: list[dict]
@@ -229,8 +229,9 @@ def plan_episode(job: EpisodeJob) -> EpisodePlan | dict:
     arms = [a for a in ARMS if a in ep.arms]
     filled = {a: _filled(ep.arms[a]) for a in arms}
     none = (None, None)
+    right, left = filled.get("right", none), filled.get("left", none)
     chunks = (
-        action_chunks(*filled.get("right", none), *filled.get("left", none), keep)
+        action_chunks(right[0], right[1], left[0], left[1], keep)
         if keep.size
         else np.zeros((0, CHUNK_STEPS, 20), np.float32)
     )
@@ -307,7 +308,7 @@ def save_account(plan: EpisodePlan | dict) -> dict:
         result = plan
     else:
         job_spool, result = plan.job.spool, plan.result
-    if job_spool is not None:
+    if job_spool is not None and not isinstance(plan, dict):
         _, actions_path, json_path = spool_paths(job_spool, result["episode"])
         tmp = actions_path.with_name(actions_path.name + ".tmp.npy")
         np.save(tmp, plan.chunks, allow_pickle=False)

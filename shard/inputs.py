@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import operator
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -173,7 +174,7 @@ def _mcap_input(path: Path, beside: dict[Path, dict[str, dict]]) -> EpisodeInput
     return EpisodeInput(path, row.get("episode_id") or path.stem, row)
 
 
-def find_episodes(sources: list[str | PathLike]) -> list[EpisodeInput]:
+def find_episodes(sources: Sequence[str | PathLike]) -> list[EpisodeInput]:
     """Episodes named by ``sources`` (files, folders of ``*.mcap``, catalogs), by id, no repeats."""
     found: dict[str, EpisodeInput] = {}
     beside: dict[Path, dict[str, dict]] = {}

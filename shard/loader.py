@@ -66,6 +66,7 @@ from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -98,7 +99,7 @@ class UnsafeSampleError(ValueError):
 
 def shard_urls(source: str | PathLike | Sequence[str | PathLike]) -> list[str]:
     """Shard paths of a set: a folder (its ``shard-*.tar``, sorted), a shard file or a list."""
-    if isinstance(source, (list, tuple)):
+    if not isinstance(source, str | PathLike):
         return [str(u) for u in source]
     p = Path(source)
     if p.is_dir():
@@ -359,8 +360,8 @@ def make_train_dataset(
     sets, texts = [], []
     for i, src in enumerate(sources):
         urls = shard_urls(src)
-        is_dir = isinstance(src, (str, PathLike)) and Path(src).is_dir()
-        texts.append(load_instructions(Path(src) if is_dir else Path(urls[0]).parent))
+        folder = Path(src) if isinstance(src, str | PathLike) and Path(src).is_dir() else None
+        texts.append(load_instructions(folder or Path(urls[0]).parent))
         if resampled:
             shards = ResampledShardShare(urls, seed=seed, set_index=i)
         else:
@@ -370,7 +371,7 @@ def make_train_dataset(
         raw = wds.DataPipeline(shards, MappedTarSamples())
         sets.append(_Tagged(raw, i))
     stream = sets[0] if len(sets) == 1 else _Mix(sets, weights, seed)
-    stages = [stream]
+    stages: list[Any] = [stream]
     if shuffle > 1:
         stages.append(wds.shuffle(shuffle, initial=min(shuffle, 256), seed=seed))
     stages.append(ThreadedDecode(SampleDecoder(texts, augment_instructions, seed), decode_threads))

@@ -32,6 +32,7 @@ from datetime import UTC, datetime
 from itertools import islice
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -43,6 +44,7 @@ from schemas.shard_tar import iter_samples
 from schemas.versioning import SHARD
 from shard.episode import (
     EpisodeJob,
+    EpisodePlan,
     ImageTransform,
     encode_episode,
     plan_episode,
@@ -224,7 +226,9 @@ class _Runner:
         self.lookahead = 2 * n_workers
         self.futures: dict[str, Future] = {}
         self.pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
-        self.plans: dict[str, object] = {}  # in-process: the plan behind an account just made
+        self.plans: dict[
+            str, EpisodePlan | dict
+        ] = {}  # in-process: the plan behind an account just made
 
     def _submit_ahead(self) -> None:
         if self.pool is None:
@@ -480,7 +484,8 @@ def _finish(out_dir, spool, journal, splits, results, by_id, hashes, labels_hash
         for split in SPLITS
         for entry in journal["shards"][split]
     ]
-    episodes, dropped, failed = [], {}, []
+    episodes, failed = [], []
+    dropped: dict[str, Any] = {}
     for split in SPLITS:
         for e in splits[split]:
             r = results[e]

@@ -52,8 +52,8 @@ def _quantiles(
         for d in range(ACTION_DIM):
             rank = q * (total[d] - 1)  # np.quantile's default (linear) rank, 0-based
             k = int(np.floor(rank))
-            a, b = order_stat(d, k), order_stat(d, min(k + 1, int(total[d]) - 1))
-            vals.append(min(max(a + (rank - k) * (b - a), lo[d]), hi[d]))
+            v0, v1 = order_stat(d, k), order_stat(d, min(k + 1, int(total[d]) - 1))
+            vals.append(min(max(v0 + (rank - k) * (v1 - v0), lo[d]), hi[d]))
         out.append(vals)
     return out
 

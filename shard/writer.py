@@ -26,7 +26,7 @@ class _HashingFile:
         self._h = hashlib.sha256()
         self._n = 0
 
-    def write(self, data) -> int:
+    def write(self, data: bytes) -> int:
         self._h.update(data)
         self._n += len(data)
         return self._f.write(data)
@@ -86,6 +86,7 @@ class RollingShards:
             return
         samples = self._tar.samples
         self._tar.close()
+        assert self._file is not None  # opened with the tar
         size, digest = self._file.finish()
         final = self._path()
         os.replace(final.with_name(final.name + ".tmp"), final)

@@ -32,6 +32,7 @@ from schemas.atomic import write_bytes_atomic, write_text_atomic
 from tokenizer.config import (
     ConfigMismatchError,
     ModelConfig,
+    TrainConfig,
     config_diff,
     config_to_dict,
     model_config_from_dict,
@@ -89,7 +90,7 @@ def save_checkpoint(
     model: ActionRVQ,
     stats: dict,
     progress: dict,
-    train_cfg: object | None = None,
+    train_cfg: TrainConfig | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     metrics: dict | None = None,
 ) -> Path:

@@ -29,7 +29,6 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 
@@ -89,7 +88,7 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
         if ACTION_EXT not in sample:
             raise SourceError(f"{path}: sample {key} has no {ACTION_EXT}")
         try:
-            a = np.load(io.BytesIO(cast(bytes, sample[ACTION_EXT])), allow_pickle=False)
+            a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
         except ValueError as exc:
             raise SourceError(
                 f"{path}: member {key}.{ACTION_EXT}: not a plain .npy: {exc}"

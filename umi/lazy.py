@@ -67,7 +67,8 @@ def load(name: str) -> click.Command:
     command.params = [
         p for p in command.params if p.name not in ("install_completion", "show_completion")
     ]
-    return command
+    # typer 0.29 vendors click (typer._click): its Command is not click's, though it acts alike.
+    return command  # type: ignore[return-value]
 
 
 class LazyGroup(TyperGroup):

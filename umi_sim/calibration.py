@@ -271,6 +271,8 @@ def _simulate_into(
 def _calibration_truth(
     rig: Rig, scene: Scene, board: CharucoSpec, holds: list[_Hold], epoch_ns: int
 ) -> dict:
+    if scene.T_world_board is None:
+        raise ValueError("the scene has no calibration board")
     T_world_board = rig.T_world_table @ scene.T_world_board
     return {
         "meaning": (

@@ -466,6 +466,8 @@ def render_frame(
     if gain != 1.0:
         frame = cv2.convertScaleAbs(frame, alpha=gain)
     if noise_std > 0:
+        if rng is None:
+            raise ValueError("noise_std > 0 needs an rng (where the noise pattern starts)")
         pos, neg = _noise_bank(w, h, int(round(noise_std * 100)))
         ox, oy = rng.integers(0, _NOISE_PAD, 2)
         frame = cv2.add(frame, pos[oy : oy + h, ox : ox + w])

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from typing import cast
 
 import cv2
 import numpy as np
@@ -94,8 +95,8 @@ class SceneObject:
     def radius_m(self) -> float:
         """Radius of the footprint's bounding circle."""
         if self.shape == "disc":
-            return float(self.size)
-        return 0.5 * float(np.hypot(*self.size))
+            return float(cast(float, self.size))
+        return 0.5 * float(np.hypot(*cast(tuple[float, float], self.size)))
 
 
 @dataclass(eq=False)
@@ -261,8 +262,8 @@ def _table_texture(rng: np.random.Generator, rows: int, cols: int, texel_m: floa
         for j in range(int(h // tile)):
             for i in range(int(w // tile)):
                 col = c1 if (i + j) % 2 == 0 else c2
-                p0 = (int(x0 + i * tile), int(y0 + j * tile))
-                cv2.rectangle(img, p0, (p0[0] + tile - 2, p0[1] + tile - 2), col, -1)
+                q0 = (int(x0 + i * tile), int(y0 + j * tile))
+                cv2.rectangle(img, q0, (q0[0] + tile - 2, q0[1] + tile - 2), col, -1)
 
     # Soft stains (blended), then hard-edged scraps and marks (opaque).
     stains = np.zeros_like(img)
@@ -296,8 +297,11 @@ def _table_texture(rng: np.random.Generator, rows: int, cols: int, texel_m: floa
 
 
 def _random_colour(rng: np.random.Generator) -> tuple[int, int, int]:
-    hsv = np.uint8([[[rng.integers(0, 180), rng.integers(40, 230), rng.integers(50, 245)]]])
-    return tuple(int(v) for v in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+    hsv = np.array(
+        [[[rng.integers(0, 180), rng.integers(40, 230), rng.integers(50, 245)]]], np.uint8
+    )
+    r, g, b = (int(v) for v in cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0])
+    return r, g, b
 
 
 def _draw_scrap(img: np.ndarray, rng: np.random.Generator, px: float) -> None:
@@ -431,13 +435,13 @@ def _place_objects(
         colour = _object_colour(name, rng)
         yaw = float(rng.uniform(-np.pi, np.pi))
         obj = SceneObject(key, kind, shape, colour, np.zeros(3), size, yaw)
-        best, best_gap = None, -np.inf
+        best, best_gap = np.zeros(3), -np.inf  # the first candidate beats -inf
         for _ in range(300):
             c = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy), 0.0])
             gaps = [np.linalg.norm(c[:2] - o.centre[:2]) - o.radius_m for o in placed]
             gap = min(gaps, default=np.inf) - obj.radius_m
             if gap > best_gap:
-                best, best_gap = c, gap
+                best, best_gap = c, float(gap)
             if gap > 0.03:
                 break
         placed.append(SceneObject(key, kind, shape, colour, best, size, yaw))
@@ -461,7 +465,7 @@ def _draw_object(
     light = tuple(int(v) for v in np.minimum(col * 1.2 + 25, 255))
     centre_fx = (int(cx * one), int(cy * one))
     if obj.shape == "disc":
-        r = float(obj.size) * px
+        r = float(cast(float, obj.size)) * px
         # Seen from above: a shadow, the outer wall, a light rim and the darker inside.
         shadow = (int((cx + 0.15 * r) * one), int((cy + 0.15 * r) * one))
         cv2.circle(img, shadow, int(r * 1.05 * one), (45, 35, 30), -1, cv2.LINE_AA, shift)
@@ -474,7 +478,7 @@ def _draw_object(
             p1 = np.array([cx, cy]) + d * r * 1.45
             cv2.line(img, tuple(p0.astype(int)), tuple(p1.astype(int)), obj.colour_rgb, int(r / 4))
         return
-    length, width = (v * px for v in obj.size)
+    length, width = (v * px for v in cast(tuple[float, float], obj.size))
     ang = -np.rad2deg(obj.yaw_rad)  # texture rows run towards -y, which mirrors angles
     shadow_box = cv2.boxPoints(((cx + 0.01 * px, cy + 0.01 * px), (length, width), ang))
     cv2.fillConvexPoly(img, (shadow_box * one).astype(np.int32), (45, 35, 30), cv2.LINE_AA, shift)

@@ -395,7 +395,7 @@ def tracker_entries(rig: Rig, with_extrinsics: bool = True) -> list[dict]:
     trackers = []
     for side in ("right", "left"):
         role = f"{side}_gripper"
-        entry = {
+        entry: dict[str, object] = {
             "serial": rig.tracker_serials[role],
             "role": role,
             "pose_log": f"trackers/{rig.tracker_serials[role]}.csv",

@@ -26,7 +26,7 @@ class Brief:
     brief: str
     objects: tuple[str, ...]
     # Each clip: (instruction, [(primitive, hand, object or None), ...]).
-    clips: tuple[tuple[str, tuple[tuple[str, str, str | None], ...]], ...]
+    clips: tuple[tuple[str, tuple[tuple[str, str, str], ...]], ...]
 
 
 BRIEFS: dict[str, Brief] = {

@@ -145,10 +145,9 @@ def open_source(
             if not labels_path.is_file():
                 raise ViewError(f"{labels_path}: labels file not found")
             doc = load_labels(labels_path)
-        else:
-            labels_path = None
         blueprint = B.episode_blueprint(sides, doc is not None)
-        return Source(kind, path, blueprint, doc, labels_path, session)
+        # The labels file is named only when it was read.
+        return Source(kind, path, blueprint, doc, labels_path if doc is not None else None, session)
     if kind == "session":
         doc = load_session(path)
         return Source(kind, path, B.session_blueprint([c["name"] for c in doc["cameras"]]))

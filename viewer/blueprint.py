@@ -20,7 +20,7 @@ def episode_blueprint(sides: list[str], labels: bool) -> rrb.Blueprint:
         rrb.TimeSeriesView(origin="plots/validity", name="validity (1 = valid / flagged)"),
         rrb.TimeSeriesView(origin="plots/tracking", name="tracking quality (ms, mm)"),
     )
-    texts = [rrb.TextLogView(origin="log", name="log")]
+    texts: list[rrb.View | rrb.Container] = [rrb.TextLogView(origin="log", name="log")]
     if labels:
         texts.insert(0, rrb.TextDocumentView(origin="labels/current_step", name="current step"))
     texts.append(

@@ -166,7 +166,8 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             if save is None and has_display():
                 exe = _rerun_executable()
                 rec = new_recording(source)
-                rec.spawn(executable_path=exe, default_blueprint=source.blueprint)
+                # rr.spawn: RecordingStream.spawn takes no executable_path (rerun 0.46).
+                rr.spawn(executable_path=exe, default_blueprint=source.blueprint, recording=rec)
                 summary = log_source(rec, source, decode_tokens)
                 rec.flush()
                 _report(summary)

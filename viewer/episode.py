@@ -209,12 +209,12 @@ def _log_arm(sink: Sink, ep: Episode, side: str, extras: EpisodeExtras) -> None:
     if arm.width_gap_ms is not None:
         series["width_gap_ms"] = arm.width_gap_ms
     for name, values in series.items():
-        ok = np.flatnonzero(np.isfinite(values))
+        finite = np.flatnonzero(np.isfinite(values))
         sink.columns(
             f"plots/tracking/{side}/{name}",
-            sink.frame_indexes(ep.t_ns[ok], ok),
-            rr.Scalars.columns(scalars=values[ok]),
-            ok.size,
+            sink.frame_indexes(ep.t_ns[finite], finite),
+            rr.Scalars.columns(scalars=values[finite]),
+            finite.size,
         )
     # Tracking result changes as log lines: where OpenVR stopped (or resumed) Running_OK.
     changes = np.flatnonzero(np.diff(q.tracking_result, prepend=RUNNING_OK) != 0)

@@ -150,10 +150,11 @@ def log_shards(sink: Sink, folder: Path, decode_tokens: DecodeTokens | None = No
     )
     actions = np.stack(s.actions).astype(np.float64)  # (n, 24, 20)
     decoded = None
-    has_tokens = all(t is not None for t in s.tokens)
+    tokens = [t for t in s.tokens if t is not None]
+    has_tokens = len(tokens) == len(s.tokens)
     if decode_tokens is not None:
         if has_tokens:
-            decoded = np.asarray(decode_tokens(np.stack(s.tokens).astype(np.int16)), np.float64)
+            decoded = np.asarray(decode_tokens(np.stack(tokens).astype(np.int16)), np.float64)
             if decoded.shape != actions.shape:
                 raise ValueError(
                     f"decode_tokens returned shape {decoded.shape}, expected {actions.shape}"
