@@ -42,7 +42,7 @@ from tokenizer.sources import load_episodes  # noqa: E402
 from tokenizer.train import train  # noqa: E402
 
 FIXTURES = Path(__file__).resolve().parents[2] / "shared" / "fixtures" / "vive_libsurvive"
-# Real VIVE motion (CONTRACTS-free: libsurvive's own pose solutions): a handheld tracker, and an
+# Real VIVE motion (not simulated: libsurvive's own pose solutions): a handheld tracker, and an
 # Index controller swung far faster than a gripper moves (outside the training motion on purpose).
 REAL = (("nan_crash_windows.rec.gz", "T20"), ("haagh-tracking.rec.gz", "replay_KN1"))
 SESSIONS = [(201, "B012"), (202, "C021"), (203, "D007"), (204, "F010"), (205, "B012")]

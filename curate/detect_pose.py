@@ -5,7 +5,7 @@ Thresholds are physical, not fitted to the simulator:
   half an action chunk (24 steps, 0.8 s) without a trustworthy pose.
 - pose jump: a hand cannot change its velocity by 0.6 m/s (2 cm per frame at 30 Hz) or its angular
   velocity by 240 deg/s (8 deg per frame) within one frame; real VIVE glitches are several cm and up
-  to 180 deg (CONTRACTS section 1, ``fixtures/vive_libsurvive``).
+  to 180 deg (``schemas/external_v1.md`` section 1).
 - jitter: a VIVE tracker's noise is sub-millimetre; more than 2 mm RMS of high-frequency motion over
   a second (what a local quadratic fit of 0.3 s leaves) is noise the fusion let through (the same
   bound ``umi ingest`` flags).

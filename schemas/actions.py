@@ -1,4 +1,4 @@
-"""RDT2's action representation (CONTRACTS section 3): one (24, 20) float32 chunk per frame.
+"""RDT2's action representation (``schemas/external_v1.md`` section 3): one (24, 20) float32 chunk per frame.
 
 Conventions, stated once:
 

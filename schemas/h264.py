@@ -1,4 +1,5 @@
-"""H.264 Annex B, as MCAP episodes carry it in ``foxglove.CompressedVideo`` (CONTRACTS section 7).
+"""H.264 Annex B, as MCAP episodes carry it in ``foxglove.CompressedVideo``
+(``schemas/external_v1.md`` section 7).
 
 MP4 stores H.264 as AVCC (length-prefixed NAL units, SPS/PPS in the ``avcC`` extradata); MCAP and
 Rerun want Annex B (start codes, SPS/PPS in each keyframe). These helpers are what the writers and

@@ -7,9 +7,10 @@ Stated once, here:
 - Lengths in metres, angles in radians.
 - Quaternions: scipy.spatial.transform uses scalar-last ``(x, y, z, w)``; every function here that
   takes or returns a quaternion says its order in its name (``_xyzw`` / ``_wxyz``).
-- OpenVR's ``mDeviceToAbsoluteTracking`` is a row-major 3x4 ``[R | t]`` (CONTRACTS section 1).
+- OpenVR's ``mDeviceToAbsoluteTracking`` is a row-major 3x4 ``[R | t]`` (``schemas/external_v1.md``
+  section 1).
 - rot6d is RDT2's: the first two *columns* of the rotation matrix, ``[R[:, 0], R[:, 1]]``; decode by
-  Gram-Schmidt with the third column their cross product (CONTRACTS section 3).
+  Gram-Schmidt with the third column their cross product (``schemas/external_v1.md`` section 3).
 """
 
 from __future__ import annotations

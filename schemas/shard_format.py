@@ -79,7 +79,7 @@ IMAGE_SIDE_ORDER = ("left", "right")  # left half first; the action is right-the
 
 ACTION_SHAPE = (CHUNK_STEPS, ACTION_DIM)
 ACTION_DTYPE = np.dtype("<f4")
-TOKEN_SHAPE = (27,)  # 3 latents x (6 + 2 + 1) RVQ levels, CONTRACTS section 5
+TOKEN_SHAPE = (27,)  # 3 latents x (6 + 2 + 1) RVQ levels, ``schemas/external_v1.md`` section 5
 TOKEN_DTYPE = np.dtype("<i2")
 TOKEN_MIN, TOKEN_MAX = 0, 1023
 

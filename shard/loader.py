@@ -1,7 +1,7 @@
 """Loading shards for training (a webdataset pipeline) and for evaluation (a map-style dataset).
 
-Training, as RDT2's loader does it (CONTRACTS section 4), for one or several shard sets mixed by
-weight::
+Training, as RDT2's loader does it (``schemas/external_v1.md`` section 4), for one or several shard
+sets mixed by weight::
 
     shard set A: resampled shards (this node's, this worker's) -> raw samples ┐
                  (members are views of the memory-mapped shard: MappedTarSamples)

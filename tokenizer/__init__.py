@@ -1,8 +1,9 @@
 """tokenizer stage: RDT2's RVQ action tokenizer (train, evaluate, encode shards, export).
 
-Raw ``(24, 20)`` action chunks become 27 int16 tokens (CONTRACTS section 5) and back; FAST and
-uniform binning are the baselines (section 6). Entry points: :class:`Tokenizer` (Python API),
-:func:`tokenizer.train.train`, :func:`tokenizer.encode_shards.encode_shards`, ``tokenizer.cli.app``.
+Raw ``(24, 20)`` action chunks become 27 int16 tokens (``schemas/external_v1.md`` section 5) and
+back; FAST and uniform binning are the baselines (section 6). Entry points: :class:`Tokenizer`
+(Python API), :func:`tokenizer.train.train`, :func:`tokenizer.encode_shards.encode_shards`,
+``tokenizer.cli.app``.
 """
 
 from tokenizer.api import TokenError, Tokenizer, from_vlm_ids, to_vlm_ids

@@ -9,8 +9,8 @@ ids = to_vlm_ids(tokens, vocab_size=151936)     # vocab_size - 1 - token: the la
 ```
 
 Chunks are raw RDT2 actions (``schemas.actions``); the tokenizer normalises them with the stats it
-was trained with (CONTRACTS section 3). Decoded rot6d values are re-orthonormalised (Gram-Schmidt),
-so decoded chunks are valid actions. Batched, under ``torch.inference_mode``.
+was trained with (``schemas/external_v1.md`` section 3). Decoded rot6d values are re-orthonormalised
+(Gram-Schmidt), so decoded chunks are valid actions. Batched, under ``torch.inference_mode``.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Every number of the RVQ tokenizer, as dataclasses that round-trip through JSON.
 
-The defaults are RDT2's layout (CONTRACTS section 5): three groups (position 6 dims, rotation 12,
-gripper 2), 24 steps -> 3 latents per group, residual depths 6 / 2 / 1, K = 1024 codes per level,
-so 3 x (6 + 2 + 1) = 27 tokens per chunk, ordered position, rotation, gripper and, within a group,
-latent-major then depth.
+The defaults are RDT2's layout (``schemas/external_v1.md`` section 5): three groups (position 6
+dims, rotation 12, gripper 2), 24 steps -> 3 latents per group, residual depths 6 / 2 / 1, K = 1024
+codes per level, so 3 x (6 + 2 + 1) = 27 tokens per chunk, ordered position, rotation, gripper and,
+within a group, latent-major then depth.
 """
 
 from __future__ import annotations

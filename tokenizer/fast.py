@@ -1,4 +1,4 @@
-"""FAST (Pertsch et al. 2025) action tokenizer, as CONTRACTS section 6 describes it.
+"""FAST (Pertsch et al. 2025) action tokenizer, as ``schemas/external_v1.md`` section 6 describes it.
 
 Per chunk ``(T, D)``: normalise every dim so the training q01 / q99 map to -1 / +1; DCT-II along
 time per dim (``scipy.fft.dct(axis=0, norm="ortho")``); multiply by ``scale`` and round; flatten

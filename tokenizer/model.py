@@ -1,8 +1,8 @@
 """The RVQ action tokenizer: one :class:`GroupVQVAE` per action group, and the token layout.
 
-Input and output chunks are *normalised* ``(B, 24, 20)`` (CONTRACTS section 3; :mod:`tokenizer.api`
-does the (de)normalisation). Tokens are ``(B, num_tokens)``: groups in config order (position,
-rotation, gripper), within a group latent-major then depth, so RDT2's 27 are
+Input and output chunks are *normalised* ``(B, 24, 20)`` (``schemas/external_v1.md`` section 3;
+:mod:`tokenizer.api` does the (de)normalisation). Tokens are ``(B, num_tokens)``: groups in config
+order (position, rotation, gripper), within a group latent-major then depth, so RDT2's 27 are
 ``pos[l0 d0..d5, l1 d0..d5, l2 d0..d5], rot[l0 d0 d1, l1 .., l2 ..], grip[l0, l1, l2]``.
 """
 

@@ -1,7 +1,7 @@
 """Per-dim quantile normalisation of the baselines: training q01 / q99 -> -1 / +1, every dim.
 
 FAST and uniform binning (RT-2 / OpenVLA) normalise all dims this way, rotation included; the RVQ
-tokenizer uses the min/max position and gripper normaliser of CONTRACTS section 3 instead.
+tokenizer uses the min/max position and gripper normaliser of ``schemas/external_v1.md`` section 3 instead.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """Train the RVQ tokenizer: AdamW, linear warmup then cosine decay, checkpoints that resume.
 
-Chunks are normalised once with the source's stats (CONTRACTS section 3) and minibatches drawn
-with replacement from the training episodes; the batch of step ``s`` on rank ``r`` comes from
-``default_rng([seed, r, s])``, so a resumed run draws what the uninterrupted one would have.
+Chunks are normalised once with the source's stats (``schemas/external_v1.md`` section 3) and
+minibatches drawn with replacement from the training episodes; the batch of step ``s`` on rank ``r``
+comes from ``default_rng([seed, r, s])``, so a resumed run draws what the uninterrupted one would
+have.
 
 CPU by default, CUDA when present (``device="auto"``). Under ``torchrun`` with ``WORLD_SIZE > 1``
 the process group is set up from the environment, gradients are averaged by DDP and the quantiser

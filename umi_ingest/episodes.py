@@ -1,8 +1,8 @@
 """Cut a session's frames into episodes: operator START..STOP spans, split at invalid spans.
 
 Works on the primary camera's frame grid (index = position in the paired frame list). Every frame
-ends up in exactly one place: an episode, or a drop reason. UMI's rules (CONTRACTS section 2): split
-at invalid spans, drop episodes shorter than 24 frames, report every drop.
+ends up in exactly one place: an episode, or a drop reason. UMI's rules (``schemas/external_v1.md``
+section 2): split at invalid spans, drop episodes shorter than 24 frames, report every drop.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """VIVE tracker pose logs as a host PC polls them through OpenVR, with the ways real ones go wrong.
 
-What is simulated, each at rates seen in real logs (CONTRACTS section 1, fixtures/vive_libsurvive):
+What is simulated, each at rates seen in real logs (``schemas/external_v1.md`` section 1):
 irregular polling at 100-250 Hz; sub-millimetre position jitter and small angular noise; outlier
 bursts of a few samples that still claim Running_OK (cm jumps, orientation flips up to 180 deg);
 occlusion dropouts reported through the tracking result (out of range, rotation only, invalid);

@@ -27,7 +27,8 @@ Per gripper:
    only; its orientation relative to the camera is fixed by the gripper's design.
 
 A gripper is accepted when ``residual_mm`` (the worse of the hand-eye and the pivot) is at most
-2 mm and ``residual_deg`` at most 1 degree: the FastUMI VIVE fork's rule (CONTRACTS section 1).
+2 mm and ``residual_deg`` at most 1 degree: the FastUMI VIVE fork's rule
+(``schemas/external_v1.md`` section 1).
 """
 
 from __future__ import annotations
@@ -77,7 +78,7 @@ ACCEPT_DEG = 1.0
 # frame is the TCP frame turned by -6 degrees about x (R_tcp_camera), so R_camera_tcp = Rx(+6).
 NOMINAL_R_CAMERA_TCP = Rotation.from_rotvec([np.deg2rad(6.0), 0.0, 0.0]).as_matrix()
 # Without a calibrated offset, a camera frame reaches the host at most this late: UMI's rigs had
-# about 0.1 s (CONTRACTS section 1).
+# about 0.1 s (``schemas/external_v1.md`` section 1).
 MAX_LATENCY_S = 0.15
 CALIBRATED_LATENCY_SLACK_S = 0.005
 # Enough windows that two are held out and one bad window cannot carry the fit; orientations

@@ -4,9 +4,9 @@ Conventions: times are int64 host nanoseconds; poses ``(4, 4)`` ``T_parent_track
 frame the log is in (OpenVR's universe); metres, radians (thresholds say their unit).
 
 Only trusted rows (``pose_valid``, ``connected``, ``Running_OK``) are used. Trusted rows still
-glitch (CONTRACTS section 1: jumps of centimetres and flips up to 180 degrees, a few samples at
-a time), so every pose here is a median of many samples, never one sample: the glitches of a
-burst are too few to move a median, and a gate then drops them before averaging.
+glitch (``schemas/external_v1.md`` section 1: jumps of centimetres and flips up to 180 degrees, a
+few samples at a time), so every pose here is a median of many samples, never one sample: the
+glitches of a burst are too few to move a median, and a gate then drops them before averaging.
 """
 
 from __future__ import annotations

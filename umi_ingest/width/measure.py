@@ -13,10 +13,11 @@ Conventions, stated once:
 - Times are int64 ns on one clock (the frames' exposure times on the host clock). A frame is
   *measured* when both tags were found; unmeasured frames are bridged by linear interpolation
   between the measurements around them when those are at most ``max_bridge_s`` apart (0.2 s,
-  CONTRACTS section 2), and are invalid otherwise. Nothing is extrapolated past the first or last
-  measurement. ``gap_ms`` is the time from the frame to the farther of the two measurements used
-  (0 when measured at the frame); for an invalid frame it is the same quantity over whichever
-  neighbouring measurements exist (NaN when there are none). Widths are NaN where not valid.
+  ``schemas/external_v1.md`` section 2), and are invalid otherwise. Nothing is extrapolated past the
+  first or last measurement. ``gap_ms`` is the time from the frame to the farther of the two
+  measurements used (0 when measured at the frame); for an invalid frame it is the same quantity
+  over whichever neighbouring measurements exist (NaN when there are none). Widths are NaN where not
+  valid.
 """
 
 from __future__ import annotations
