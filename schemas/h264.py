@@ -1,4 +1,5 @@
-"""H.264 Annex B, as MCAP episodes carry it in ``foxglove.CompressedVideo`` (CONTRACTS section 7).
+"""H.264 Annex B, as MCAP episodes carry it in ``foxglove.CompressedVideo``
+(``schemas/external_v1.md`` section 7).
 
 MP4 stores H.264 as AVCC (length-prefixed NAL units, SPS/PPS in the ``avcC`` extradata); MCAP and
 Rerun want Annex B (start codes, SPS/PPS in each keyframe). These helpers are what the writers and
@@ -14,7 +15,8 @@ NAL_IDR, NAL_SPS, NAL_PPS = 5, 7, 8
 
 def nal_unit_types(data: bytes) -> list[int]:
     """H.264 NAL unit types of an Annex B buffer, in order."""
-    types, i = [], 0
+    types: list[int] = []
+    i = 0
     while True:
         j = data.find(b"\x00\x00\x01", i)
         if j < 0 or j + 3 >= len(data):

@@ -23,6 +23,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, timestamp_pb2
@@ -155,7 +156,9 @@ _TIMESTAMP = "." + timestamp_pb2.Timestamp.DESCRIPTOR.full_name
 _TIMESTAMP_FILE = timestamp_pb2.Timestamp.DESCRIPTOR.file.name
 
 
-def _field(name: str, number: int, kind: int, type_name: str = "", repeated: bool = False) -> _F:
+def _field(
+    name: str, number: int, kind: _F.Type.ValueType, type_name: str = "", repeated: bool = False
+) -> _F:
     label = _F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL
     f = _F(name=name, number=number, type=kind, label=label)
     if type_name:  # an explicitly set empty type_name is still "set" and fails the pool's check
@@ -228,7 +231,8 @@ def _tracking_quality_file() -> descriptor_pb2.FileDescriptorProto:
 FILE_DESCRIPTORS = (_gripper_state_file(), _tracking_quality_file())
 
 
-def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> type:
+def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> Any:
+    # Any: a class built from a descriptor at run time; a checker cannot know its fields or enums.
     # The default pool already holds google/protobuf/timestamp.proto (imported above), and
     # mcap_protobuf's writer walks `DESCRIPTOR.file.dependencies`, so register there.
     pool = descriptor_pool.Default()
@@ -291,7 +295,7 @@ class EpisodeInfo:
     attachments: tuple[str, ...] = ()
 
 
-def read_episode_info(path: str | PathLike) -> EpisodeInfo:
+def read_episode_info(path: str | PathLike[str]) -> EpisodeInfo:
     """Open an episode MCAP and check that this reader understands it.
 
     Refuses (:class:`~schemas.versioning.SchemaVersionError`, naming the file and both versions) a
@@ -311,7 +315,8 @@ def read_episode_info(path: str | PathLike) -> EpisodeInfo:
             )
         summary = reader.get_summary()
 
-    channels, counts, start, end, attachments = {}, {}, None, None, ()
+    channels, counts, start, end = {}, {}, None, None
+    attachments: tuple[str, ...] = ()
     if summary is not None:
         for cid, ch in summary.channels.items():
             schema = summary.schemas.get(ch.schema_id)

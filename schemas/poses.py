@@ -7,14 +7,16 @@ Stated once, here:
 - Lengths in metres, angles in radians.
 - Quaternions: scipy.spatial.transform uses scalar-last ``(x, y, z, w)``; every function here that
   takes or returns a quaternion says its order in its name (``_xyzw`` / ``_wxyz``).
-- OpenVR's ``mDeviceToAbsoluteTracking`` is a row-major 3x4 ``[R | t]`` (CONTRACTS section 1).
+- OpenVR's ``mDeviceToAbsoluteTracking`` is a row-major 3x4 ``[R | t]`` (``schemas/external_v1.md``
+  section 1).
 - rot6d is RDT2's: the first two *columns* of the rotation matrix, ``[R[:, 0], R[:, 1]]``; decode by
-  Gram-Schmidt with the third column their cross product (CONTRACTS section 3).
+  Gram-Schmidt with the third column their cross product (``schemas/external_v1.md`` section 3).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -33,7 +35,7 @@ __all__ = [
 ]
 
 
-def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+def make_T(R: ArrayLike, t: ArrayLike) -> np.ndarray:
     """Build ``(..., 4, 4)`` poses from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
@@ -120,4 +122,5 @@ def is_rotation(R: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     eye = np.eye(3)
     ortho = np.abs(np.swapaxes(R, -1, -2) @ R - eye).max(axis=(-1, -2)) <= tol
-    return ortho & (np.abs(np.linalg.det(R) - 1.0) <= tol)
+    ok: np.ndarray = ortho & (np.abs(np.linalg.det(R) - 1.0) <= tol)
+    return ok

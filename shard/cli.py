@@ -86,9 +86,9 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
         console_out.print(
             f"[red]failed[/] {f.episode}: {escape(f.error)}", highlight=False, soft_wrap=True
         )
-    for f in account.filtered:
+    for g in account.filtered:
         console_out.print(
-            f"filtered {f.episode}: {escape(f.reason)}", highlight=False, soft_wrap=True
+            f"filtered {g.episode}: {escape(g.reason)}", highlight=False, soft_wrap=True
         )
     if account.up_to_date:
         console_out.print(

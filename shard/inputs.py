@@ -17,6 +17,7 @@ QC flags (``flag(...)``, ``no_flag(...)``) come from the ``qc_flags.parquet`` an
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -124,7 +125,7 @@ def _mcap_input(path: Path, beside: dict[Path, dict[str, dict]]) -> EpisodeInput
     return EpisodeInput(path, row.get("episode_id") or path.stem, row)
 
 
-def find_episodes(sources: list[str | PathLike]) -> list[EpisodeInput]:
+def find_episodes(sources: Sequence[str | PathLike]) -> list[EpisodeInput]:
     """Episodes named by ``sources`` (files, folders of ``*.mcap``, catalogs), by id, no repeats."""
     found: dict[str, EpisodeInput] = {}
     beside: dict[Path, dict[str, dict]] = {}

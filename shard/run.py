@@ -58,6 +58,7 @@ from schemas.stats import STATS_FILE
 from schemas.versioning import SHARD, software_version
 from shard.episode import (
     EpisodeJob,
+    EpisodePlan,
     ImageTransform,
     encode_episode,
     plan_episode,
@@ -228,7 +229,9 @@ class _Runner:
         self.lookahead = 2 * n_workers
         self.futures: dict[str, Future] = {}
         self.pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
-        self.plans: dict[str, object] = {}  # in-process: the plan behind an account just made
+        self.plans: dict[
+            str, EpisodePlan | dict
+        ] = {}  # in-process: the plan behind an account just made
 
     def _submit_ahead(self) -> None:
         if self.pool is None:

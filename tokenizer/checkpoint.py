@@ -37,6 +37,7 @@ from schemas.stats import StatsDocument, StatsError
 from tokenizer.config import (
     ConfigMismatchError,
     ModelConfig,
+    TrainConfig,
     config_diff,
     config_to_dict,
     model_config_from_dict,
@@ -95,7 +96,7 @@ def save_checkpoint(
     model: ActionRVQ,
     stats: StatsDocument,
     progress: dict,
-    train_cfg: object | None = None,
+    train_cfg: TrainConfig | None = None,
     optimizer: torch.optim.Optimizer | None = None,
     metrics: dict | None = None,
     held_out_episodes: Sequence[str] | None = None,

@@ -1,18 +1,22 @@
 """Every number of the RVQ tokenizer, as dataclasses that round-trip through JSON.
 
-The defaults are RDT2's layout (CONTRACTS section 5): three groups (position 6 dims, rotation 12,
-gripper 2), 24 steps -> 3 latents per group, residual depths 6 / 2 / 1, K = 1024 codes per level,
-so 3 x (6 + 2 + 1) = 27 tokens per chunk, ordered position, rotation, gripper and, within a group,
-latent-major then depth.
+The defaults are RDT2's layout (``schemas/external_v1.md`` section 5): three groups (position 6
+dims, rotation 12, gripper 2), 24 steps -> 3 latents per group, residual depths 6 / 2 / 1, K = 1024
+codes per level, so 3 x (6 + 2 + 1) = 27 tokens per chunk, ordered position, rotation, gripper and,
+within a group, latent-major then depth.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from schemas.actions import ACTION_DIM, CHUNK_STEPS, GRIPPER_DIMS, POS_DIMS, ROT_DIMS
 from schemas.errors import UserError
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 __all__ = [
     "GroupConfig",
@@ -167,7 +171,7 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
 
 
-def config_to_dict(cfg: object) -> dict:
+def config_to_dict(cfg: DataclassInstance) -> dict:
     """JSON-ready dict of a config dataclass (tuples become lists)."""
     return dataclasses.asdict(cfg)
 

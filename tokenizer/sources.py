@@ -106,7 +106,9 @@ def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
                 key, _, ext = base.partition(".")
                 if ext not in (ACTION_EXT, META_EXT):
                     continue
-                data = tar.extractfile(member).read()
+                f = tar.extractfile(member)
+                assert f is not None  # a regular file (isfile above) always has data
+                data = f.read()
                 where = f"{path}: member {member.name}"
                 if ext == ACTION_EXT:
                     try:

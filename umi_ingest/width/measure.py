@@ -13,10 +13,11 @@ Conventions, stated once:
 - Times are int64 ns on one clock (the frames' exposure times on the host clock). A frame is
   *measured* when both tags were found; unmeasured frames are bridged by linear interpolation
   between the measurements around them when those are at most ``max_bridge_s`` apart (0.2 s,
-  CONTRACTS section 2), and are invalid otherwise. Nothing is extrapolated past the first or last
-  measurement. ``gap_ms`` is the time from the frame to the farther of the two measurements used
-  (0 when measured at the frame); for an invalid frame it is the same quantity over whichever
-  neighbouring measurements exist (NaN when there are none). Widths are NaN where not valid.
+  ``schemas/external_v1.md`` section 2), and are invalid otherwise. Nothing is extrapolated past the
+  first or last measurement. ``gap_ms`` is the time from the frame to the farther of the two
+  measurements used (0 when measured at the frame); for an invalid frame it is the same quantity
+  over whichever neighbouring measurements exist (NaN when there are none). Widths are NaN where not
+  valid.
 """
 
 from __future__ import annotations
@@ -171,10 +172,10 @@ class TagWidthMeter:
             # cell or two per threshold window of 3 and 13 px; ArUco's third default window (23
             # px) costs half the call there and merges candidates on so small a canvas (on the
             # benchmark's frames it found 860 of 926 tags against 922 without it).
-            track = cv2.aruco.DetectorParameters()
-            track.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-            track.adaptiveThreshWinSizeMax = 13
-            self._track_detector = cv2.aruco.ArucoDetector(dictionary, track)
+            track_params = cv2.aruco.DetectorParameters()
+            track_params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+            track_params.adaptiveThreshWinSizeMax = 13
+            self._track_detector = cv2.aruco.ArucoDetector(dictionary, track_params)
         self._cells = int(dictionary.markerSize) + 2 * int(params.markerBorderBits)
         self._patterns = {
             t: MarkerPattern(dictionary, t, int(params.markerBorderBits)) for t in self.tag_ids
