@@ -50,6 +50,10 @@ STAGES: dict[str, tuple[str, str]] = {
     "catalog": ("curate.cli:catalog_app", "List, filter and summarise the episode catalog."),
     "qc": ("curate.cli:qc_app", "Run the QC detectors and write the HTML QC report."),
     "view": ("umi.wiring:view_command()", "Browse sessions, episodes and shards in Rerun."),
+    "export": (
+        "export.cli:app",
+        "Export episodes to LeRobot v3.0 datasets and UMI's zarr replay buffer.",
+    ),
 }
 
 

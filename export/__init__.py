@@ -1,0 +1,13 @@
+"""The export stage: episodes (MCAP v1 + labels) to dataset formats other trainers load.
+
+- :mod:`export.cli`: ``umi export lerobot`` (and ``umi export umi-zarr``).
+- :mod:`export.lerobot`: the LeRobot v3.0 writer (``schemas/export_lerobot_v3.md``).
+- :mod:`export.frames`: per-frame episode data every exporter shares: both arms' TCP pose
+  (position, sign-continuous x y z w quaternion) and gripper width, validity, exposure times, the
+  task text per frame from the labels, the raw H.264 packets.
+- :mod:`export.inputs`: episode files, folders and catalogs, and the ``--where`` filter.
+- :mod:`export.stats`: statistics in LeRobot's layout (vectors, per-channel image stats).
+- :mod:`export.video`: MP4 files of many episodes, H.264 passed through or encoded.
+
+Like every stage it imports :mod:`schemas` only, never another stage.
+"""
