@@ -18,7 +18,7 @@ from umi.cli import app
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
 STAGES = (
     "simulate", "validate", "ingest", "calibrate", "annotate", "shard", "bounds", "tokenizer",
-    "catalog", "qc", "view", "demo",
+    "catalog", "qc", "view", "export", "demo",
 )  # fmt: skip
 
 
@@ -45,7 +45,7 @@ def test_help_lists_stages_in_pipeline_order_without_importing_them():
     )
 
 
-@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc"])
+@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc", "export"])
 def test_each_stage_explains_itself(stage):
     result = runner.invoke(app, [stage, "--help"])
     assert result.exit_code == 0, result.output
