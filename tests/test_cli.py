@@ -40,9 +40,10 @@ def test_help_lists_stages_in_pipeline_order_without_importing_them():
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", "umi --help imported stage packages"
     listed = runner.invoke(app, ["--help"]).output
-    assert [listed.index(f" {s} ") for s in STAGES] == sorted(
-        listed.index(f" {s} ") for s in STAGES
-    )
+    # The line each command is listed on (a summary may mention another command's name).
+    first_words = [line.strip("│ ").split(" ", 1)[0] for line in listed.splitlines()]
+    rows = [first_words.index(s) for s in STAGES]
+    assert rows == sorted(rows)
 
 
 @pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc", "export"])
