@@ -9,7 +9,7 @@ from rich.console import Console
 
 from schemas.cli import progress_bar
 
-STAGES = 7
+STAGES = 8
 # A fixed key so that the demo's pseudonyms are stable; real datasets use their own secret.
 DEMO_SECRET = "umi-demo-secret-not-for-real-data"
 
@@ -39,7 +39,8 @@ def run_demo(
         out_dir / "tokenizer",
     )
     rrd, qc_html = out_dir / "demo.rrd", out_dir / "qc.html"
-    for owned in (session_dir, episodes_dir, labels_dir, shards_dir, tokenizer_dir):
+    lerobot_dir = out_dir / "lerobot"
+    for owned in (session_dir, episodes_dir, labels_dir, shards_dir, tokenizer_dir, lerobot_dir):
         if owned.exists():
             # The demo owns these folders: a re-run replaces its own earlier output.
             shutil.rmtree(owned)
@@ -111,7 +112,22 @@ def run_demo(
     print_catalog_summary(episodes_dir, out)
     write_qc_html(episodes_dir, qc_html)
 
-    console.print(f"[bold]7/{STAGES} view[/]: the first episode as a Rerun recording")
+    console.print(f"[bold]7/{STAGES} export[/]: the labelled episodes as a LeRobot v3.0 dataset")
+    from export.lerobot import LeRobotOptions, export_lerobot
+
+    labelled = [
+        p
+        for p in sorted(episodes_dir.glob("*.mcap"))
+        if (labels_dir / f"{p.stem}.labels.json").exists()
+    ]
+    with progress_bar(console) as bar:
+        lerobot = export_lerobot(
+            labelled, lerobot_dir, LeRobotOptions(labels_dir=labels_dir), progress=bar
+        )
+    passed = sum(v["passthrough"] for v in lerobot.video.values())
+    encoded = sum(v["encoded"] for v in lerobot.video.values())
+
+    console.print(f"[bold]8/{STAGES} view[/]: the first episode as a Rerun recording")
     from tokenizer import Tokenizer
     from viewer import save_rrd
 
@@ -158,6 +174,10 @@ def run_demo(
     )
     out.print(f"  {tokenizer_dir}/  RVQ tokenizer checkpoint (safetensors + config.json)")
     out.print(f"  {qc_html}  QC report")
+    out.print(
+        f"  {lerobot_dir}/  LeRobot v3.0 dataset: {lerobot.episodes} episodes, {lerobot.frames} "
+        f"frames, {lerobot.tasks} tasks; camera videos {passed} passed through, {encoded} encoded"
+    )
     out.print(f"  {rrd}  first episode with its labels and raw tracker samples: rerun {rrd}")
     out.print(f"  {out_dir / 'demo_shards.rrd'}  shard samples with decoded tokens")
     out.print(

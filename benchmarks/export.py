@@ -1,0 +1,186 @@
+"""Export benchmark: frames/s of each export against the floor of decoding the same video once.
+
+    python benchmarks/export.py --json out.json [--minutes 1] [--seed 21] [--repeats 3] [--threads 1]
+
+On one simulated two-camera session (a seed the tests do not use), ingested with H.264
+passthrough, each episode labelled with one clip. Per repeat, interleaved on the same machine:
+
+- ``floor``: every video message of every episode and camera decoded once with PyAV's H.264
+  decoder (``--threads`` FFmpeg threads, frames left in YUV: no colour conversion, nothing
+  written); frames/s counts dataset frames (episode frames, both cameras together per frame).
+- each export of :data:`EXPORTS` on the same episodes and the same ``--threads``, into a fresh
+  folder; frames/s of the dataset frames it wrote.
+
+``ratio`` = export frames/s / floor frames/s (the median over repeats of the per-repeat ratios),
+with medians and min/max of each side. Passthrough (``lerobot_h264``) still decodes every frame
+once, for LeRobot's image statistics, so it should sit near 1.0; encoding (``lerobot_av1``) also
+pays the encoder. Another export adds itself with :func:`register` (name -> function writing the
+dataset and returning the frames written and what it did).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import av  # noqa: E402
+
+from export.frames import iter_video_packets  # noqa: E402
+from export.lerobot import LeRobotOptions, export_lerobot  # noqa: E402
+from schemas.episode_read import read_episode  # noqa: E402
+from schemas.labels import save_labels  # noqa: E402
+from schemas.versioning import LABELS  # noqa: E402
+
+# name -> fn(episodes_dir, labels_dir, out_dir, threads) -> (frames written, what it did)
+ExportFn = Callable[[Path, Path, Path, int], tuple[int, dict[str, Any]]]
+EXPORTS: dict[str, ExportFn] = {}
+
+
+def register(name: str, fn: ExportFn) -> None:
+    """Add an export to the benchmark (the UMI zarr export registers itself here)."""
+    EXPORTS[name] = fn
+
+
+def _lerobot(codec: str) -> ExportFn:
+    def run(episodes: Path, labels: Path, out: Path, threads: int) -> tuple[int, dict[str, Any]]:
+        opts = LeRobotOptions(labels_dir=labels, video_codec=codec, threads=threads)
+        s = export_lerobot([episodes], out, opts)
+        did = {
+            "what": f"umi export lerobot --video-codec {codec}: episode read, state/action, "
+            "data Parquet, stats (vectors; images sampled, decoded from the episode), MP4s",
+            "video": s.video,
+            "frames_decoded": s.frames_decoded,
+            "frames_encoded": s.frames_encoded,
+            "packets_copied": s.packets_copied,
+        }
+        return s.frames, did
+
+    return run
+
+
+register("lerobot_h264", _lerobot("h264"))
+register("lerobot_av1", _lerobot("av1"))
+
+
+def floor(episodes: list[Path], threads: int) -> tuple[int, int]:
+    """(dataset frames, video messages decoded): every camera's video decoded once."""
+    frames = decoded = 0
+    for path in episodes:
+        ep = read_episode(path)
+        frames += ep.n_frames
+        for side in ep.cameras:
+            codec = av.CodecContext.create("h264", "r")
+            codec.thread_count = threads
+            codec.thread_type = "AUTO"
+            for p in iter_video_packets(path, side, ep.t_ns):
+                decoded += len(codec.decode(av.Packet(p.data)))
+            decoded += len(codec.decode(None))
+    return frames, decoded
+
+
+def write_labels(episodes: Path, labels: Path) -> None:
+    labels.mkdir(parents=True, exist_ok=True)
+    for path in sorted(episodes.glob("*.mcap")):
+        ep = read_episode(path)
+        clip = {
+            "clip_id": "c0",
+            "frame_start": 0,
+            "frame_end": ep.n_frames,
+            "task_id": ep.task_id or "A038",
+            "instruction": ep.task_brief or "Do the task.",
+        }
+        doc = {
+            "schema_version": LABELS,
+            "episode_id": ep.episode_id,
+            "frame_count": ep.n_frames,
+            "source": {"session_id": ep.session_id, "episode_file": path.name},
+            "clips": [clip],
+            "steps": [],
+        }
+        save_labels(labels / f"{ep.episode_id}.labels.json", doc)
+
+
+def _spread(values: list[float]) -> dict[str, float]:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", type=Path, required=True)
+    ap.add_argument("--minutes", type=float, default=1.0)
+    ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1, help="FFmpeg threads, both sides")
+    ap.add_argument("--only", nargs="*", default=None, help="exports to run (default: all)")
+    args = ap.parse_args()
+
+    from umi_ingest.run import ingest_many
+    from umi_ingest.session import IngestOptions
+    from umi_sim.session import SimConfig, simulate
+
+    work = Path(tempfile.mkdtemp(prefix="bench_export_"))
+    try:
+        session = simulate(
+            work / "session", SimConfig(seed=args.seed, minutes=args.minutes)
+        ).session_dir
+        ingest_many([session], work / "episodes", IngestOptions())
+        write_labels(work / "episodes", work / "labels")
+        episodes = sorted((work / "episodes").glob("*.mcap"))
+        names = args.only or list(EXPORTS)
+        floor_fps: list[float] = []
+        runs: dict[str, dict[str, list[float]]] = {n: {"fps": [], "ratio": []} for n in names}
+        did: dict[str, Any] = {}
+        frames = decoded = 0
+        for r in range(args.repeats):
+            t = time.perf_counter()
+            frames, decoded = floor(episodes, args.threads)
+            f_fps = frames / (time.perf_counter() - t)
+            floor_fps.append(f_fps)
+            for name in names:
+                out = work / f"out_{name}_{r}"
+                t = time.perf_counter()
+                n, did[name] = EXPORTS[name](work / "episodes", work / "labels", out, args.threads)
+                fps = n / (time.perf_counter() - t)
+                runs[name]["fps"].append(fps)
+                runs[name]["ratio"].append(fps / f_fps)
+                shutil.rmtree(out, ignore_errors=True)
+        result = {
+            "episodes": len(episodes),
+            "frames": frames,
+            "cameras": 2,
+            "threads": args.threads,
+            "repeats": args.repeats,
+            "floor": {
+                "what": "PyAV H.264 decode of every video message of every episode and camera, "
+                "once, frames left in YUV; nothing else",
+                "video_messages_decoded": decoded,
+                "frames_per_s": _spread(floor_fps),
+            },
+            "exports": {
+                name: {
+                    **did[name],
+                    "frames_per_s": _spread(runs[name]["fps"]),
+                    "ratio": _spread(runs[name]["ratio"]),
+                }
+                for name in names
+            },
+        }
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps(result, indent=2))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
