@@ -18,7 +18,7 @@ from umi.cli import app
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
 STAGES = (
     "simulate", "validate", "ingest", "calibrate", "annotate", "shard", "bounds", "tokenizer",
-    "catalog", "qc", "view", "demo",
+    "catalog", "qc", "view", "export", "demo",
 )  # fmt: skip
 
 
@@ -40,12 +40,13 @@ def test_help_lists_stages_in_pipeline_order_without_importing_them():
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "[]", "umi --help imported stage packages"
     listed = runner.invoke(app, ["--help"]).output
-    assert [listed.index(f" {s} ") for s in STAGES] == sorted(
-        listed.index(f" {s} ") for s in STAGES
-    )
+    # The line each command is listed on (a summary may mention another command's name).
+    first_words = [line.strip("│ ").split(" ", 1)[0] for line in listed.splitlines()]
+    rows = [first_words.index(s) for s in STAGES]
+    assert rows == sorted(rows)
 
 
-@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc"])
+@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc", "export"])
 def test_each_stage_explains_itself(stage):
     result = runner.invoke(app, [stage, "--help"])
     assert result.exit_code == 0, result.output
