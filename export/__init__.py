@@ -5,7 +5,7 @@
 - :mod:`export.frames`: per-frame episode data every exporter shares: both arms' TCP pose
   (position, sign-continuous x y z w quaternion) and gripper width, validity, exposure times, the
   task text per frame from the labels, the raw H.264 packets.
-- :mod:`export.inputs`: episode files, folders and catalogs, and the ``--where`` filter.
+- episodes are found and filtered by :mod:`schemas.episode_inputs` (as ``umi shard`` does).
 - :mod:`export.stats`: statistics in LeRobot's layout (vectors, per-channel image stats).
 - :mod:`export.video`: MP4 files of many episodes, H.264 passed through or encoded.
 

@@ -24,8 +24,8 @@ import numpy as np
 
 from schemas import mcap_format as M
 from schemas.actions import ARMS
+from schemas.episode_inputs import EpisodeInputError
 from schemas.episode_read import Episode, EpisodeReadError, read_episode
-from schemas.errors import UserError
 from schemas.h264 import NAL_IDR, nal_unit_types
 from schemas.labels import labels_path_for, load_labels
 from schemas.poses import pos_quat_xyzw_from_T
@@ -46,8 +46,9 @@ __all__ = [
 ]
 
 
-class ExportInputError(UserError, ValueError):
-    """An input an export cannot use; the message names the file and the field."""
+# An input an export cannot use (the message names the file and the field): the error of the
+# shared episode finder, so one except clause covers both.
+ExportInputError = EpisodeInputError
 
 
 @dataclass

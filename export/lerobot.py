@@ -30,11 +30,11 @@ from export.frames import (
     iter_video_packets,
     read_frames,
 )
-from export.inputs import EpisodeInput, find_episodes, select
 from export.stats import ImageStats, sample_indices, to_json, vector_stats
 from export.video import ENCODERS, Mp4Writer, parameter_sets, video_info
 from schemas import mcap_format as M
 from schemas.atomic import atomic_directory
+from schemas.episode_inputs import EpisodeInput, find_episodes, select
 
 __all__ = [
     "CODEBASE_VERSION",
