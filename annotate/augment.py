@@ -16,9 +16,10 @@ variants of a label, nor a variant and the sentence, are exact or near duplicate
 from __future__ import annotations
 
 import random
+from dataclasses import replace
 
 from annotate.textsim import near_duplicate, normalize, similarity
-from schemas.labels import UNKNOWN_OBJECT, render_sentence
+from schemas.labels import UNKNOWN_OBJECT, LabelsDocument, Variants, render_sentence
 
 __all__ = ["VERBS", "generate_variants", "augment_doc", "N_REWRITES", "N_SIMPLIFIED"]
 
@@ -159,21 +160,21 @@ def generate_variants(
     return {"rewrites": chosen, "simplified": simple[: max(n_simplified, len(simple))]}
 
 
-def augment_doc(doc: dict, seed: int = 0, force: bool = False) -> tuple[dict, int, int]:
+def augment_doc(
+    doc: LabelsDocument, seed: int = 0, force: bool = False
+) -> tuple[LabelsDocument, int, int]:
     """Fill every step's variants; keeps a person's variants unless ``force``.
 
     Returns (document, steps augmented, steps kept as a person edited them).
     """
     steps, done, kept = [], 0, 0
-    for st in doc.get("steps", []):
-        edited = "variants" in st.get("provenance", {}).get("edited_fields", [])
+    for st in doc.steps:
+        edited = "variants" in st.provenance.edited_fields
         if edited and not force:
             steps.append(st)
             kept += 1
             continue
-        variants = generate_variants(
-            st["primitive"], st["object"], st["hand"], seed, sentence=st["sentence"]
-        )
-        steps.append({**st, "variants": variants})
+        v = generate_variants(st.primitive, st.object, st.hand, seed, sentence=st.sentence)
+        steps.append(replace(st, variants=Variants(tuple(v["rewrites"]), tuple(v["simplified"]))))
         done += 1
-    return {**doc, "steps": steps}, done, kept
+    return replace(doc, steps=tuple(steps)), done, kept

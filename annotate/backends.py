@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 from annotate.propose import EpisodeContext, with_steps
 from annotate.signals import Params
+from schemas.labels import LabelsDocument
 
 __all__ = ["RuleLabeler", "VLMLabeler"]
 
@@ -21,7 +22,7 @@ class RuleLabeler:
     params: Params = Params()
     name: str = "rule"
 
-    def steps(self, ctx: EpisodeContext, doc: dict) -> tuple[dict, list[str]]:
+    def steps(self, ctx: EpisodeContext, doc: LabelsDocument) -> tuple[LabelsDocument, list[str]]:
         return with_steps(doc, ctx, self.params), []
 
 
@@ -35,7 +36,7 @@ class VLMLabeler:
     max_images: int = 8
     name: str = "vlm"
 
-    def steps(self, ctx: EpisodeContext, doc: dict) -> tuple[dict, list[str]]:
+    def steps(self, ctx: EpisodeContext, doc: LabelsDocument) -> tuple[LabelsDocument, list[str]]:
         from annotate import vlm
 
         proposal = with_steps(doc, ctx, self.params)

@@ -9,7 +9,7 @@ a person edited, ``augment`` keeps a person's variants; ``force`` overrides.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from annotate.augment import augment_doc
@@ -17,7 +17,7 @@ from annotate.backends import RuleLabeler
 from annotate.propose import load_context, tasks_doc
 from annotate.sidecar import episode_paths, human_edited, labels_target, write_labels
 from schemas.episode_read import EpisodeReadError
-from schemas.labels import load_labels
+from schemas.labels import LabelsDocument, Step, load_labels
 from schemas.problems import ValidationError
 from schemas.versioning import SchemaVersionError
 
@@ -58,18 +58,16 @@ class Account:
 _USER_ERRORS = (EpisodeReadError, ValidationError, SchemaVersionError, OSError, ValueError)
 
 
-def _count(acc: Account, doc: dict, path: Path, written: bool) -> None:
+def _count(acc: Account, doc: LabelsDocument, path: Path, written: bool) -> None:
     acc.labelled.append(str(path))
     acc.written += written
     acc.unchanged += not written
-    acc.clips += len(doc["clips"])
-    acc.steps += len(doc["steps"])
-    acc.variants += sum(
-        len(s["variants"]["rewrites"]) + len(s["variants"]["simplified"]) for s in doc["steps"]
-    )
+    acc.clips += len(doc.clips)
+    acc.steps += len(doc.steps)
+    acc.variants += sum(len(s.variants) for s in doc.steps)
 
 
-def _existing(target: Path) -> dict | None:
+def _existing(target: Path) -> LabelsDocument | None:
     return load_labels(target) if target.exists() else None
 
 
@@ -110,8 +108,8 @@ def _stage(paths, labels_dir, force, backend, do_steps, progress, acc: Account) 
                     )
                     continue
                 base = tasks_doc(ctx, target, backend.params)
-                if not do_steps and old is not None and old["clips"] == base["clips"]:
-                    base = {**base, "steps": old["steps"]}  # same clips: keep their steps
+                if not do_steps and old is not None and old.clips == base.clips:
+                    base = replace(base, steps=old.steps)  # same clips: keep their steps
             doc = base
             if do_steps:
                 doc, notes = backend.steps(ctx, base)
@@ -126,14 +124,15 @@ def _stage(paths, labels_dir, force, backend, do_steps, progress, acc: Account) 
     return acc
 
 
-def _keep_variants(old: dict, new: dict) -> dict:
+def _keep_variants(old: LabelsDocument, new: LabelsDocument) -> LabelsDocument:
     """Variants of a step whose range and fields did not change survive relabelling."""
-    key = ("clip_id", "frame_start", "frame_end", "hand", "object", "primitive", "sentence")
-    by_key = {tuple(s[k] for k in key): s["variants"] for s in old.get("steps", [])}
-    steps = [
-        {**s, "variants": by_key.get(tuple(s[k] for k in key), s["variants"])} for s in new["steps"]
-    ]
-    return {**new, "steps": steps}
+    by_key = {_label_key(s): s.variants for s in old.steps}
+    steps = tuple(replace(s, variants=by_key.get(_label_key(s), s.variants)) for s in new.steps)
+    return replace(new, steps=steps)
+
+
+def _label_key(s: Step) -> tuple[object, ...]:
+    return (s.clip_id, s.frame_start, s.frame_end, s.hand, s.object, s.primitive, s.sentence)
 
 
 def run_tasks(paths, labels_dir=None, force=False, backend=None, progress=None) -> Account:

@@ -7,7 +7,7 @@ The episode's context (task id, brief, family, object list) comes from its metad
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from annotate.clips import brief_instruction, find_clips
@@ -15,8 +15,7 @@ from annotate.signals import Params, Signals, compute_signals
 from annotate.steps import find_steps
 from schemas.episode_read import Episode, read_episode, read_session_doc
 from schemas.hashing import sha256_file
-from schemas.labels import render_sentence
-from schemas.versioning import LABELS
+from schemas.labels import Clip, LabelsDocument, Provenance, Source, Step, Variants, render_sentence
 
 __all__ = ["EpisodeContext", "load_context", "tasks_doc", "with_steps", "RULE_LABELER"]
 
@@ -65,59 +64,58 @@ def episode_file_ref(episode_path: Path, labels_path: Path) -> str:
         return str(episode_path.resolve())
 
 
-def tasks_doc(ctx: EpisodeContext, labels_path: Path, params: Params = Params()) -> dict:
+def tasks_doc(ctx: EpisodeContext, labels_path: Path, params: Params = Params()) -> LabelsDocument:
     """Stage 1: a labels document with the episode's clips and no steps."""
     sig = ctx.signals(params)
     instruction = brief_instruction(ctx.brief)
-    source = {
-        "session_id": ctx.episode.session_id or "unknown",
-        "episode_file": episode_file_ref(ctx.path, labels_path),
-        "episode_sha256": sha256_file(ctx.path),
-        "task_id": ctx.task_id,
-    }
-    if ctx.brief.strip():
-        source["brief"] = ctx.brief
-    clips = [
-        {
-            "clip_id": f"c{i}",
-            "frame_start": c.start,
-            "frame_end": c.end,
-            "task_id": ctx.task_id,
-            "instruction": instruction,
-            "provenance": {"labeler": RULE_LABELER, "edited_fields": []},
-        }
+    source = Source(
+        session_id=ctx.episode.session_id or "unknown",
+        episode_file=episode_file_ref(ctx.path, labels_path),
+        episode_sha256=sha256_file(ctx.path),
+        task_id=ctx.task_id,
+        brief=ctx.brief if ctx.brief.strip() else None,
+    )
+    clips = tuple(
+        Clip(
+            clip_id=f"c{i}",
+            frame_start=c.start,
+            frame_end=c.end,
+            task_id=ctx.task_id,
+            instruction=instruction,
+            provenance=Provenance(RULE_LABELER),
+        )
         for i, c in enumerate(find_clips(sig, params))
-    ]
-    return {
-        "schema_version": LABELS,
-        "episode_id": ctx.episode.episode_id,
-        "frame_count": ctx.episode.n_frames,
-        "source": source,
-        "clips": clips,
-        "steps": [],
-    }
+    )
+    return LabelsDocument(
+        episode_id=ctx.episode.episode_id,
+        frame_count=ctx.episode.n_frames,
+        source=source,
+        clips=clips,
+    )
 
 
-def with_steps(doc: dict, ctx: EpisodeContext, params: Params = Params()) -> dict:
+def with_steps(
+    doc: LabelsDocument, ctx: EpisodeContext, params: Params = Params()
+) -> LabelsDocument:
     """Stage 2: ``doc`` with its steps replaced by rule-based steps inside each of its clips."""
     sig = ctx.signals(params)
-    steps: list[dict] = []
-    for clip in doc["clips"]:
+    steps: list[Step] = []
+    for clip in doc.clips:
         for sp in find_steps(
-            sig, clip["frame_start"], clip["frame_end"], ctx.objects, ctx.family, params
+            sig, clip.frame_start, clip.frame_end, ctx.objects, ctx.family, params
         ):
             steps.append(
-                {
-                    "step_id": f"s{len(steps)}",
-                    "clip_id": clip["clip_id"],
-                    "frame_start": sp.start,
-                    "frame_end": sp.end,
-                    "hand": sp.hand,
-                    "object": sp.object,
-                    "primitive": sp.primitive,
-                    "sentence": render_sentence(sp.primitive, sp.object, sp.hand),
-                    "variants": {"rewrites": [], "simplified": []},
-                    "provenance": {"labeler": RULE_LABELER, "edited_fields": []},
-                }
+                Step(
+                    step_id=f"s{len(steps)}",
+                    clip_id=clip.clip_id,
+                    frame_start=sp.start,
+                    frame_end=sp.end,
+                    hand=sp.hand,
+                    object=sp.object,
+                    primitive=sp.primitive,
+                    sentence=render_sentence(sp.primitive, sp.object, sp.hand),
+                    variants=Variants(),
+                    provenance=Provenance(RULE_LABELER),
+                )
             )
-    return {**doc, "steps": steps}
+    return replace(doc, steps=tuple(steps))

@@ -25,6 +25,7 @@ primitive, object or hand changed, and drops variants made for a label that chan
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +33,18 @@ import cv2
 
 from schemas.atomic import write_bytes_atomic, write_text_atomic
 from schemas.episode_read import iter_camera_frames, read_episode
-from schemas.labels import HANDS, PRIMITIVES, load_labels, render_sentence
+from schemas.labels import (
+    HANDS,
+    HUMAN,
+    PRIMITIVES,
+    Clip,
+    LabelsDocument,
+    Provenance,
+    Step,
+    Variants,
+    load_labels,
+    render_sentence,
+)
 from schemas.problems import Problem, ValidationError
 
 __all__ = ["REVIEW_VERSION", "export_review", "import_review"]
@@ -61,33 +73,31 @@ def export_review(episode: Path, labels_path: Path, out_dir: Path, thumbnails: b
     """Write ``out_dir/EPISODE_ID.review.txt`` (and thumbnails); returns the review file."""
     doc = load_labels(labels_path)
     out_dir.mkdir(parents=True, exist_ok=True)
-    eid = doc["episode_id"]
+    eid = doc.episode_id
     review = out_dir / f"{eid}.review.txt"
     thumbs = out_dir / f"{eid}.review"
-    frames = sorted({k for s in doc["steps"] for k in (s["frame_start"], s["frame_end"] - 1)})
+    frames = sorted({k for s in doc.steps for k in (s.frame_start, s.frame_end - 1)})
     rel = os.path.relpath(labels_path.resolve(), out_dir.resolve())
     lines = [
         f"# Review of {eid}: edit fields, delete or add lines; frames are half-open [start, end).",
         f"# primitives: {', '.join(PRIMITIVES)}; hands: {', '.join(HANDS)}",
         f"# thumbnails: {thumbs.name}/f<frame>.jpg",
-        f"review | {REVIEW_VERSION} | {eid} | {doc['frame_count']} | {rel}",
+        f"review | {REVIEW_VERSION} | {eid} | {doc.frame_count} | {rel}",
         "# clip | clip_id | frame_start | frame_end | task_id | instruction",
     ]
-    for c in doc["clips"]:
+    for c in doc.clips:
         lines.append(
-            f"clip | {c['clip_id']} | {c['frame_start']} | {c['frame_end']} | "
-            f"{_clean(c['task_id'])} | {_clean(c['instruction'])}"
+            f"clip | {c.clip_id} | {c.frame_start} | {c.frame_end} | "
+            f"{_clean(c.task_id)} | {_clean(c.instruction)}"
         )
     lines.append(
         "# step | step_id | clip_id | frame_start | frame_end | primitive | hand | object | sentence"
     )
-    for s in doc["steps"]:
+    for s in doc.steps:
+        lines.append(f"# {thumbs.name}/f{s.frame_start:06d}.jpg .. f{s.frame_end - 1:06d}.jpg")
         lines.append(
-            f"# {thumbs.name}/f{s['frame_start']:06d}.jpg .. f{s['frame_end'] - 1:06d}.jpg"
-        )
-        lines.append(
-            f"step | {s['step_id']} | {s['clip_id']} | {s['frame_start']} | {s['frame_end']} | "
-            f"{s['primitive']} | {s['hand']} | {_clean(s['object'])} | {_clean(s['sentence'])}"
+            f"step | {s.step_id} | {s.clip_id} | {s.frame_start} | {s.frame_end} | "
+            f"{s.primitive} | {s.hand} | {_clean(s.object)} | {_clean(s.sentence)}"
         )
     write_text_atomic(review, "\n".join(lines) + "\n")
     if thumbnails and frames:
@@ -317,7 +327,7 @@ def _check(file: str, frame_count: int, clips: list[dict], steps: list[dict]) ->
     return problems
 
 
-def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, dict, int]:
+def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, LabelsDocument, int]:
     """Validate a review file and apply it to its sidecar; returns (sidecar, doc, records edited).
 
     Raises :class:`ValidationError` listing every problem (nothing is written then).
@@ -340,68 +350,76 @@ def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, dict
             ]
         )
     doc = load_labels(labels_path)
-    if header["episode_id"] != doc["episode_id"]:
+    if header["episode_id"] != doc.episode_id:
         problems.append(
             Problem(
                 file,
                 f"line {header['line']}",
                 "episode_id",
-                f"review of {header['episode_id']!r} but the sidecar is {doc['episode_id']!r}",
+                f"review of {header['episode_id']!r} but the sidecar is {doc.episode_id!r}",
             )
         )
-    problems += _check(file, doc["frame_count"], clips, steps)
+    problems += _check(file, doc.frame_count, clips, steps)
     if problems:
         raise ValidationError(problems)
-    old_clips = {c["clip_id"]: c for c in doc["clips"]}
-    old_steps = {s["step_id"]: s for s in doc["steps"]}
+    old_clips = {c.clip_id: c for c in doc.clips}
+    old_steps = {s.step_id: s for s in doc.steps}
     edited_records = 0
-    new_clips = []
+    new_clips: list[Clip] = []
     for r in clips:
         old = old_clips.get(r["clip_id"])
         rec = {k: r[k] for k in ("clip_id", "frame_start", "frame_end", "task_id", "instruction")}
-        prov: dict[str, Any]
         if old is None:
             fields = [k for k in rec if k != "clip_id"]
-            prov = {"labeler": "human"}
+            clip = Clip(**rec, provenance=_reviewed(None, fields, reviewer))
         else:
-            fields = [k for k in rec if k != "clip_id" and _clean(old[k]) != _clean(rec[k])]
+            old_rec = old.to_json()
+            fields = [k for k in rec if k != "clip_id" and _clean(old_rec[k]) != _clean(rec[k])]
             for k in ("task_id", "instruction"):
                 if k not in fields:
-                    rec[k] = old[k]  # keep the exact text when only the export cleaned it
-            prov = dict(old.get("provenance", {}))
-        prov["edited_fields"] = sorted(set(prov.get("edited_fields", [])) | set(fields))
-        if reviewer:
-            prov["reviewer"] = reviewer
+                    rec[k] = old_rec[k]  # keep the exact text when only the export cleaned it
+            clip = replace(old, **rec, provenance=_reviewed(old.provenance, fields, reviewer))
         edited_records += bool(fields)
-        new_clips.append({**(old or {}), **rec, "provenance": prov})
-    new_steps = []
+        new_clips.append(clip)
+    new_steps: list[Step] = []
     for r in sorted(steps, key=lambda s: s["frame_start"]):
-        old = old_steps.get(r["step_id"])
+        old_step = old_steps.get(r["step_id"])
         rec = {k: r[k] for k in _STEP_COLS[1:]}
-        variants: dict[str, list[str]]
-        if old is None:
+        if old_step is None:
             fields = [k for k in rec if k != "step_id"]
-            variants = {"rewrites": [], "simplified": []}
-            prov = {"labeler": "human"}
+            variants = Variants()
+            prov = _reviewed(None, fields, reviewer)
+            new_steps.append(Step(**rec, variants=variants, provenance=prov))
         else:
-            fields = [k for k in rec if k != "step_id" and _clean(old[k]) != _clean(rec[k])]
+            old_rec = old_step.to_json()
+            fields = [k for k in rec if k != "step_id" and _clean(old_rec[k]) != _clean(rec[k])]
             if "sentence" not in fields:
-                rec["sentence"] = old["sentence"]
+                rec["sentence"] = old_step.sentence
                 if {"primitive", "object", "hand"} & set(fields):
                     rec["sentence"] = render_sentence(rec["primitive"], rec["object"], rec["hand"])
             if "object" not in fields:
-                rec["object"] = old["object"]
+                rec["object"] = old_step.object
             label_changed = {"primitive", "object", "hand", "sentence"} & set(fields)
-            variants = {"rewrites": [], "simplified": []} if label_changed else old["variants"]
-            prov = dict(old.get("provenance", {}))
-        prov["edited_fields"] = sorted(set(prov.get("edited_fields", [])) | set(fields))
-        if reviewer:
-            prov["reviewer"] = reviewer
+            variants = Variants() if label_changed else old_step.variants
+            prov = _reviewed(old_step.provenance, fields, reviewer)
+            new_steps.append(replace(old_step, **rec, variants=variants, provenance=prov))
         edited_records += bool(fields)
-        new_steps.append({**(old or {}), **rec, "variants": variants, "provenance": prov})
     removed = (set(old_clips) - {c["clip_id"] for c in clips}) | (
         set(old_steps) - {s["step_id"] for s in steps}
     )
-    doc = {**doc, "clips": new_clips, "steps": new_steps}
+    doc = replace(doc, clips=tuple(new_clips), steps=tuple(new_steps))
     write_labels(labels_path, doc)
     return labels_path, doc, edited_records + len(removed)
+
+
+def _reviewed(old: Provenance | None, fields: list[str], reviewer: str | None) -> Provenance:
+    """The provenance after review: ``fields`` added to the edited ones, the reviewer named.
+
+    A new record (no old provenance) is a person's: labeler ``human``.
+    """
+    prov = old or Provenance(HUMAN)
+    return replace(
+        prov,
+        edited_fields=tuple(sorted(set(prov.edited_fields) | set(fields))),
+        reviewer=reviewer or prov.reviewer,
+    )

@@ -2,18 +2,17 @@
 
 Default location: beside the episode (``schemas.labels.labels_path_for``); with a labels folder,
 ``DIR/{episode_id}.labels.json``. A record is *human-edited* when its provenance names a person
-(``labeler`` ``human``, a ``reviewer``) or lists ``edited_fields``: stages refuse to overwrite such
-records unless forced.
+(``schemas.labels.Provenance.by_person``): stages refuse to overwrite such records unless forced.
 """
 
 from __future__ import annotations
 
-import json
+from collections.abc import Sequence
 from pathlib import Path
 
-from schemas.labels import labels_path_for, save_labels
+from schemas.labels import Clip, LabelsDocument, Step, labels_path_for, save_labels
 
-__all__ = ["episode_paths", "labels_target", "human_edited", "write_labels", "serialize"]
+__all__ = ["episode_paths", "labels_target", "human_edited", "write_labels"]
 
 
 def episode_paths(paths: list[Path]) -> list[Path]:
@@ -32,29 +31,28 @@ def labels_target(episode: Path, labels_dir: Path | None, episode_id: str | None
     return Path(labels_dir) / f"{episode_id or Path(episode).stem}.labels.json"
 
 
-def _touched(rec: dict) -> bool:
-    prov = rec.get("provenance") or {}
-    return bool(prov.get("edited_fields")) or prov.get("labeler") == "human" or "reviewer" in prov
-
-
-def human_edited(doc: dict, kinds: tuple[str, ...] = ("clips", "steps")) -> list[str]:
+def human_edited(doc: LabelsDocument, kinds: tuple[str, ...] = ("clips", "steps")) -> list[str]:
     """Ids of the records of ``kinds`` that a person edited."""
-    out = []
-    for kind in kinds:
-        key = "clip_id" if kind == "clips" else "step_id"
-        out += [str(r.get(key)) for r in doc.get(kind, []) if isinstance(r, dict) and _touched(r)]
+    out: list[str] = []
+    if "clips" in kinds:
+        out += _touched(doc.clips)
+    if "steps" in kinds:
+        out += _touched(doc.steps)
     return out
 
 
-def serialize(doc: dict) -> str:
-    """Exactly the text ``save_labels`` writes."""
-    return json.dumps(doc, indent=2, sort_keys=True, ensure_ascii=False) + "\n"
+def _touched(records: Sequence[Clip | Step]) -> list[str]:
+    return [
+        r.clip_id if isinstance(r, Clip) else r.step_id
+        for r in records
+        if r.provenance is not None and r.provenance.by_person
+    ]
 
 
-def write_labels(path: Path, doc: dict) -> bool:
+def write_labels(path: Path, doc: LabelsDocument) -> bool:
     """Validate and write atomically, unless the file already holds these bytes; True if written."""
     path = Path(path)
-    if path.exists() and path.read_text(encoding="utf-8") == serialize(doc):
+    if path.exists() and path.read_text(encoding="utf-8") == doc.dumps():
         return False
     path.parent.mkdir(parents=True, exist_ok=True)
     save_labels(path, doc)

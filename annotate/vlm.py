@@ -9,7 +9,7 @@ Configuration from flags or the environment: ``UMI_VLM_BASE_URL``, ``UMI_VLM_MOD
 
 The answer must be a JSON object ``{"steps": [{"clip_id", "frame_start", "frame_end", "hand",
 "object", "primitive", "sentence"?}, ...]}`` (a fenced ```json block is accepted). It is turned into
-labels steps and validated with ``schemas.labels.validate_labels``; anything that does not fit
+labels steps and validated as a ``schemas.labels.LabelsDocument``; anything that does not fit
 raises :class:`VLMRejected` with the reason, and the caller keeps the proposal.
 """
 
@@ -25,7 +25,8 @@ import urllib.request
 import cv2
 
 from schemas.episode_read import iter_camera_frames
-from schemas.labels import HANDS, PRIMITIVES, STEP_FIELDS, render_sentence, validate_labels
+from schemas.labels import HANDS, PRIMITIVES, STEP_FIELDS, LabelsDocument, render_sentence
+from schemas.problems import ValidationError
 
 __all__ = ["VLMRejected", "config_from_env", "chat", "refine", "keyframes"]
 
@@ -77,11 +78,9 @@ def chat(base_url: str, model: str, api_key: str, messages: list, timeout_s: flo
     return content
 
 
-def keyframes(doc: dict, max_images: int) -> list[int]:
+def keyframes(doc: LabelsDocument, max_images: int) -> list[int]:
     """Step start frames (and the last frame of the last step), evenly thinned to ``max_images``."""
-    frames = sorted(
-        {s["frame_start"] for s in doc["steps"]} | {s["frame_end"] - 1 for s in doc["steps"][-1:]}
-    )
+    frames = sorted({s.frame_start for s in doc.steps} | {s.frame_end - 1 for s in doc.steps[-1:]})
     if len(frames) > max_images:
         idx = [round(i * (len(frames) - 1) / (max_images - 1)) for i in range(max_images)]
         frames = [frames[i] for i in sorted(set(idx))]
@@ -130,26 +129,30 @@ def _parse(content: str) -> dict:
     return doc
 
 
-def refine(labeler, ctx, proposal: dict) -> dict:
+def refine(labeler, ctx, proposal: LabelsDocument) -> LabelsDocument:
     """The proposal with the VLM's steps, or :class:`VLMRejected`."""
     if not labeler.base_url or not labeler.model:
         raise VLMRejected("no base URL or model (flags or UMI_VLM_BASE_URL / UMI_VLM_MODEL)")
-    frames = keyframes(proposal, labeler.max_images) if proposal["steps"] else []
+    frames = keyframes(proposal, labeler.max_images) if proposal.steps else []
     parts: list[dict] = [
         {
             "type": "text",
             "text": json.dumps(
                 {
-                    "episode_id": proposal["episode_id"],
-                    "frame_count": proposal["frame_count"],
+                    "episode_id": proposal.episode_id,
+                    "frame_count": proposal.frame_count,
                     "task_brief": ctx.brief,
                     "objects": ctx.objects,
                     "clips": [
-                        {k: c[k] for k in ("clip_id", "frame_start", "frame_end", "instruction")}
-                        for c in proposal["clips"]
+                        {
+                            k: c.to_json()[k]
+                            for k in ("clip_id", "frame_start", "frame_end", "instruction")
+                        }
+                        for c in proposal.clips
                     ],
                     "proposed_steps": [
-                        {k: s[k] for k in STEP_FIELDS if k != "variants"} for s in proposal["steps"]
+                        {k: s.to_json()[k] for k in STEP_FIELDS if k != "variants"}
+                        for s in proposal.steps
                     ],
                     "keyframes": frames,
                 }
@@ -190,10 +193,11 @@ def refine(labeler, ctx, proposal: dict) -> dict:
             provenance={"labeler": f"vlm:{labeler.model}", "edited_fields": []},
         )
         steps.append(step)
-    doc = {**proposal, "steps": steps}
-    problems = validate_labels(doc, "VLM answer")
-    if problems:
+    try:
+        # Checked as JSON, like a sidecar read from disk: the answer may hold any types.
+        return LabelsDocument.from_json({**proposal.to_json(), "steps": steps}, "VLM answer")
+    except ValidationError as exc:
+        problems = exc.problems
         shown = "; ".join(f"{p.where} {p.field}: {p.message}" for p in problems[:5])
         more = f" (+{len(problems) - 5} more)" if len(problems) > 5 else ""
-        raise VLMRejected(f"does not fit labels v1: {shown}{more}")
-    return doc
+        raise VLMRejected(f"does not fit labels v1: {shown}{more}") from None

@@ -38,7 +38,7 @@ Scorer, load_truth = _metrics.Scorer, _metrics.load_truth
 from annotate.pipeline import label_folder  # noqa: E402
 from annotate.textsim import near_duplicate, normalize  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
-from schemas.labels import load_labels  # noqa: E402
+from schemas.labels import LabelsDocument, load_labels  # noqa: E402
 
 SESSIONS = [(31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012")]
 FAULTY = [(41, "A038", ("tag_occlusion", "long_tracking_loss")), (42, "D007", ("universe_shift",))]
@@ -60,14 +60,14 @@ def _session(data: Path, seed: int, task: str, faults=()) -> tuple[Path, Path]:
     return session, episodes
 
 
-def _variant_stats(doc: dict) -> tuple[int, int]:
+def _variant_stats(doc: LabelsDocument) -> tuple[int, int]:
     worst, dups = 10**9, 0
-    for s in doc["steps"]:
-        v = [*s["variants"]["rewrites"], *s["variants"]["simplified"]]
+    for s in doc.steps:
+        v = [*s.variants.rewrites, *s.variants.simplified]
         worst = min(worst, len({normalize(t) for t in v}))
         dups += sum(
             normalize(a) == normalize(b) or near_duplicate(a, b)
-            for a, b in itertools.combinations([*v, s["sentence"]], 2)
+            for a, b in itertools.combinations([*v, s.sentence], 2)
         )
     return worst, dups
 
@@ -97,10 +97,10 @@ def main() -> int:
             doc = load_labels(out / f"{ep.episode_id}.labels.json")
             for s in (total, sc, one):
                 s.add(truth, ep.t_ns, doc)
-            if doc["steps"]:
+            if doc.steps:
                 w, d = _variant_stats(doc)
                 worst, dups = min(worst, w), dups + d
-                labels_n += len(doc["steps"])
+                labels_n += len(doc.steps)
         r = one.result()
         rows.append({"seed": seed, "task": task, "episodes": account["episodes_in"], **r})
     result = total.result()

@@ -14,8 +14,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # loaded by file path, before the repository may be on sys.path
+    from schemas.labels import LabelsDocument
 
 
 def truth_ranges(truth: dict, t_ns: np.ndarray) -> tuple[list, list]:
@@ -57,10 +61,10 @@ class Scorer:
         self.frames = self.prim_ok = self.hand_ok = 0
         self.confusion: dict[tuple[str, str], int] = {}
 
-    def add(self, truth: dict, t_ns: np.ndarray, doc: dict) -> None:
+    def add(self, truth: dict, t_ns: np.ndarray, doc: LabelsDocument) -> None:
         n = t_ns.size
         t_clips, t_steps = truth_ranges(truth, t_ns)
-        p_clips = [(c["frame_start"], c["frame_end"]) for c in doc["clips"]]
+        p_clips = [(c.frame_start, c.frame_end) for c in doc.clips]
         for a, b in t_clips:
             best = 0.0
             for c, d in p_clips:
@@ -69,17 +73,15 @@ class Scorer:
                     best = max(best, inter / (max(b, d) - min(a, c)))
             self.ious.append(best)
         tb = sorted({x for a, b, _, _ in t_steps for x in (a, b) if 0 < x < n})
-        pb = sorted(
-            {x for s in doc["steps"] for x in (s["frame_start"], s["frame_end"]) if 0 < x < n}
-        )
+        pb = sorted({x for s in doc.steps for x in (s.frame_start, s.frame_end) if 0 < x < n})
         self.tp += _match(tb, pb, self.tol)
         self.n_true += len(tb)
         self.n_pred += len(pb)
         prim = np.full(n, "", dtype=object)
         hand = np.full(n, "", dtype=object)
-        for s in doc["steps"]:
-            prim[s["frame_start"] : s["frame_end"]] = s["primitive"]
-            hand[s["frame_start"] : s["frame_end"]] = s["hand"]
+        for s in doc.steps:
+            prim[s.frame_start : s.frame_end] = s.primitive
+            hand[s.frame_start : s.frame_end] = s.hand
         for a, b, p, h in t_steps:
             self.frames += b - a
             self.prim_ok += int((prim[a:b] == p).sum())

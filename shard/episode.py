@@ -39,7 +39,7 @@ from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
 from schemas.atomic import open_atomic, write_text_atomic
 from schemas.episode_read import Episode, EpisodeReadError, iter_camera_frames, read_episode
-from schemas.labels import load_labels
+from schemas.labels import LabelsDocument, Step, load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
 from schemas.versioning import SHARD, SchemaVersionError
@@ -116,11 +116,11 @@ def encode_image(
     return buf.tobytes()
 
 
-def _step_per_frame(labels: dict, n: int) -> np.ndarray:
-    """Index into ``labels["steps"]`` per frame, -1 where unlabelled (steps never overlap)."""
+def _step_per_frame(labels: LabelsDocument, n: int) -> np.ndarray:
+    """Index into ``labels.steps`` per frame, -1 where unlabelled (steps never overlap)."""
     idx = np.full(n, -1, dtype=np.int64)
-    for i, step in enumerate(labels["steps"]):
-        idx[step["frame_start"] : min(step["frame_end"], n)] = i
+    for i, step in enumerate(labels.steps):
+        idx[step.frame_start : min(step.frame_end, n)] = i
     return idx
 
 
@@ -136,9 +136,8 @@ def _window_all(ok: np.ndarray, first: int, last: int) -> np.ndarray:
     return out
 
 
-def _augmented(step: dict) -> list[str]:
-    variants = step.get("variants") or {}
-    texts = [step["sentence"], *variants.get("rewrites", []), *variants.get("simplified", [])]
+def _augmented(step: Step) -> list[str]:
+    texts = [step.sentence, *step.variants.rewrites, *step.variants.simplified]
     return list(dict.fromkeys(t for t in texts if t.strip()))
 
 
@@ -163,23 +162,23 @@ def _plan(job: EpisodeJob):
     except (EpisodeReadError, SchemaVersionError, OSError, ValueError) as exc:
         return _fail(job, f"{job.path}: cannot read the episode: {exc}")
     n = ep.n_frames
-    labels = None
+    labels: LabelsDocument | None = None
     if job.labels_path is not None:
         try:
             labels = load_labels(job.labels_path)
         except (ValidationError, SchemaVersionError, OSError) as exc:
             return _fail(job, f"{job.labels_path}: invalid labels: {exc}", n)
-        if labels["episode_id"] != ep.episode_id:
+        if labels.episode_id != ep.episode_id:
             return _fail(
                 job,
-                f"{job.labels_path}: field 'episode_id': labels are for {labels['episode_id']}, "
+                f"{job.labels_path}: field 'episode_id': labels are for {labels.episode_id}, "
                 f"the episode is {ep.episode_id}",
                 n,
             )
-        if labels["frame_count"] != n:
+        if labels.frame_count != n:
             return _fail(
                 job,
-                f"{job.labels_path}: field 'frame_count': {labels['frame_count']}, but "
+                f"{job.labels_path}: field 'frame_count': {labels.frame_count}, but "
                 f"{job.path} has {n} frames",
                 n,
             )
@@ -234,23 +233,23 @@ def plan_episode(job: EpisodeJob) -> EpisodePlan | dict:
         if keep.size
         else np.zeros((0, CHUNK_STEPS, 20), np.float32)
     )
-    steps = labels["steps"] if labels else []
+    steps = labels.steps if labels else ()
     instructions, augmented = {}, {}
     for i in sorted(set(step_idx[keep].tolist())):
-        key = S.instruction_key(ep.episode_id, steps[i]["step_id"])
-        instructions[key] = steps[i]["sentence"]
+        key = S.instruction_key(ep.episode_id, steps[i].step_id)
+        instructions[key] = steps[i].sentence
         augmented[key] = _augmented(steps[i])
     metas = []
     for t in keep.tolist():
         step = steps[step_idx[t]]
         metas.append(
             {
-                "sub_task_instruction_key": S.instruction_key(ep.episode_id, step["step_id"]),
+                "sub_task_instruction_key": S.instruction_key(ep.episode_id, step.step_id),
                 "episode": ep.episode_id,
                 "frame": t,
                 "session": ep.session_id,
-                "step_id": step["step_id"],
-                "clip_id": step["clip_id"],
+                "step_id": step.step_id,
+                "clip_id": step.clip_id,
                 "task_id": ep.task_id,
                 "t_ns": int(ep.t_ns[t]),
                 "schema_version": SHARD,

@@ -7,6 +7,7 @@ import importlib.util
 import itertools
 import json
 import threading
+from dataclasses import replace
 from http.server import BaseHTTPRequestHandler, HTTPServer
 from pathlib import Path
 
@@ -20,7 +21,7 @@ from annotate.dedup import dedup, read_instructions
 from annotate.pipeline import label_folder, run_steps
 from annotate.review import export_review, import_review
 from annotate.textsim import near_duplicate, normalize, similarity
-from schemas.labels import load_labels, save_labels
+from schemas.labels import Variants, load_labels, save_labels
 from schemas.problems import ValidationError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,8 +56,8 @@ def test_rule_labels_match_ground_truth(sim_episodes, labelled):
     for mcap in sorted(episodes.glob("*.mcap")):
         ep = read_episode(mcap)
         doc = load_labels(labels / f"{ep.episode_id}.labels.json")
-        assert doc["source"]["episode_file"] == str(Path("..") / "episodes" / mcap.name) or (
-            (labels / doc["source"]["episode_file"]).resolve() == mcap.resolve()
+        assert doc.source.episode_file == str(Path("..") / "episodes" / mcap.name) or (
+            (labels / doc.source.episode_file).resolve() == mcap.resolve()
         )
         scorer.add(truth, ep.t_ns, doc)
     r = scorer.result()
@@ -69,7 +70,7 @@ def test_rule_labels_match_ground_truth(sim_episodes, labelled):
     assert account["skipped"] == [] and account["failed"] == []
     assert account["variants"] >= 19 * account["steps"] > 0
     # Objects come from the session.json attached to each episode.
-    objects = {s["object"] for f in labels.glob("*.labels.json") for s in load_labels(f)["steps"]}
+    objects = {s.object for f in labels.glob("*.labels.json") for s in load_labels(f).steps}
     assert objects <= {"yellow sponge", "red cup"} and "yellow sponge" in objects
 
 
@@ -86,27 +87,29 @@ def test_rerun_is_idempotent_and_keeps_human_edits(labelled, tmp_path):
     # A person's edit is kept (and reported) unless forced.
     target = sorted(work.glob("*.labels.json"))[-1]
     doc = load_labels(target)
-    doc["steps"][0]["primitive"] = "other"
-    doc["steps"][0]["provenance"]["edited_fields"] = ["primitive"]
-    save_labels(target, doc)
+    first = doc.steps[0]
+    first = replace(
+        first, primitive="other", provenance=replace(first.provenance, edited_fields=("primitive",))
+    )
+    save_labels(target, replace(doc, steps=(first, *doc.steps[1:])))
     edited = target.read_bytes()
     mcap = episodes / target.name.replace(".labels.json", ".mcap")
     acc = run_steps([mcap], work)
     assert target.read_bytes() == edited
     assert len(acc.skipped) == 1 and "edited by a person" in acc.skipped[0][1]
     acc = run_steps([mcap], work, force=True)
-    assert acc.skipped == [] and load_labels(target)["steps"][0]["primitive"] != "other"
+    assert acc.skipped == [] and load_labels(target).steps[0].primitive != "other"
 
 
 def test_review_round_trip_records_edited_fields(labelled, tmp_path):
     episodes, labels, _ = labelled
     target = tmp_path / "x.labels.json"
-    src = max(labels.glob("*.labels.json"), key=lambda f: len(load_labels(f)["steps"]))
+    src = max(labels.glob("*.labels.json"), key=lambda f: len(load_labels(f).steps))
     target.write_bytes(src.read_bytes())
     mcap = episodes / src.name.replace(".labels.json", ".mcap")
     review = export_review(mcap, target, tmp_path / "review")
     thumbs = sorted(
-        (tmp_path / "review" / f"{load_labels(target)['episode_id']}.review").glob("*.jpg")
+        (tmp_path / "review" / f"{load_labels(target).episode_id}.review").glob("*.jpg")
     )
     assert thumbs and thumbs[0].read_bytes()[:2] == b"\xff\xd8"
     lines = review.read_text().splitlines()
@@ -116,19 +119,19 @@ def test_review_round_trip_records_edited_fields(labelled, tmp_path):
     lines[i] = " | ".join(cols)
     review.write_text("\n".join(lines) + "\n")
     _, doc, n = import_review(review, reviewer="rev-7")
-    step = next(s for s in doc["steps"] if s["step_id"] == "s1")
+    step = next(s for s in doc.steps if s.step_id == "s1")
     assert n == 1
-    assert step["provenance"]["edited_fields"] == ["primitive"]
-    assert step["provenance"]["reviewer"] == "rev-7"
-    assert step["sentence"].startswith(("Move", "Pick up"))
-    assert step["variants"] == {"rewrites": [], "simplified": []}
-    untouched = next(s for s in doc["steps"] if s["step_id"] == "s0")
-    assert untouched["provenance"]["edited_fields"] == []
+    assert step.provenance.edited_fields == ("primitive",)
+    assert step.provenance.reviewer == "rev-7"
+    assert step.sentence.startswith(("Move", "Pick up"))
+    assert step.variants == Variants()
+    untouched = next(s for s in doc.steps if s.step_id == "s0")
+    assert untouched.provenance.edited_fields == ()
     assert load_labels(target) == doc
 
     # Strict checks: each error names the file, the line and the field.
     j = next(k for k, line in enumerate(lines) if line.startswith("step | s2 |"))
-    n_frames = load_labels(target)["frame_count"]
+    n_frames = load_labels(target).frame_count
     cases = {
         "primitive": lambda c: c.__setitem__(5, "juggle"),
         "hand": lambda c: c.__setitem__(6, "third"),
@@ -283,9 +286,9 @@ def test_vlm_backend_good_and_malformed_replies(labelled, tmp_path):
     images = [p for p in req["body"]["messages"][1]["content"] if p["type"] == "image_url"]
     assert images and images[0]["image_url"]["url"].startswith("data:image/jpeg;base64,")
     doc = load_labels(tmp_path / "good" / f"{mcap.stem}.labels.json")
-    assert all(s["object"] == "blue cloth" for s in doc["steps"])
-    assert all(s["provenance"]["labeler"] == "vlm:test-vlm" for s in doc["steps"])
-    assert all("blue cloth" in s["sentence"] for s in doc["steps"])
+    assert all(s.object == "blue cloth" for s in doc.steps)
+    assert all(s.provenance.labeler == "vlm:test-vlm" for s in doc.steps)
+    assert all("blue cloth" in s.sentence for s in doc.steps)
 
     def malformed(body):
         return json.dumps(
@@ -308,9 +311,7 @@ def test_vlm_backend_good_and_malformed_replies(labelled, tmp_path):
         acc = run_steps([mcap], tmp_path / "bad", backend=lab)
     assert len(acc.notes) == 1 and "rejected" in acc.notes[0] and "hand" in acc.notes[0]
     kept = load_labels(tmp_path / "bad" / f"{mcap.stem}.labels.json")
-    assert kept["steps"] and all(
-        s["provenance"]["labeler"].startswith("heuristic") for s in kept["steps"]
-    )
+    assert kept.steps and all(s.provenance.labeler.startswith("heuristic") for s in kept.steps)
 
 
 def test_cli_usage_errors(tmp_path):

@@ -1,7 +1,8 @@
-"""schemas.labels: the labels sidecar, its validator, atomic save, the sentence renderer."""
+"""schemas.labels: the labels sidecar, its records, its validator, atomic save, the sentence renderer."""
 
-import copy
 import json
+from dataclasses import FrozenInstanceError, replace
+from pathlib import Path
 
 import pytest
 
@@ -156,10 +157,11 @@ def test_version_check():
 
 def test_save_load_round_trip_is_atomic_sorted_and_stable(tmp_path):
     path = tmp_path / "sess-0001_ep0003.labels.json"
-    doc = make_doc()
+    doc = L.LabelsDocument.from_json(make_doc())
     L.save_labels(path, doc)
     first = path.read_bytes()
     assert L.load_labels(path) == doc
+    assert json.loads(first) == make_doc()
     L.save_labels(path, L.load_labels(path))
     assert path.read_bytes() == first  # byte-stable
     text = first.decode()
@@ -169,11 +171,11 @@ def test_save_load_round_trip_is_atomic_sorted_and_stable(tmp_path):
 
 def test_save_refuses_invalid_and_keeps_old_file(tmp_path):
     path = tmp_path / "e.labels.json"
-    L.save_labels(path, make_doc())
+    doc = L.LabelsDocument.from_json(make_doc())
+    L.save_labels(path, doc)
     before = path.read_bytes()
-    bad = copy.deepcopy(make_doc())
-    bad["steps"][0]["hand"] = "third"
-    with pytest.raises(ValidationError, match="third"):
+    bad = replace(doc, steps=(replace(doc.steps[0], hand="third"), *doc.steps[1:]))
+    with pytest.raises(ValidationError, match=r"\$\.steps\[0\]\.hand.*third"):
         L.save_labels(path, bad)
     assert path.read_bytes() == before
     assert len(list(tmp_path.iterdir())) == 1
@@ -220,8 +222,118 @@ def test_sidecar_path_and_step_lookup():
         L.labels_path_for("/d/sess-0001_ep0003.mcap").as_posix()
         == "/d/sess-0001_ep0003.labels.json"
     )
-    doc = make_doc()
-    assert L.step_at_frame(doc, 0)["step_id"] == "s0"
-    assert L.step_at_frame(doc, 119)["step_id"] == "s0"
-    assert L.step_at_frame(doc, 120)["step_id"] == "s1"  # half-open ranges
-    assert L.step_at_frame(doc, 205) is None  # the gap between s1 and s2
+    doc = L.LabelsDocument.from_json(make_doc())
+    assert doc.step_at_frame(0).step_id == "s0"
+    assert doc.step_at_frame(119).step_id == "s0"
+    assert doc.step_at_frame(120).step_id == "s1"  # half-open ranges
+    assert doc.step_at_frame(205) is None  # the gap between s1 and s2
+
+
+# --- the records ----------------------------------------------------------------------------------
+
+# Written by save_labels before the labels were records (dict in, json.dumps out): optional fields,
+# a clip's provenance with a reviewer, unsorted edited_fields, non-ASCII text, and keys this version
+# does not know at every level (a later minor version may add them; readers keep them).
+EXISTING = Path(__file__).parent / "fixtures" / "sess-0001_ep0003.labels.json"
+
+
+def test_existing_file_loads_as_records_and_rewrites_byte_identical(tmp_path):
+    doc = L.load_labels(EXISTING)
+    assert doc.episode_id == "sess-0001_ep0003" and doc.frame_count == 300
+    assert doc.labeled_at_utc == "2025-03-01T12:00:00Z"
+    assert doc.source.brief.endswith("café table") and doc.source.extra == {"camera": "right"}
+    clip = doc.clips[0]
+    assert clip.provenance == L.Provenance("heuristic:motion-cues", ("frame_end",), "rev-7")
+    s0, s1 = doc.steps
+    assert (s0.hand, s0.object, s0.primitive) == ("right", "red cup", "lift")
+    assert s0.variants.simplified == ("Pick up the cup.",) and len(s0.variants) == 2
+    assert s0.variants.extra == {"language": "en"}
+    assert s0.provenance.edited_fields == ("object", "hand")  # order as written
+    assert s0.provenance.extra == {"confidence": 0.8}
+    assert s1.extra == {"note": {"why": ["checked"]}} and s1.provenance.by_person
+    assert doc.extra == {"reviewed": True}
+    assert doc.to_json() == json.loads(EXISTING.read_text(encoding="utf-8"))
+    out = tmp_path / EXISTING.name
+    L.save_labels(out, doc)
+    assert out.read_bytes() == EXISTING.read_bytes()
+    assert doc.dumps().encode("utf-8") == EXISTING.read_bytes()
+
+
+def test_records_round_trip_and_are_frozen():
+    raw = make_doc()
+    doc = L.LabelsDocument.from_json(raw, "x.labels.json")
+    assert doc.to_json() == raw
+    assert L.LabelsDocument.from_json(doc.to_json()) == doc
+    assert list(doc.to_json()) == ["schema_version", "episode_id", "frame_count", "source", "clips",
+                                   "steps"]  # fmt: skip
+    assert list(doc.steps[0].to_json()) == ["step_id", *L.STEP_FIELDS, "provenance"]
+    assert list(doc.clips[0].to_json()) == list(L.CLIP_FIELDS)  # no provenance: none written
+    with pytest.raises(FrozenInstanceError):
+        doc.steps[0].hand = "left"  # type: ignore[misc]
+
+
+def test_records_built_in_code_save_as_the_format():
+    step = L.Step(
+        step_id="s0",
+        clip_id="c0",
+        frame_start=0,
+        frame_end=10,
+        hand="left",
+        object="cup",
+        primitive="grasp",
+        sentence=L.render_sentence("grasp", "cup", "left"),
+        variants=L.Variants(),
+        provenance=L.Provenance("heuristic:test"),
+    )
+    doc = L.LabelsDocument(
+        episode_id="e1",
+        frame_count=10,
+        source=L.Source("sess", "e1.mcap"),
+        clips=(L.Clip("c0", 0, 10, "A001", "Grasp the cup."),),
+        steps=(step,),
+    )
+    assert L.validate_labels(doc.to_json(), "e1") == []
+    assert doc.to_json()["source"] == {"session_id": "sess", "episode_file": "e1.mcap"}
+    assert doc.steps[0].to_json()["variants"] == {"rewrites": [], "simplified": []}
+    assert doc.steps[0].to_json()["provenance"] == {
+        "labeler": "heuristic:test",
+        "edited_fields": [],
+    }
+    assert not step.provenance.by_person
+    assert replace(step.provenance, reviewer="rev-1").by_person
+
+
+@pytest.mark.parametrize(
+    ("mutate", "where", "field", "text"),
+    [
+        (_set(["steps", 1, "frame_end"], 120.0), "$.steps[1].frame_end", "frame_end",
+         "120.0 is not of type 'integer'"),
+        (_set(["frame_count"], 300.0), "$.frame_count", "frame_count", "not of type 'integer'"),
+        (_set(["steps", 0, "variants", "rewrites"], "Lift it."), "$.steps[0].variants.rewrites",
+         "rewrites", "is not of type 'array'"),
+        (_set(["source", "episode_sha256"], "abc"), "$.source.episode_sha256", "episode_sha256",
+         "does not match"),
+        (_set(["clips", 0, "provenance"], {"labeler": "x", "edited_fields": [], "reviewer": 7}),
+         "$.clips[0].provenance.reviewer", "reviewer", "not of type 'string'"),
+    ],
+)  # fmt: skip
+def test_loading_a_bad_field_names_the_file_and_the_path(tmp_path, mutate, where, field, text):
+    raw = make_doc()
+    mutate(raw)
+    path = tmp_path / "e.labels.json"
+    path.write_text(json.dumps(raw), encoding="utf-8")
+    with pytest.raises(ValidationError) as info:
+        L.load_labels(path)
+    hits = [p for p in info.value.problems if (p.where, p.field) == (where, field)]
+    assert hits and text in hits[0].message, str(info.value)
+    assert f"{path}: {where}, field '{field}': " in str(info.value)
+
+
+def test_load_refuses_another_major_version_and_a_non_object(tmp_path):
+    path = tmp_path / "e.labels.json"
+    path.write_text(json.dumps({**make_doc(), "schema_version": "2.0"}))
+    with pytest.raises(SchemaVersionError, match="e.labels.json: labels has schema_version 2.0"):
+        L.load_labels(path)
+    path.write_text("[1, 2]")
+    with pytest.raises(ValidationError, match=r"e\.labels\.json: \$: expected a JSON object"):
+        L.load_labels(path)

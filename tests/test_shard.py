@@ -9,6 +9,7 @@ import io
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -116,11 +117,11 @@ def test_account_manifest_instructions_and_splits(written_shards, labelled_episo
     for s in samples[::25]:
         meta = json.loads(s[S.META_EXT])
         doc = load_labels(labels / f"{meta['episode']}.labels.json")
-        step = next(x for x in doc["steps"] if x["step_id"] == meta["step_id"])
-        assert step["frame_start"] <= meta["frame"] < step["frame_end"]
+        step = next(x for x in doc.steps if x.step_id == meta["step_id"])
+        assert step.frame_start <= meta["frame"] < step.frame_end
         key = meta["sub_task_instruction_key"]
-        assert plain[key] == step["sentence"] == aug[key][0]
-        assert step["variants"]["rewrites"][0] in aug[key]
+        assert plain[key] == step.sentence == aug[key][0]
+        assert step.variants.rewrites[0] in aug[key]
 
 
 def _nearest(times: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -251,8 +252,8 @@ def test_where_filter_image_transform_and_bad_labels(labelled_episodes, tmp_path
     bad_labels = tmp_path / "labels"
     shutil.copytree(labels, bad_labels)
     victim = sorted(kept)[0]
-    doc = json.loads((bad_labels / f"{victim}.labels.json").read_text())
-    doc["frame_count"] += 5
+    doc = load_labels(bad_labels / f"{victim}.labels.json")
+    doc = replace(doc, frame_count=doc.frame_count + 5)
     save_labels(bad_labels / f"{victim}.labels.json", doc, validate=False)
     acc = run_shard([episodes], tmp_path / "bad", ShardOptions(labels_dir=bad_labels, where=where))
     assert [f.episode for f in acc.failed] == [victim] and not acc.ok

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from schemas.episode_read import read_episode
-from schemas.labels import render_sentence, save_labels
+from schemas.labels import LabelsDocument, render_sentence, save_labels
 from schemas.versioning import LABELS
 
 
-def truth_labels(episode_path: Path, truth: dict) -> dict:
+def truth_labels(episode_path: Path, truth: dict) -> LabelsDocument:
     """A labels v1 document for one episode: truth steps overlapping it, clipped to its frames."""
     ep = read_episode(episode_path)
     n = ep.n_frames
@@ -49,7 +49,7 @@ def truth_labels(episode_path: Path, truth: dict) -> dict:
                 "provenance": {"labeler": "human", "edited_fields": []},
             }
         )
-    return {
+    doc = {
         "schema_version": LABELS,
         "episode_id": ep.episode_id,
         "frame_count": n,
@@ -66,6 +66,7 @@ def truth_labels(episode_path: Path, truth: dict) -> dict:
         ],
         "steps": steps,
     }
+    return LabelsDocument.from_json(doc, "truth labels")
 
 
 def write_truth_labels(session_dir: Path, episodes_dir: Path, labels_dir: Path) -> list[Path]:
@@ -75,7 +76,7 @@ def write_truth_labels(session_dir: Path, episodes_dir: Path, labels_dir: Path) 
     out = []
     for ep in sorted(episodes_dir.glob("*.mcap")):
         doc = truth_labels(ep, truth)
-        path = labels_dir / f"{doc['episode_id']}.labels.json"
+        path = labels_dir / f"{doc.episode_id}.labels.json"
         save_labels(path, doc)
         out.append(path)
     return out

@@ -28,7 +28,7 @@ from typer.testing import CliRunner
 from schemas import mcap_format as M
 from schemas.actions import action_chunks
 from schemas.episode_read import iter_camera_frames, read_episode
-from schemas.labels import labels_path_for, render_sentence, save_labels
+from schemas.labels import LabelsDocument, labels_path_for, render_sentence, save_labels
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import load_session
 from schemas.shard_format import (
@@ -88,7 +88,7 @@ def first_episode(episodes_dir: Path) -> Path:
     return max(sorted(episodes_dir.glob("*.mcap")), key=lambda p: p.stat().st_size)
 
 
-def make_labels(ep) -> dict:
+def make_labels(ep) -> LabelsDocument:
     n = ep.n_frames
     a, b = n // 3, 2 * n // 3
     step = {
@@ -98,7 +98,7 @@ def make_labels(ep) -> dict:
         "variants": {"rewrites": ["Use your right hand to wipe."], "simplified": ["Wipe."]},
         "provenance": {"labeler": "human", "edited_fields": []},
     }
-    return {
+    doc = {
         "schema_version": "1.0",
         "episode_id": ep.episode_id,
         "frame_count": n,
@@ -131,6 +131,7 @@ def make_labels(ep) -> dict:
             },
         ],
     }
+    return LabelsDocument.from_json(doc, "test labels")
 
 
 def video_payloads(path: Path, topic: str) -> list[bytes]:

@@ -29,7 +29,7 @@ from mcap.exceptions import McapError
 from schemas import mcap_format as M
 from schemas.atomic import atomic_path
 from schemas.errors import UserError
-from schemas.labels import labels_path_for, load_labels
+from schemas.labels import LabelsDocument, labels_path_for, load_labels
 from schemas.session import load_session
 from schemas.shard_format import SHARD_GLOB
 from viewer import blueprint as B
@@ -93,7 +93,7 @@ class Source:
     kind: str
     path: Path
     blueprint: rrb.Blueprint
-    labels: dict | None = None
+    labels: LabelsDocument | None = None
     labels_path: Path | None = None
     session: Path | None = None  # an episode's raw session folder: raw tracker samples too
 
@@ -142,7 +142,7 @@ def open_source(
             s for s in M.SIDES if M.topic(s, "tcp_pose") in info.channels
         ]
         labels_path = Path(labels) if labels is not None else labels_path_for(path)
-        doc = None
+        doc: LabelsDocument | None = None
         if labels is not None or labels_path.exists():
             if not labels_path.is_file():
                 raise ViewError(f"{labels_path}: labels file not found")

@@ -39,6 +39,7 @@ from scipy.spatial.transform import Rotation
 from schemas import mcap_format as M
 from schemas.episode_read import Episode, read_episode
 from schemas.intrinsics import Intrinsics, IntrinsicsError
+from schemas.labels import LabelsDocument
 from viewer.labels import log_labels
 from viewer.raw_overlay import log_raw_samples
 from viewer.sink import GREEN, ORANGE, RED, Sink
@@ -319,7 +320,7 @@ def _log_metadata(sink: Sink, ep: Episode) -> list[str]:
 
 
 def log_episode(
-    sink: Sink, path: Path, labels: dict | None = None, session: Path | None = None
+    sink: Sink, path: Path, labels: LabelsDocument | None = None, session: Path | None = None
 ) -> Episode:
     """Everything of one episode (and its labels document, already validated) into ``sink``;
     with ``session`` (its raw session folder) the raw tracker samples beside the fused poses."""
@@ -335,7 +336,7 @@ def log_episode(
     if session is not None:
         log_raw_samples(sink, ep, session)
     if labels is not None:
-        if labels.get("episode_id") != ep.episode_id:
-            sink.note(f"labels are for episode {labels.get('episode_id')!r}, not {ep.episode_id!r}")
+        if labels.episode_id != ep.episode_id:
+            sink.note(f"labels are for episode {labels.episode_id!r}, not {ep.episode_id!r}")
         log_labels(sink, labels, ep.t_ns)
     return ep

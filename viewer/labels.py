@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import rerun as rr
 
+from schemas.labels import Clip, LabelsDocument, Step
 from viewer.sink import Sink
 
 __all__ = ["log_labels", "step_markdown"]
@@ -22,71 +23,64 @@ __all__ = ["log_labels", "step_markdown"]
 UNLABELLED = "*(unlabelled)*"
 
 
-def step_markdown(step: dict, clip: dict | None) -> str:
+def step_markdown(step: Step, clip: Clip | None) -> str:
     """The "current step" text of one step."""
-    variants = step.get("variants") or {}
     lines = [
-        f"## {step.get('sentence', '')}",
+        f"## {step.sentence}",
         "",
-        f"step `{step['step_id']}` frames [{step['frame_start']}, {step['frame_end']}): "
-        f"hand **{step.get('hand', '?')}**, primitive **{step.get('primitive', '?')}**, "
-        f"object **{step.get('object', '?')}**",
+        f"step `{step.step_id}` frames [{step.frame_start}, {step.frame_end}): "
+        f"hand **{step.hand}**, primitive **{step.primitive}**, object **{step.object}**",
     ]
     if clip is not None:
-        lines += [
-            "",
-            f"clip `{clip['clip_id']}` ({clip.get('task_id', '')}): {clip.get('instruction', '')}",
-        ]
-    for name in ("rewrites", "simplified"):
-        items = variants.get(name) or []
+        lines += ["", f"clip `{clip.clip_id}` ({clip.task_id}): {clip.instruction}"]
+    for name, items in (
+        ("rewrites", step.variants.rewrites),
+        ("simplified", step.variants.simplified),
+    ):
         if items:
             lines += ["", f"**{name}** ({len(items)}):", *[f"- {v}" for v in items]]
-    labeler = (step.get("provenance") or {}).get("labeler")
-    if labeler:
-        edited = (step.get("provenance") or {}).get("edited_fields") or []
-        lines += ["", f"labeler `{labeler}`, edited: {', '.join(edited) or 'none'}"]
+    prov = step.provenance
+    lines += ["", f"labeler `{prov.labeler}`, edited: {', '.join(prov.edited_fields) or 'none'}"]
     return "\n".join(lines) + "\n"
 
 
-def log_labels(sink: Sink, doc: dict, t_ns: np.ndarray) -> None:
+def log_labels(sink: Sink, doc: LabelsDocument, t_ns: np.ndarray) -> None:
     """Clips, steps and the current step of ``doc`` (already validated) into ``sink``."""
     n = int(t_ns.size)
-    if doc.get("frame_count") != n:
-        sink.note(f"labels frame_count {doc.get('frame_count')} != episode frames {n}")
-    clips = {c["clip_id"]: c for c in doc.get("clips", [])}
+    if doc.frame_count != n:
+        sink.note(f"labels frame_count {doc.frame_count} != episode frames {n}")
+    clips = {c.clip_id: c for c in doc.clips}
     entries: list[tuple[int, str, str]] = []  # (frame, level, text)
-    for c in doc.get("clips", []):
-        if c["frame_start"] >= n:
-            sink.drop(f"labels clip {c['clip_id']}", f"starts past the episode's {n} frames")
+    for c in doc.clips:
+        if c.frame_start >= n:
+            sink.drop(f"labels clip {c.clip_id}", f"starts past the episode's {n} frames")
             continue
         entries.append(
             (
-                c["frame_start"],
+                c.frame_start,
                 "INFO",
-                f"clip {c['clip_id']} [{c['frame_start']}, {c['frame_end']}) "
-                f"{c.get('task_id', '')}: {c.get('instruction', '')}",
+                f"clip {c.clip_id} [{c.frame_start}, {c.frame_end}) {c.task_id}: {c.instruction}",
             )
         )
     docs: list[tuple[int, str]] = []  # (frame, markdown)
     end = 0
-    steps = sorted(doc.get("steps", []), key=lambda s: s["frame_start"])
-    for s in steps:
-        a = s["frame_start"]
+    for s in sorted(doc.steps, key=lambda s: s.frame_start):
+        a = s.frame_start
         if a >= n:
-            sink.drop(f"labels step {s['step_id']}", f"starts past the episode's {n} frames")
+            sink.drop(f"labels step {s.step_id}", f"starts past the episode's {n} frames")
             continue
         entries.append(
             (
                 a,
                 "INFO",
-                f"step {s['step_id']} [{a}, {s['frame_end']}) {s.get('hand', '')} "
-                f"{s.get('primitive', '')} {s.get('object', '')}: {s.get('sentence', '')}",
+                f"step {s.step_id} [{a}, {s.frame_end}) {s.hand} {s.primitive} {s.object}: "
+                f"{s.sentence}",
             )
         )
         if a > end:
             docs.append((end, UNLABELLED))
-        docs.append((a, step_markdown(s, clips.get(s.get("clip_id")))))
-        end = min(s["frame_end"], n)
+        docs.append((a, step_markdown(s, clips.get(s.clip_id))))
+        end = min(s.frame_end, n)
     if docs and end < n:
         docs.append((end, UNLABELLED))
     if not docs:
