@@ -374,7 +374,9 @@ def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, Labe
             clip = Clip(**rec, provenance=_reviewed(None, fields, reviewer))
         else:
             old_rec = old.to_json()
-            fields = [k for k in rec if k != "clip_id" and _clean(old_rec[k]) != _clean(rec[k])]
+            fields = [
+                k for k in rec if k != "clip_id" and _clean(str(old_rec[k])) != _clean(rec[k])
+            ]
             for k in ("task_id", "instruction"):
                 if k not in fields:
                     rec[k] = old_rec[k]  # keep the exact text when only the export cleaned it
@@ -392,7 +394,9 @@ def import_review(review: Path, reviewer: str | None = None) -> tuple[Path, Labe
             new_steps.append(Step(**rec, variants=variants, provenance=prov))
         else:
             old_rec = old_step.to_json()
-            fields = [k for k in rec if k != "step_id" and _clean(old_rec[k]) != _clean(rec[k])]
+            fields = [
+                k for k in rec if k != "step_id" and _clean(str(old_rec[k])) != _clean(rec[k])
+            ]
             if "sentence" not in fields:
                 rec["sentence"] = old_step.sentence
                 if {"primitive", "object", "hand"} & set(fields):

@@ -142,14 +142,16 @@ def open_source(
             s for s in M.SIDES if M.topic(s, "tcp_pose") in info.channels
         ]
         labels_path = Path(labels) if labels is not None else labels_path_for(path)
-        doc: LabelsDocument | None = None
+        sidecar: LabelsDocument | None = None
         if labels is not None or labels_path.exists():
             if not labels_path.is_file():
                 raise ViewError(f"{labels_path}: labels file not found")
-            doc = load_labels(labels_path)
-        blueprint = B.episode_blueprint(sides, doc is not None)
+            sidecar = load_labels(labels_path)
+        blueprint = B.episode_blueprint(sides, sidecar is not None)
         # The labels file is named only when it was read.
-        return Source(kind, path, blueprint, doc, labels_path if doc is not None else None, session)
+        return Source(
+            kind, path, blueprint, sidecar, labels_path if sidecar is not None else None, session
+        )
     if kind == "session":
         doc = load_session(path)
         return Source(kind, path, B.session_blueprint([c["name"] for c in doc["cameras"]]))
