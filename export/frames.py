@@ -27,7 +27,7 @@ from schemas.actions import ARMS
 from schemas.episode_inputs import EpisodeInputError
 from schemas.episode_read import Episode, EpisodeReadError, read_episode
 from schemas.h264 import NAL_IDR, nal_unit_types
-from schemas.labels import labels_path_for, load_labels
+from schemas.labels import LabelsDocument, labels_path_for, load_labels
 from schemas.poses import pos_quat_xyzw_from_T
 from schemas.problems import ValidationError
 from schemas.versioning import SchemaVersionError
@@ -82,36 +82,36 @@ def find_labels(episode_path: Path, episode_id: str, labels_dir: Path | None) ->
     return p if p.is_file() else None
 
 
-def read_labels(labels_path: Path, episode: Episode) -> dict:
+def read_labels(labels_path: Path, episode: Episode) -> LabelsDocument:
     """Load and check a sidecar against its episode (id and frame count)."""
     try:
         labels = load_labels(labels_path)
     except (ValidationError, SchemaVersionError, OSError, ValueError) as exc:
         raise ExportInputError(f"{labels_path}: invalid labels: {exc}") from None
-    if labels["episode_id"] != episode.episode_id:
+    if labels.episode_id != episode.episode_id:
         raise ExportInputError(
-            f"{labels_path}: field 'episode_id': labels are for {labels['episode_id']}, "
+            f"{labels_path}: field 'episode_id': labels are for {labels.episode_id}, "
             f"the episode {episode.path} is {episode.episode_id}"
         )
-    if labels["frame_count"] != episode.n_frames:
+    if labels.frame_count != episode.n_frames:
         raise ExportInputError(
-            f"{labels_path}: field 'frame_count': {labels['frame_count']}, but {episode.path} "
+            f"{labels_path}: field 'frame_count': {labels.frame_count}, but {episode.path} "
             f"has {episode.n_frames} frames"
         )
     return labels
 
 
-def tasks_per_frame(labels: dict | None, n: int, fallback: str) -> list[str]:
+def tasks_per_frame(labels: LabelsDocument | None, n: int, fallback: str) -> list[str]:
     """Task text per frame: step sentence, else clip instruction, else ``fallback``."""
     tasks = [fallback] * n
     if labels is None:
         return tasks
-    for clip in labels.get("clips", []):
-        for k in range(clip["frame_start"], min(clip["frame_end"], n)):
-            tasks[k] = clip["instruction"]
-    for step in labels.get("steps", []):
-        for k in range(step["frame_start"], min(step["frame_end"], n)):
-            tasks[k] = step["sentence"]
+    for clip in labels.clips:
+        for k in range(clip.frame_start, min(clip.frame_end, n)):
+            tasks[k] = clip.instruction
+    for step in labels.steps:
+        for k in range(step.frame_start, min(step.frame_end, n)):
+            tasks[k] = step.sentence
     return tasks
 
 

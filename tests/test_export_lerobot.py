@@ -19,7 +19,7 @@ from export.frames import ExportInputError
 from export.lerobot import LeRobotOptions, export_lerobot, state_names
 from schemas.episode_read import iter_camera_frames, read_episode
 from schemas.errors import UserError
-from schemas.labels import render_sentence, save_labels
+from schemas.labels import LabelsDocument, render_sentence, save_labels
 from schemas.versioning import LABELS
 from umi.cli import app
 
@@ -71,7 +71,7 @@ def write_labels(episodes: Path, labels_dir: Path) -> None:
                 }
             ],
         }
-        save_labels(labels_dir / f"{ep.episode_id}.labels.json", doc)
+        save_labels(labels_dir / f"{ep.episode_id}.labels.json", LabelsDocument.from_json(doc))
 
 
 @pytest.fixture(scope="session")
