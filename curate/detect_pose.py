@@ -7,9 +7,9 @@ Thresholds are physical, not fitted to the simulator:
   ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand's
   acceleration does within one frame, less than every real VIVE glitch; the viewer calls the same
   things jumps and flips).
-- jitter: a VIVE tracker's noise is sub-millimetre; more than ``schemas.qc.JITTER_MAX_MM`` (2 mm)
-  RMS of high-frequency motion over a second (what a local quadratic fit of 0.3 s leaves) is noise
-  the fusion let through (the same bound ``umi ingest`` flags).
+- jitter: ``schemas.qc.jitter_per_frame`` over ``JITTER_MAX_MM`` (2 mm) for ``JITTER_MIN_S``
+  (0.5 s): the definition ``umi ingest``'s ``jitter_mm`` is measured with, so ingest flags an
+  episode exactly when this detector flags some span of it.
 - yaw: UMI flags |yaw| > 40 deg: here the heading of the gripper's approach axis about the world
   vertical, away from the arm's usual heading (the circular median over the episode), held for 0.2 s
   or more. A heading, not the twist of the whole rotation: rolling the gripper about its approach
@@ -19,7 +19,6 @@ Thresholds are physical, not fitted to the simulator:
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
 from curate.episode_view import EpisodeView
@@ -27,8 +26,6 @@ from curate.flags import ERROR, WARNING, Flag, episode_detector, merge_close, ru
 from schemas import qc as Q
 
 LOSS_MIN_S = 0.4
-JITTER_WINDOW_S = 1.0
-SMOOTH_S = 0.3
 YAW_DEG = 40.0
 YAW_MIN_S = 0.2
 STEEP_DEG = 15.0
@@ -107,36 +104,12 @@ def pose_jump(view: EpisodeView) -> list[Flag]:
     return flags
 
 
-def jitter_per_frame(T: np.ndarray, valid: np.ndarray, fps: float) -> np.ndarray:
-    """Robust RMS (mm) of what a local quadratic fit over ``SMOOTH_S`` leaves, in windows of
-    ``JITTER_WINDOW_S`` centred on each frame; NaN where the window lacks valid frames.
-
-    The window's median squared residual, scaled to an RMS for isotropic Gaussian noise
-    (3-D: mean / median of chi-square(3) = 3 / 2.366): noise is in every frame, while an abrupt
-    start or stop of a real motion leaves a residual at only a frame or two, which the median
-    ignores."""
-    n = len(T)
-    out = np.full(n, np.nan)
-    win = max(5, int(round(SMOOTH_S * fps)) | 1)
-    half = max(1, int(round(JITTER_WINDOW_S * fps / 2)))
-    for s, e in runs(valid, win + 2):
-        p = T[s:e, :3, 3]
-        sq = np.sum((p - savgol_filter(p, win, 2, axis=0)) ** 2, axis=1)
-        for k in range(e - s):
-            a, b = max(0, k - half), min(e - s, k + half + 1)
-            out[s + k] = np.sqrt(np.median(sq[a:b]) * 3 / 2.366) * 1e3
-    return out
-
-
 @episode_detector(Q.JITTER)
 def jitter(view: EpisodeView) -> list[Flag]:
     flags = []
     for side, arm in view.episode.arms.items():
-        j = jitter_per_frame(arm.T_world_tcp, arm.pose_valid, view.fps)
-        min_len = max(1, int(round(0.5 * view.fps)))
-        for s, e in merge_close(
-            runs(np.nan_to_num(j) > Q.JITTER_MAX_MM, min_len), gap=int(view.fps)
-        ):
+        j = Q.jitter_per_frame(arm.T_world_tcp, arm.pose_valid, view.fps)
+        for s, e in merge_close(Q.jitter_spans(j, view.fps), gap=int(view.fps)):
             worst = float(np.nanmax(j[s:e]))
             flags.append(
                 Flag("jitter", f"{side} pose jitter {worst:.1f} mm RMS", s, e, WARNING, worst)

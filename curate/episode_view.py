@@ -17,6 +17,7 @@ from curate.image_pass import FrameHook, ImageStats, image_stats
 from schemas import mcap_format as M
 from schemas.episode_read import Episode, read_episode
 from schemas.intrinsics import Intrinsics, IntrinsicsError
+from schemas.qc import frame_rate_hz
 
 
 @dataclass
@@ -47,8 +48,7 @@ class EpisodeView:
     @property
     def fps(self) -> float:
         """Frame rate from the median frame interval (30 Hz on the UMI rig)."""
-        dt = np.diff(self.t_ns)
-        return 1e9 / float(np.median(dt)) if dt.size else 30.0
+        return frame_rate_hz(self.t_ns)
 
     def meta(self, record: str) -> dict[str, str]:
         return self.episode.metadata.get(record, {})

@@ -18,9 +18,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
+# One home for runs of a mask (schemas.qc); curate's detectors take it from here.
 from schemas.qc import FLAG_NAMES
+from schemas.qc import runs as runs
 
 ERROR, WARNING = "error", "warning"
 
@@ -83,14 +83,6 @@ def feature(name: str, images: bool = False):
         return fn
 
     return register
-
-
-def runs(mask: np.ndarray, min_len: int = 1) -> list[tuple[int, int]]:
-    """Half-open ``(start, end)`` runs of True in ``mask`` at least ``min_len`` long."""
-    m = np.r_[False, np.asarray(mask, bool), False]
-    d = np.diff(m.astype(np.int8))
-    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    return [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if e - s >= min_len]
 
 
 def merge_close(spans: list[tuple[int, int]], gap: int) -> list[tuple[int, int]]:

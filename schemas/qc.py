@@ -15,6 +15,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import savgol_filter
 
 __all__ = [
     "FLAG_NAMES",
@@ -24,6 +25,9 @@ __all__ = [
     "canonical_flags",
     "TAG_DETECTION_MIN",
     "JITTER_MAX_MM",
+    "JITTER_SMOOTH_S",
+    "JITTER_WINDOW_S",
+    "JITTER_MIN_S",
     "CLOCK_CONFIDENCE_MIN",
     "MEASURED_GAP_MS",
     "QC_IMAGE_WIDTH_PX",
@@ -36,6 +40,12 @@ __all__ = [
     "frame_change",
     "frozen",
     "moved",
+    "runs",
+    "frame_rate_hz",
+    "jitter_per_frame",
+    "jitter_min_frames",
+    "jitter_spans",
+    "jitter_held_mm",
 ]
 
 # -- Flag names (ingest's qc_flags and curate's detectors) ----------------------------------------
@@ -92,9 +102,18 @@ def canonical_flags(names: list[str] | tuple[str, ...] | None) -> list[str] | No
 # -- Thresholds -----------------------------------------------------------------------------------
 # UMI warns under 90 % finger-tag detection over a video (share of frames, 0..1).
 TAG_DETECTION_MIN = 0.9
-# A VIVE tracker's noise is sub-millimetre (fixtures/vive_libsurvive: 0.15-0.27 mm in motion), so
-# more than 2 mm RMS of high-frequency motion on a fused pose is noise the fusion let through.
+# Jitter (:func:`jitter_per_frame`): what a 0.3 s quadratic fit leaves of the TCP path, robust
+# RMS over 1 s, flagged when over 2 mm for 0.5 s: a VIVE's noise is sub-millimetre, so more is
+# noise the fusion let through. The fit's span follows a hand (smooth at 6 Hz);
+# the window's median ignores the frame or two where a real motion starts or stops abruptly;
+# 0.5 s held is no single burst. The real tracks of fixtures/vive_libsurvive, fused at 30 Hz
+# (umi_ingest.fusion), hold (jitter_held_mm): 0.05 and 0.49 mm on the two still devices, 1.1 mm
+# on the handheld VIVE Tracker (nan_crash_windows T20, 1.6 m/s at p95); only the Index controller
+# swung at ~6 m/s (haagh KN1, far faster than a gripper moves) passes 2 mm (4.2 mm).
 JITTER_MAX_MM = 2.0
+JITTER_SMOOTH_S = 0.3
+JITTER_WINDOW_S = 1.0
+JITTER_MIN_S = 0.5
 # Below this confidence (0..1) the camera clock offset is a guess, not a measurement.
 CLOCK_CONFIDENCE_MIN = 0.5
 # A frame this close to an accepted tracker sample has a measured pose, not a bridged one.
@@ -152,3 +171,66 @@ def moved(T_world_x: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
     with np.errstate(invalid="ignore"):  # NaN compares False: a NaN pose did not move
         step = (d > MOVED_M) | (angle > np.deg2rad(MOVED_DEG))
     return np.concatenate([[False], np.asarray(step, dtype=bool)])
+
+
+def runs(mask: npt.ArrayLike, min_len: int = 1) -> list[tuple[int, int]]:
+    """Half-open ``(start, end)`` runs of True in ``mask`` at least ``min_len`` long."""
+    m = np.r_[False, np.asarray(mask, bool), False]
+    d = np.diff(m.astype(np.int8))
+    starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+    return [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if e - s >= min_len]
+
+
+def frame_rate_hz(t_ns: npt.NDArray[np.int64]) -> float:
+    """Frame rate from the median frame interval (30 Hz, the UMI rig's, for a single frame)."""
+    dt = np.diff(np.asarray(t_ns, np.int64))
+    return 1e9 / float(np.median(dt)) if dt.size else 30.0
+
+
+def jitter_per_frame(
+    T_world_tcp: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], fps: float
+) -> npt.NDArray[np.float64]:
+    """Per frame, the robust RMS (mm) of what a local quadratic fit over :data:`JITTER_SMOOTH_S`
+    leaves of the TCP path, in windows of :data:`JITTER_WINDOW_S` centred on the frame; NaN
+    where the window lacks valid frames (runs of valid frames shorter than the fit are skipped).
+
+    The window's median squared residual, scaled to an RMS for isotropic Gaussian noise
+    (3-D: mean / median of chi-square(3) = 3 / 2.366): noise is in every frame, while an abrupt
+    start or stop of a real motion leaves a residual at only a frame or two, which the median
+    ignores."""
+    n = len(T_world_tcp)
+    out = np.full(n, np.nan)
+    win = max(5, int(round(JITTER_SMOOTH_S * fps)) | 1)
+    half = max(1, int(round(JITTER_WINDOW_S * fps / 2)))
+    for s, e in runs(valid, win + 2):
+        p = T_world_tcp[s:e, :3, 3]
+        sq = np.sum((p - savgol_filter(p, win, 2, axis=0)) ** 2, axis=1)
+        for k in range(e - s):
+            a, b = max(0, k - half), min(e - s, k + half + 1)
+            out[s + k] = np.sqrt(np.median(sq[a:b]) * 3 / 2.366) * 1e3
+    return out
+
+
+def jitter_min_frames(fps: float) -> int:
+    """Frames that :data:`JITTER_MIN_S` spans at ``fps`` (at least one)."""
+    return max(1, int(round(JITTER_MIN_S * fps)))
+
+
+def jitter_spans(jitter_mm: npt.NDArray[np.float64], fps: float) -> list[tuple[int, int]]:
+    """Half-open frame spans where :func:`jitter_per_frame` is over :data:`JITTER_MAX_MM` for at
+    least :data:`JITTER_MIN_S` (NaN, unmeasured, counts as not over)."""
+    return runs(np.nan_to_num(jitter_mm) > JITTER_MAX_MM, jitter_min_frames(fps))
+
+
+def jitter_held_mm(jitter_mm: npt.NDArray[np.float64], fps: float) -> float:
+    """The largest jitter (mm) held for at least :data:`JITTER_MIN_S`: the maximum over every
+    :func:`jitter_min_frames` consecutive frames of their smallest :func:`jitter_per_frame` (NaN
+    counts as 0); 0 for an episode shorter than that. It is over :data:`JITTER_MAX_MM` exactly
+    when :func:`jitter_spans` finds a span, so one number in the catalog says whether the
+    detector flags the episode."""
+    j = np.nan_to_num(np.asarray(jitter_mm, np.float64), nan=0.0)
+    k = jitter_min_frames(fps)
+    if len(j) < k:
+        return 0.0
+    held = np.lib.stride_tricks.sliding_window_view(j, k).min(axis=1)
+    return float(held.max())

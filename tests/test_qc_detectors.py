@@ -226,4 +226,97 @@ def test_jump_detector_on_real_vive_poses():
         ok = np.ones(len(still), bool)
         dp, dr = detect_pose._step_residuals(still, ok)
         assert dp.max() < Q.JUMP_M and dr.max() < Q.FLIP_DEG
-        assert np.nanmax(detect_pose.jitter_per_frame(still, ok, 30.0)) < Q.JITTER_MAX_MM
+        assert np.nanmax(Q.jitter_per_frame(still, ok, 30.0)) < Q.JITTER_MAX_MM
+
+
+def _reach_and_stop(n: int, fps: float, seed: int) -> np.ndarray:
+    """A synthetic TCP track (N, 4, 4): reaches at up to 1 m/s that start and stop abruptly (a
+    kink in position at every start and stop), with still holds between them."""
+    rng = np.random.default_rng(seed)
+    v = np.zeros((n, 3))
+    k = 0
+    while k < n:
+        hold, move = rng.integers(5, 20), rng.integers(10, 40)
+        v[k + hold : k + hold + move] = rng.uniform(-1.0, 1.0, 3)
+        k += hold + move
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, 3] = np.cumsum(v, axis=0) / fps
+    return T
+
+
+@pytest.mark.parametrize(
+    ("sigma_mm", "frames"),
+    [(0.0, 0), (0.3, 10_000), (4.0, 45), (4.0, 10), (2.6, 30), (2.1, 200), (1.6, 200), (6.0, 12)],
+)
+def test_ingest_and_curate_agree_on_jitter(episode_path, sigma_mm, frames):
+    """Ingest's jitter_mm is over the bound exactly when curate's detector flags a span: on a
+    clean track of abrupt starts and stops (neither flags it) and with noise bursts below, near
+    and above the bound, shorter and longer than JITTER_MIN_S."""
+    from umi_ingest.output.qc import jitter_mm
+
+    v = fresh(episode_path)
+    n, fps = v.n, v.fps
+    rng = np.random.default_rng(int(sigma_mm * 10) + frames)
+    for i, arm in enumerate(v.episode.arms.values()):
+        arm.T_world_tcp[:] = _reach_and_stop(n, fps, seed=i)
+        arm.pose_valid[:] = True
+    arm = v.episode.arms["right"]
+    a = n // 3
+    b = min(n, a + frames)
+    arm.T_world_tcp[a:b, :3, 3] += rng.normal(0, sigma_mm * 1e-3, (b - a, 3))
+    flagged = bool(detect_pose.jitter(v))
+    ingest = max(jitter_mm(x.T_world_tcp, x.pose_valid, fps) for x in v.episode.arms.values())
+    assert (ingest > Q.JITTER_MAX_MM) == flagged
+    if sigma_mm == 0.0:
+        assert not flagged and ingest < Q.JITTER_MAX_MM / 2  # abrupt starts and stops: no jitter
+    if sigma_mm >= 4.0 and frames >= 2 * Q.jitter_min_frames(fps):
+        assert flagged
+
+
+def test_catalog_jitter_is_the_detectors_measure_on_the_written_poses(sim_episodes):
+    """The catalog's jitter_mm, computed by ingest from its own arrays, is what curate measures
+    on the poses read back from the episode file, and they flag the same episodes."""
+    for row in catalog.read_rows(sim_episodes[1] / catalog.EPISODES_FILE):
+        v = EpisodeView.open(sim_episodes[1] / row["path"])
+        held = max(
+            Q.jitter_held_mm(Q.jitter_per_frame(a.T_world_tcp, a.pose_valid, v.fps), v.fps)
+            for a in v.episode.arms.values()
+        )
+        assert row["jitter_mm"] == pytest.approx(held, abs=1e-6)
+        assert (Q.JITTER in row["qc_flags"]) == bool(detect_pose.jitter(v))
+
+
+def test_held_jitter_is_the_largest_level_held_for_the_minimum_duration():
+    fps = 30.0
+    k = Q.jitter_min_frames(fps)
+    j = np.zeros(100)
+    j[10 : 10 + k] = 5.0  # held exactly k frames at 5
+    j[50 : 50 + k - 1] = 9.0  # higher, but one frame short
+    j[70] = np.nan
+    assert Q.jitter_held_mm(j, fps) == 5.0
+    assert Q.jitter_spans(j, fps) == [(10, 10 + k)]
+    assert Q.jitter_held_mm(np.full(k - 1, 9.0), fps) == 0.0  # shorter than the minimum
+
+
+@pytest.mark.skipif(not FIXTURES.is_dir(), reason="real fixtures (../shared/fixtures) not present")
+def test_real_vive_tracks_fused_at_frame_times_raise_no_jitter():
+    """Real libsurvive poses fused at 30 Hz frame times as ingest fuses them: the two nearly still
+    devices and the handheld tracker (real hand motion, glitches rejected) hold far under the
+    bound, so neither ingest nor curate flags them (schemas/catalog_v1.md, Jitter)."""
+    from umi_ingest.fusion.fuse import clean_samples, fuse_tracker
+    from umi_ingest.libsurvive import read_libsurvive
+    from umi_ingest.output.qc import jitter_mm
+
+    tracks = {
+        ("haagh-tracking.rec.gz", "replay_T20"): 0.25,  # still
+        ("haagh-tracking.rec.gz", "replay_KN0"): 0.5,  # still
+        ("nan_crash_windows.rec.gz", "T20"): 0.75,  # handheld
+    }
+    for (name, device), share in tracks.items():
+        t, T, trusted, _ = clean_samples(read_libsurvive(FIXTURES / name)[device])
+        frames = np.arange(t[0], t[-1], 33_333_333)
+        fused = fuse_tracker(t, T, trusted, frames)
+        fps = Q.frame_rate_hz(frames)
+        j = Q.jitter_per_frame(fused.T, fused.valid, fps)
+        assert Q.jitter_spans(j, fps) == [], (name, device)
+        assert jitter_mm(fused.T, fused.valid, fps) < share * Q.JITTER_MAX_MM, (name, device)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas import mcap_format as M
+from schemas import qc as Q
 from schemas.privacy import pseudonym
 from schemas.raw_logs import read_encoder_csv
 from umi_ingest.camera.one_pass import CameraAnalysis, analyse_camera
@@ -281,6 +282,7 @@ def _write(ctx: _EpisodeContext, ep) -> dict:
         {
             s: {
                 "T_world_tcp": a.T_world_tcp[sl],
+                "pose_valid": a.pose_valid[sl],
                 "pose_gap_ms": a.pose_gap_ms[sl],
                 "width_valid": a.width_valid[sl],
                 "tag_measured": np.isfinite(analysis[s].tag_distance_m[video_index[s][sl]]),
@@ -291,6 +293,7 @@ def _write(ctx: _EpisodeContext, ep) -> dict:
         stats,
         arms[primary].T_world_camera[sl],
         clock.confidence,
+        fps=Q.frame_rate_hz(grid_t[sl]),
     )
     clock_meta = {}
     for s in arms:

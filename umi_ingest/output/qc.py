@@ -13,16 +13,11 @@ import numpy as np
 from schemas import qc as Q
 
 
-def jitter_mm(T_world_tcp: np.ndarray) -> float:
-    """RMS of the TCP path minus its 5-frame moving average (mm): a hand is smooth at 6 Hz, so
-    what remains is noise the fusion let through."""
-    p = T_world_tcp[:, :3, 3]
-    p = p[np.isfinite(p).all(axis=1)]
-    if len(p) < 7:
-        return 0.0
-    kernel = np.ones(5) / 5
-    smooth = np.stack([np.convolve(p[:, k], kernel, mode="valid") for k in range(3)], axis=1)
-    return float(np.sqrt(np.mean(np.sum((p[2:-2] - smooth) ** 2, axis=1))) * 1e3)
+def jitter_mm(T_world_tcp: np.ndarray, pose_valid: np.ndarray, fps: float) -> float:
+    """The largest jitter (mm) held for ``schemas.qc.JITTER_MIN_S``: curate's jitter detector's
+    measure (:func:`schemas.qc.jitter_per_frame`), so the ``jitter`` flag here is raised exactly
+    when that detector flags some span of the episode."""
+    return Q.jitter_held_mm(Q.jitter_per_frame(T_world_tcp, pose_valid, fps), fps)
 
 
 def episode_qc(
@@ -30,10 +25,12 @@ def episode_qc(
     stats: dict[str, np.ndarray],
     T_world_camera: np.ndarray,
     clock_confidence: float,
+    fps: float,
 ) -> dict:
-    """``arms``: side -> per-frame arrays of the episode (``T_world_tcp``, ``pose_gap_ms``,
-    ``width_valid``, ``tag_measured``, ``rejected``); ``stats``: the primary camera's image
-    statistics over the episode's frames; ``T_world_camera`` that camera's poses.
+    """``arms``: side -> per-frame arrays of the episode (``T_world_tcp``, ``pose_valid``,
+    ``pose_gap_ms``, ``width_valid``, ``tag_measured``, ``rejected``); ``stats``: the primary
+    camera's image statistics over the episode's frames; ``T_world_camera`` that camera's poses;
+    ``fps`` the episode's frame rate (``schemas.qc.frame_rate_hz`` of its frame times).
 
     A frozen frame is one whose image did not change while its camera moved: a still camera's
     frames can be near-identical after H.264 compression, a moving one's never are."""
@@ -43,7 +40,7 @@ def episode_qc(
         "gripper_valid_fraction": min(float(np.mean(a["width_valid"])) for a in arms.values()),
         "max_pose_gap_ms": max(float(np.max(a["pose_gap_ms"], initial=0.0)) for a in arms.values()),
         "rejected_outliers": int(sum(a["rejected"] for a in arms.values())),
-        "jitter_mm": max(jitter_mm(a["T_world_tcp"]) for a in arms.values()),
+        "jitter_mm": max(jitter_mm(a["T_world_tcp"], a["pose_valid"], fps) for a in arms.values()),
         "tag_detection_rate": min(float(np.mean(a["tag_measured"])) for a in arms.values()),
         "blur_score_min": float(np.percentile(stats["sharpness"], 5)),
         "frozen_frames": int(np.sum(Q.frozen(stats["change"]) & Q.moved(T_world_camera))),
