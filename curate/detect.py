@@ -14,6 +14,8 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 # Importing the detector modules registers them.
 from curate import detect_duplicate, detect_gripper, detect_image, detect_pose, detect_swap  # noqa: F401
 from curate.episode_view import EpisodeView
@@ -61,15 +63,38 @@ def catalog_flags(features: dict[str, dict], detectors=None) -> dict[str, list[F
     return out
 
 
-def flag_rows(episode_id: str, flags: list[Flag], t_ns=None) -> list[dict]:
+def flag_rows(
+    episode_id: str, flags: list[Flag], t_ns: np.ndarray | None = None
+) -> list[catalog.QcFlagRow]:
+    """The qc_flags.parquet rows of ``flags``; with ``t_ns`` (the episode's frame times), each
+    carries its first and last flagged frame's time."""
     rows = []
     for f in flags:
-        row = {"episode_id": episode_id, **f.as_dict()}
+        t_start = t_end = None
         if t_ns is not None and len(t_ns):
-            row["t_start_ns"] = int(t_ns[min(f.frame_start, len(t_ns) - 1)])
-            row["t_end_ns"] = int(t_ns[min(max(f.frame_end - 1, 0), len(t_ns) - 1)])
-        rows.append(row)
+            t_start = int(t_ns[min(f.frame_start, len(t_ns) - 1)])
+            t_end = int(t_ns[min(max(f.frame_end - 1, 0), len(t_ns) - 1)])
+        rows.append(
+            catalog.QcFlagRow(
+                episode_id=episode_id,
+                detector=f.detector,
+                reason=f.reason,
+                frame_start=f.frame_start,
+                frame_end=f.frame_end,
+                severity=f.severity,
+                value=f.value,
+                t_start_ns=t_start,
+                t_end_ns=t_end,
+            )
+        )
     return rows
+
+
+def _stored_flags(path: Path) -> list[catalog.QcFlagRow]:
+    return [
+        catalog.QcFlagRow.from_dict(r, f"{path}: row {i}")
+        for i, r in enumerate(catalog.read_rows(path))
+    ]
 
 
 @dataclass
@@ -135,8 +160,8 @@ def _store(folder: Path, results, detectors, report: DetectReport) -> None:
     new_ids = {res.episode_id for res, _ in results}
     # A catalog detector's verdict on an episode checked earlier can change (a copy of it arrived):
     # rewrite those rows too, from the stored episode flags plus the new catalog flags.
-    old_flags = catalog.read_rows(folder / catalog.QC_FLAGS_FILE)
-    flag_out: list[dict] = []
+    old_flags = _stored_flags(folder / catalog.QC_FLAGS_FILE)
+    flag_out: list[catalog.QcFlagRow] = []
     for res, t_ns in results:
         flags = res.flags + cat.get(res.episode_id, [])
         report.flags[res.episode_id] = flags
@@ -146,39 +171,31 @@ def _store(folder: Path, results, detectors, report: DetectReport) -> None:
             flag_out += [
                 r
                 for r in old_flags
-                if r["episode_id"] == res.episode_id
-                and r["detector"] not in detectors
-                and r["detector"] not in CATALOG_DETECTORS
+                if r.episode_id == res.episode_id
+                and r.detector not in detectors
+                and r.detector not in CATALOG_DETECTORS
             ]
     touched = set(new_ids)
     for eid in features:
         if eid in new_ids:
             continue
-        kept = [
-            r
-            for r in old_flags
-            if r["episode_id"] == eid and r["detector"] not in CATALOG_DETECTORS
-        ]
+        kept = [r for r in old_flags if r.episode_id == eid and r.detector not in CATALOG_DETECTORS]
         now = flag_rows(eid, cat.get(eid, []))
-        before = [
-            r for r in old_flags if r["episode_id"] == eid and r["detector"] in CATALOG_DETECTORS
-        ]
-        if [(r["detector"], r["reason"]) for r in before] != [
-            (r["detector"], r["reason"]) for r in now
-        ]:
+        before = [r for r in old_flags if r.episode_id == eid and r.detector in CATALOG_DETECTORS]
+        if [(r.detector, r.reason) for r in before] != [(r.detector, r.reason) for r in now]:
             flag_out += kept + now
             touched.add(eid)
     catalog.upsert(
         folder / catalog.QC_FLAGS_FILE, catalog.QC_FLAG_COLUMNS, "episode_id", flag_out, touched
     )
     ep_rows = [
-        {
-            "episode_id": res.episode_id,
-            "detectors": sorted(detectors or DETECTOR_NAMES),
-            "n_flags": len(report.flags[res.episode_id]),
-            "features_json": json.dumps(res.features, sort_keys=True),
-            "qc_version": QC_VERSION,
-        }
+        catalog.QcEpisodeRow(
+            episode_id=res.episode_id,
+            detectors=tuple(sorted(detectors or DETECTOR_NAMES)),
+            n_flags=len(report.flags[res.episode_id]),
+            features_json=json.dumps(res.features, sort_keys=True),
+            qc_version=QC_VERSION,
+        )
         for res, _ in results
     ]
     catalog.upsert(

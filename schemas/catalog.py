@@ -144,12 +144,6 @@ def upsert(
     )
 
 
-def session_row(**values: Any) -> dict[str, Any]:
-    values = dict(values)
-    values["drops_json"] = json.dumps(values.pop("drops"), sort_keys=True)
-    return values
-
-
 # Added in catalog 1.1 by ``umi qc detect`` (curate): QC flags and what was checked, beside the
 # episode catalog in the same folder (schemas/catalog_v1.md). Upserted by episode_id.
 QC_FLAGS_FILE = "qc_flags.parquet"

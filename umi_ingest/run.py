@@ -43,7 +43,7 @@ class SessionOutcome:
     frames_written: int = 0
     drops: dict[str, int] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
-    rows: list[dict] = field(default_factory=list)
+    rows: tuple[catalog.EpisodeRow, ...] = ()  # episodes.parquet rows of an ingested session
     input_hash: str = ""
     clock: dict = field(default_factory=dict)
 
@@ -66,18 +66,18 @@ class SessionOutcome:
             "details": self.notes,
         }
 
-    def session_row(self, version: str) -> dict:
+    def session_row(self, version: str) -> catalog.SessionRow:
         """Its sessions.parquet row."""
-        return catalog.session_row(
+        return catalog.SessionRow(
             session_id=self.session_id,
             source=self.source,
             status=self.status,
             reason=self.reason,
             input_hash=self.input_hash,
-            episodes=self.episodes,
+            episodes=tuple(self.episodes),
             frames_in=self.frames_in,
             frames_written=self.frames_written,
-            drops=self.drops,
+            drops_json=json.dumps(self.drops, sort_keys=True),
             raw_used_fraction=self.raw_used_fraction,
             software_version=version,
         )
@@ -165,14 +165,14 @@ def ingest_one(
         str(source),
         sid,
         "ingested",
-        episodes=[r["episode_id"] for r in result.episodes],
+        episodes=[r.episode_id for r in result.episodes],
         frames_in=result.frames_in,
         frames_written=result.frames_written,
         drops=dict(result.drops),
-        notes=result.notes,
+        notes=list(result.notes),
         rows=result.episodes,
         input_hash=digest,
-        clock=result.clock,
+        clock=dict(result.clock),
     )
 
 
@@ -199,7 +199,7 @@ def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
         out_dir / catalog.EPISODES_FILE,
         catalog.EPISODE_COLUMNS,
         "episode_id",
-        [{**r, "software_version": version} for r in outcome.rows],
+        outcome.rows,
         replace=old_episodes if outcome.status == "ingested" else set(),
     )
     catalog.upsert(

@@ -10,16 +10,20 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from collections.abc import Mapping
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from schemas import mcap_format as M
 from schemas import qc as Q
+from schemas.catalog import EpisodeRow
 from schemas.privacy import pseudonym
 from schemas.raw_logs import read_encoder_csv
+from schemas.versioning import software_version
 from umi_ingest.camera.one_pass import CameraAnalysis, analyse_camera
 from umi_ingest.episodes import plan_episodes
 from umi_ingest.frames import UsableFrames, pair_frames, usable_frames
@@ -57,16 +61,27 @@ class IngestOptions:
         return json.dumps(values, sort_keys=True)
 
 
-@dataclass
+@dataclass(frozen=True)
 class SessionResult:
+    """One ingested session, assembled once when it is done: its episodes' catalog rows and its
+    frame account (every frame in is written or dropped for a reason), checked on creation."""
+
     session_id: str
-    episodes: list[dict] = field(default_factory=list)  # catalog rows
-    frames_in: int = 0
-    frames_written: int = 0
-    drops: Counter = field(default_factory=Counter)
-    notes: list[str] = field(default_factory=list)
-    clock: dict = field(default_factory=dict)
-    fusion: dict = field(default_factory=dict)
+    episodes: tuple[EpisodeRow, ...]
+    frames_in: int
+    frames_written: int
+    drops: Mapping[str, int]  # reason -> frames
+    notes: tuple[str, ...]
+    clock: Mapping[str, dict[str, Any]]  # camera name -> its clock (ClockResult.to_dict)
+    fusion: Mapping[str, Any]  # tracker role -> its fusion report
+
+    def __post_init__(self) -> None:
+        dropped = sum(self.drops.values())
+        if self.frames_in != self.frames_written + dropped:
+            raise ValueError(
+                f"session {self.session_id}: frame account does not balance: {self.frames_in} in, "
+                f"{self.frames_written} written + {dropped} dropped"
+            )
 
     @property
     def raw_used_fraction(self) -> float:
@@ -160,8 +175,10 @@ def _arm(inputs, side, grid_t, samples, analysis, video_index, options) -> tuple
 def ingest_session(
     inputs: SessionInputs, out_dir: Path, options: IngestOptions, input_hash: str, progress=None
 ) -> SessionResult:
-    result = SessionResult(session_id=inputs.session_id)
-    result.notes += [str(p) for p in inputs.notes]
+    # Built up while the session runs; the SessionResult is assembled from them at the end.
+    notes = [str(p) for p in inputs.notes]
+    clocks: dict[str, dict[str, Any]] = {}
+    fusion: dict[str, Any] = {}
     sides = inputs.sides
     analysis: dict[str, CameraAnalysis] = {}
     usable: dict[str, UsableFrames] = {}
@@ -179,9 +196,9 @@ def ingest_session(
         a = analysed[side]
         analysis[side] = a
         if a.decode_error:
-            result.notes.append(f"{inputs.cameras[side]['video_file']}: {a.decode_error}")
+            notes.append(f"{inputs.cameras[side]['video_file']}: {a.decode_error}")
         usable[side] = usable_frames(inputs.timestamps[side], a.clock, a.n_video)
-        result.clock[inputs.cameras[side]["name"]] = a.clock.to_dict()
+        clocks[inputs.cameras[side]["name"]] = a.clock.to_dict()
 
     # The frame grid: the primary camera's usable frames that have a partner in the other camera.
     primary = sides[0]
@@ -199,23 +216,23 @@ def ingest_session(
     grid_t = grid.t_ns[grid_rows]
 
     if "static_reference" in inputs.logs:
-        result.fusion["static_reference"] = ref_report.as_dict() if ref_report else None
+        fusion["static_reference"] = ref_report.as_dict() if ref_report else None
         if world is None:
-            result.notes.append("static reference never trusted: world = OpenVR universe")
+            notes.append("static reference never trusted: world = OpenVR universe")
         elif world.shifted:
-            result.notes.append(f"tracking universe shifted {len(world.pieces) - 1} time(s)")
+            notes.append(f"tracking universe shifted {len(world.pieces) - 1} time(s)")
 
     arms: dict[str, ArmTrack] = {}
     video_index = {}
     for side in sides:
         rows = partner[side][grid_rows]
         video_index[side] = usable[side].video_index[rows]
-        arms[side], result.fusion[f"{side}_gripper"] = _arm(
+        arms[side], fusion[f"{side}_gripper"] = _arm(
             inputs, side, grid_t, samples[side], analysis[side], video_index[side], options
         )
     valid = np.logical_and.reduce([a.pose_valid & a.width_valid for a in arms.values()])
     plan = plan_episodes(grid_t, valid, _events(inputs), options.min_episode_frames)
-    result.notes += plan.notes
+    notes += plan.notes
     fate[primary][grid_rows] = plan.fate
     for side in sides[1:]:
         paired = partner[side][grid_rows]
@@ -236,21 +253,26 @@ def ingest_session(
     ctx = _EpisodeContext(
         inputs, out_dir, options, input_hash, grid_t, cameras, arms, analysis, video_index
     )
+    episode_rows: list[EpisodeRow] = []
     for ep in plan.episodes:
-        result.episodes.append(_write(ctx, ep))
+        episode_rows.append(_write(ctx, ep))
         if progress:
             progress("episodes", ep.index + 1, len(plan.episodes))
 
+    drops: Counter[str] = Counter()
     for side in sides:
-        drops = Counter(usable[side].drops)
+        drops.update(usable[side].drops)
         drops.update(fate[side][fate[side] != ""].tolist())
-        result.drops.update(drops)
-        result.frames_in += usable[side].frames_in
-        result.frames_written += int(np.sum(fate[side] == ""))
-    assert result.frames_in == result.frames_written + sum(result.drops.values()), (
-        "frame account does not balance"
+    return SessionResult(
+        session_id=inputs.session_id,
+        episodes=tuple(episode_rows),
+        frames_in=sum(usable[s].frames_in for s in sides),
+        frames_written=sum(int(np.sum(fate[s] == "")) for s in sides),
+        drops=dict(drops),
+        notes=tuple(notes),
+        clock=clocks,
+        fusion=fusion,
     )
-    return result
 
 
 @dataclass
@@ -268,7 +290,7 @@ class _EpisodeContext:
     video_index: dict[str, np.ndarray]
 
 
-def _write(ctx: _EpisodeContext, ep) -> dict:
+def _write(ctx: _EpisodeContext, ep) -> EpisodeRow:
     inputs, out_dir, options, input_hash = ctx.inputs, ctx.out_dir, ctx.options, ctx.input_hash
     grid_t, cameras, arms = ctx.grid_t, ctx.cameras, ctx.arms
     analysis, video_index = ctx.analysis, ctx.video_index
@@ -356,27 +378,37 @@ def _write(ctx: _EpisodeContext, ep) -> dict:
 
 def _catalog_row(
     ctx: _EpisodeContext, path: Path, content: EpisodeContent, qc, lost, clock
-) -> dict:
+) -> EpisodeRow:
     inputs, grid_t = ctx.inputs, content.grid_t
     start, last = content.start, content.stop - 1
     task = inputs.doc["task"]
-    return {
-        "episode_id": content.episode_id,
-        "session_id": inputs.session_id,
-        "path": path.name,
-        "episode_index": content.episode_index,
-        "site": inputs.doc.get("site", ""),
-        "collector_id": inputs.doc.get("collector_id", ""),
-        "task_id": task["task_id"],
-        "task_family": task["family"],
-        "arms": ",".join(content.arms),
-        "frames": content.stop - content.start,
-        "duration_s": (grid_t[last] - grid_t[start]) / 1e9,
-        "t_start_ns": int(grid_t[start]),
-        "t_end_ns": int(grid_t[last]),
-        **{k: v for k, v in qc.items()},
-        "lost_frames": lost,
-        "clock_offset_ms": clock.offset_ms,
-        "clock_confidence": clock.confidence,
-        "input_hash": ctx.input_hash,
-    }
+    return EpisodeRow(
+        episode_id=content.episode_id,
+        session_id=inputs.session_id,
+        path=path.name,
+        episode_index=content.episode_index,
+        site=inputs.doc.get("site", ""),
+        collector_id=inputs.doc.get("collector_id", ""),
+        task_id=task["task_id"],
+        task_family=task["family"],
+        arms=",".join(content.arms),
+        frames=content.stop - content.start,
+        duration_s=float(grid_t[last] - grid_t[start]) / 1e9,
+        t_start_ns=int(grid_t[start]),
+        t_end_ns=int(grid_t[last]),
+        pose_valid_fraction=qc["pose_valid_fraction"],
+        gripper_valid_fraction=qc["gripper_valid_fraction"],
+        max_pose_gap_ms=qc["max_pose_gap_ms"],
+        rejected_outliers=qc["rejected_outliers"],
+        jitter_mm=qc["jitter_mm"],
+        tag_detection_rate=qc["tag_detection_rate"],
+        blur_score_min=qc["blur_score_min"],
+        frozen_frames=qc["frozen_frames"],
+        lost_frames=lost,
+        clock_offset_ms=clock.offset_ms,
+        clock_confidence=clock.confidence,
+        qc_flags=tuple(qc["qc_flags"]),
+        input_hash=ctx.input_hash,
+        # The version the input hash was taken with (umi_ingest.run.ingest_one).
+        software_version=software_version(),
+    )
