@@ -307,6 +307,48 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert r.exit_code == 2 and "not a tokenizer checkpoint" in " ".join(r.output.split())
 
 
+def test_eval_on_episodes_holds_out_the_checkpoints_held_out_episodes(sim_episodes, tmp_path):
+    from schemas.split import assign_split
+    from tokenizer.cli import app
+    from tokenizer.evaluate import eval_source
+    from tokenizer.sources import episode_chunks
+
+    _, episodes_dir = sim_episodes
+    data = load_episodes(episodes_dir, val_fraction=0.34, seed=3)
+    ck = tmp_path / "ck"
+    cfg = TrainConfig(
+        steps=2, batch_size=16, warmup_steps=1, checkpoint_every=0, threads=1, init_chunks=64,
+        val_fraction=0.34, seed=3,
+    )  # fmt: skip
+    train(data, ck, tiny_config(), cfg, resume=False)
+    doc = json.loads((ck / "config.json").read_text())
+    assert doc["held_out_episodes"] == data.val_episodes
+    counts = {e: len(c) for c, e, _ in map(episode_chunks, sorted(episodes_dir.glob("*.mcap")))}
+    ids = sorted(e for e, n in counts.items() if n)
+    # Say the checkpoint held out another episode than any default split would: eval holds out
+    # exactly that one, read from config.json, not a split computed again.
+    other = next(e for e in ids if e not in data.val_episodes)
+    doc["held_out_episodes"] = [other]
+    (ck / "config.json").write_text(json.dumps(doc))
+    got, note = eval_source(ck, episodes_dir)
+    assert got.val_episodes == [other] and len(got.val) == counts[other] and note == ""
+    assert other not in got.train_episodes
+    runner = CliRunner(env={"COLUMNS": "300", "NO_COLOR": "1", "TERM": "dumb"})
+    r = runner.invoke(app, ["eval", str(ck), str(episodes_dir)])
+    assert r.exit_code == 0, r.output
+    assert f"{counts[other]} chunks (val)" in r.output and "held_out_episodes" not in r.output
+    # A checkpoint from before held_out_episodes were recorded: the shared split rule with the
+    # fraction and seed it was trained with, and a note on stderr saying so.
+    del doc["held_out_episodes"]
+    (ck / "config.json").write_text(json.dumps(doc))
+    got, note = eval_source(ck, episodes_dir)
+    assert got.val_episodes == sorted(assign_split(ids, 0.34, 3).val)
+    assert "no held_out_episodes" in note and "seed=3" in note
+    r = runner.invoke(app, ["eval", str(ck), str(episodes_dir)])
+    assert r.exit_code == 0, r.output
+    assert "records no held_out_episodes" in " ".join(r.output.split())
+
+
 def test_anchored_codes_quantise_a_small_residual_as_small():
     """The direction of (v, anchor) tells v's length: three lengths along one direction get
     three codes, decoded to three lengths in the same order (a pure cosine code could not)."""

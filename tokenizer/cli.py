@@ -168,16 +168,17 @@ def eval_(
 ) -> None:
     """Round-trip error per depth prefix and codebook usage on a source's chunks."""
     from tokenizer.api import Tokenizer
-    from tokenizer.evaluate import evaluate_rvq
-    from tokenizer.sources import load_source
+    from tokenizer.evaluate import eval_source, evaluate_rvq
 
     if split not in ("val", "train", "all"):
         _fail(f"--split must be val, train or all, got {split!r}")
     try:
         tok = Tokenizer.load(checkpoint)
-        data = load_source(source)
+        data, note = eval_source(checkpoint, source)  # episodes: the checkpoint's held-out ones
     except USER_ERRORS as exc:
         _fail(str(exc))
+    if note:
+        console.print(note, highlight=False)
     chunks = {"val": data.val, "train": data.train, "all": data.chunks}[split]
     if split == "val" and len(chunks) == 0:
         console.print("no held-out episodes in the source: evaluating on all chunks")

@@ -2,14 +2,44 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from schemas.actions import ARMS
 from tokenizer.api import Tokenizer
+from tokenizer.checkpoint import CONFIG_FILE, read_config
 from tokenizer.metrics import chunk_errors, code_usage, summarize_errors
 from tokenizer.model import token_layout
+from tokenizer.sources import ChunkSet, load_source
 
-__all__ = ["evaluate_rvq", "level_usage", "decode_failures"]
+__all__ = ["evaluate_rvq", "level_usage", "decode_failures", "eval_source"]
+
+
+def eval_source(ckpt_dir: str | Path, source: str | Path) -> tuple[ChunkSet, str]:
+    """``source``'s chunks split for evaluating checkpoint ``ckpt_dir``, and a note for the user
+    ("" when there is nothing to say).
+
+    A shard folder keeps its own split. Episodes are split by the checkpoint's
+    ``held_out_episodes`` (config.json), so its validation chunks are ones it never trained on;
+    a checkpoint from before those were recorded falls back to ``schemas.split.assign_split``
+    with the ``val_fraction`` and ``seed`` it was trained with, and the note says so.
+    """
+    doc = read_config(ckpt_dir)
+    held_out = doc.get("held_out_episodes")
+    if held_out is not None:
+        return load_source(source, held_out=[str(e) for e in held_out]), ""
+    train = doc.get("train") or {}
+    val_fraction, seed = float(train.get("val_fraction", 0.1)), int(train.get("seed", 0))
+    data = load_source(source, val_fraction, seed)
+    note = (
+        f"{Path(ckpt_dir) / CONFIG_FILE} records no held_out_episodes (an older checkpoint): "
+        f"episodes split by assign_split(val_fraction={val_fraction}, seed={seed}), which may "
+        "not be the split it was trained with"
+        if data.account.get("source") == "episodes"
+        else ""
+    )
+    return data, note
 
 
 def level_usage(tok: Tokenizer, tokens: np.ndarray) -> list[dict]:

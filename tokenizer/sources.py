@@ -13,7 +13,8 @@ an account of what was read and dropped.
 - Episodes: ``schemas.episode_read.read_episode`` then ``schemas.actions.action_chunks`` for every
   frame whose whole chunk (frames t..t+24) has valid poses and widths on every arm; the split is
   ``schemas.split.assign_split`` (the rule ``umi shard`` uses, so the same episodes, fraction and
-  seed hold out the same episodes) and stats come from the training episodes
+  seed hold out the same episodes), or the episodes a checkpoint held out (``held_out``, what
+  ``umi tokenizer eval`` uses), and stats come from the training episodes
   (``schemas.stats.StatsDocument.of_chunks``).
 """
 
@@ -23,6 +24,7 @@ import io
 import json
 import tarfile
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -247,10 +249,18 @@ def episode_chunks(path: str | Path) -> tuple[np.ndarray, str, Counter]:
     return chunks, ep.episode_id, account
 
 
-def load_episodes(path: str | Path, val_fraction: float = 0.1, seed: int = 0) -> ChunkSet:
+def load_episodes(
+    path: str | Path,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    held_out: Sequence[str] | None = None,
+) -> ChunkSet:
     """Chunks of every episode under ``path`` (a ``.mcap`` file or a folder searched recursively).
 
-    Held out: ``schemas.split.assign_split(episodes, val_fraction, seed)``.
+    Held out: the episodes listed in ``held_out`` (a checkpoint's ``held_out_episodes``; those
+    not under ``path`` add no chunks), else ``schemas.split.assign_split(episodes, val_fraction,
+    seed)``. Stats are of the training episodes' chunks; of all chunks when every episode is held
+    out (evaluating on them, where the checkpoint's own stats normalise).
     """
     path = Path(path)
     paths = _episode_paths(path)
@@ -271,30 +281,47 @@ def load_episodes(path: str | Path, val_fraction: float = 0.1, seed: int = 0) ->
         raise SourceError(f"{path}: no episode has a full valid {CHUNK_STEPS}-step chunk")
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
-    split = assign_split(ids, val_fraction, seed)
-    train, val = sorted(split.train), sorted(split.val)
+    if held_out is None:
+        split = assign_split(ids, val_fraction, seed)
+        train, val = sorted(split.train), sorted(split.val)
+        split_from = f"assign_split(val_fraction={val_fraction}, seed={seed})"
+    else:
+        val = sorted(set(held_out))
+        train = sorted(set(ids) - set(val))
+        split_from = "the checkpoint's held_out_episodes"
     episode = np.array([index[e] for e in episodes], dtype=np.int64)
     keep = np.isin(episode, [index[e] for e in train])
+    stats = (
+        StatsDocument.of_chunks(all_chunks[keep], train)
+        if keep.any()
+        else StatsDocument.of_chunks(all_chunks, ids)
+    )
     return ChunkSet(
         chunks=all_chunks.astype(np.float32),
         episode=episode,
         episode_ids=ids,
-        stats=StatsDocument.of_chunks(all_chunks[keep], train),
+        stats=stats,
         train_episodes=train,
         val_episodes=val,
         account={"source": "episodes", "episodes": len(paths), **dict(account)},
-        split_from=f"assign_split(val_fraction={val_fraction}, seed={seed})",
+        split_from=split_from,
     )
 
 
-def load_source(path: str | Path, val_fraction: float = 0.1, seed: int = 0) -> ChunkSet:
+def load_source(
+    path: str | Path,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    held_out: Sequence[str] | None = None,
+) -> ChunkSet:
     """A shard folder (has ``shard-*.tar``) or episodes (an ``.mcap`` file or a folder of them).
 
-    ``val_fraction`` and ``seed`` split episodes; shards keep their own split.
+    ``held_out``, else ``val_fraction`` and ``seed``, split episodes (:func:`load_episodes`);
+    shards keep their own split.
     """
     path = Path(path)
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")
     if path.is_dir() and find_shards(path):
         return load_shards(path)
-    return load_episodes(path, val_fraction, seed)
+    return load_episodes(path, val_fraction, seed, held_out)
