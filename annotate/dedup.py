@@ -9,10 +9,12 @@ Readers (by content, so any file name works), each giving ``(key, text, where)``
 - anything else: plain text, one instruction per non-empty line (``#`` starts a comment line).
 
 A test instruction is removed when (in this order) it is an exact duplicate of a training one after
-``textsim.normalize``, a near duplicate (``textsim.near_duplicate``: similarity >= threshold, words
-only added or dropped) of one, or a duplicate
-(exact or near) of an earlier *test* instruction. The report names every removal, its reason, the
-instruction it matched and the score.
+``textsim.normalize``, a near duplicate of one by the matcher (``textsim.Matcher``: the lexical rule,
+or the semantic one where the model is installed), or a duplicate (exact or near) of an earlier
+*test* instruction. The reason is ``{exact|lexical|semantic}_{train|test}``: which rule matched and
+against which set. The report names every removal, its reason, the instruction it matched and the
+score; ``explain`` adds, per kept test instruction, its closest non-match that scored within
+``margin`` of the threshold or was refused only by the object/action check (a near miss).
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ from __future__ import annotations
 import csv
 import io
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
-from annotate.textsim import NEAR_THRESHOLD, near_duplicate, normalize, similarity
+from annotate.textsim import NEAR_THRESHOLD, LexicalMatcher, Matcher, normalize
 from schemas.problems import Problem, ValidationError
 
 __all__ = ["Item", "read_instructions", "dedup", "DedupResult"]
@@ -121,7 +123,7 @@ def read_instructions(path: str | Path) -> list[Item]:
 @dataclass
 class Removal:
     item: Item
-    reason: str  # "exact_train", "near_train", "exact_test", "near_test"
+    reason: str  # "{exact|lexical|semantic}_{train|test}"
     match: Item
     score: float
 
@@ -139,17 +141,40 @@ class Removal:
         }
 
 
+@dataclass(frozen=True)
+class NearMiss:
+    item: Item
+    match: Item
+    score: float
+    why_not: str
+
+    def as_dict(self) -> dict:
+        return {
+            "key": self.item.key,
+            "text": self.item.text,
+            "matched_key": self.match.key,
+            "matched_text": self.match.text,
+            "score": round(self.score, 4),
+            "why_not": self.why_not,
+        }
+
+
 @dataclass
 class DedupResult:
     kept: list[Item]
     removed: list[Removal]
     threshold: float
+    method: str = "lexical"
+    near_misses: list[NearMiss] = field(default_factory=list)
+    notice: str | None = None
 
     def report(self) -> dict:
         counts: dict[str, int] = {}
         for r in self.removed:
             counts[r.reason] = counts.get(r.reason, 0) + 1
         return {
+            "method": self.method,
+            "notice": self.notice,
             "threshold": self.threshold,
             "normalization": "NFKC, lower case, punctuation to spaces, drop the/a/an/your/please",
             "test_in": len(self.kept) + len(self.removed),
@@ -158,45 +183,72 @@ class DedupResult:
             "removed_by_reason": dict(sorted(counts.items())),
             "removals": [r.as_dict() for r in self.removed],
             "kept_items": [{"key": i.key, "text": i.text} for i in self.kept],
+            "near_misses": [m.as_dict() for m in self.near_misses],
         }
 
 
-def dedup(train: list[Item], test: list[Item], threshold: float = NEAR_THRESHOLD) -> DedupResult:
-    """Remove test items that duplicate training items or earlier test items."""
+def dedup(
+    train: list[Item],
+    test: list[Item],
+    threshold: float = NEAR_THRESHOLD,
+    matcher: Matcher | None = None,
+    within_test: bool = True,
+    explain: bool = False,
+    margin: float = 0.05,
+) -> DedupResult:
+    """Remove test items that duplicate training items (or earlier test items, ``within_test``).
+
+    ``matcher`` defaults to the lexical rule at ``threshold``; with ``explain`` the near misses of
+    the kept items are listed (score >= matcher threshold - ``margin``)."""
+    matcher = matcher or LexicalMatcher(threshold)
+    matcher.prepare([it.text for it in (*train, *test)])
     train_norm: dict[str, Item] = {}
     for it in train:
         train_norm.setdefault(normalize(it.text), it)
-    train_list = list(train_norm.items())
+    train_pool = list(train_norm.values())
     kept: list[Item] = []
     kept_norm: dict[str, Item] = {}
     removed: list[Removal] = []
+    misses: list[NearMiss] = []
+    floor = matcher.threshold - margin
     for it in test:
         n = normalize(it.text)
         if n in train_norm:
             removed.append(Removal(it, "exact_train", train_norm[n], 1.0))
             continue
-        best = _nearest(it, [m for _, m in train_list], threshold)
+        best, miss = _nearest(matcher, it, train_pool, floor)
         if best is not None:
-            removed.append(Removal(it, "near_train", best[1], best[0]))
+            removed.append(Removal(it, f"{best[2]}_train", best[1], best[0]))
             continue
-        if n in kept_norm:
+        if within_test and n in kept_norm:
             removed.append(Removal(it, "exact_test", kept_norm[n], 1.0))
             continue
-        best = _nearest(it, kept, threshold)
-        if best is not None:
-            removed.append(Removal(it, "near_test", best[1], best[0]))
-            continue
+        if within_test:
+            best, miss2 = _nearest(matcher, it, kept, floor)
+            if best is not None:
+                removed.append(Removal(it, f"{best[2]}_test", best[1], best[0]))
+                continue
+            if miss2 is not None and (miss is None or miss2.score > miss.score):
+                miss = miss2
+        if explain and miss is not None:
+            misses.append(miss)
         kept.append(it)
         kept_norm[n] = it
-    return DedupResult(kept, removed, threshold)
+    return DedupResult(kept, removed, matcher.threshold, matcher.name, misses)
 
 
-def _nearest(it: Item, pool: list[Item], threshold: float) -> tuple[float, Item] | None:
-    """The most similar near duplicate of ``it`` in ``pool``, or None."""
-    best = None
+def _nearest(
+    matcher: Matcher, it: Item, pool: list[Item], floor: float
+) -> tuple[tuple[float, Item, str] | None, NearMiss | None]:
+    """(the best near duplicate of ``it`` in ``pool`` as (score, item, method), or None;
+    the best non-match scoring >= ``floor``, or None)."""
+    best: tuple[float, Item, str] | None = None
+    miss: NearMiss | None = None
     for m in pool:
-        if near_duplicate(it.text, m.text, threshold):
-            score = similarity(it.text, m.text)
-            if best is None or score > best[0]:
-                best = (score, m)
-    return best
+        r = matcher.match(it.text, m.text)
+        if r.near:
+            if best is None or r.score > best[0]:
+                best = (r.score, m, r.method)
+        elif r.score >= floor and (miss is None or r.score > miss.score):
+            miss = NearMiss(it, m, r.score, r.why_not)
+    return best, miss

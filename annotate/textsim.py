@@ -13,6 +13,22 @@
   Added qualifiers ("carefully", "now", "the wine rack" for "the rack") make near copies; a swapped
   word changes the meaning as often as not ("left" vs "right compartment", "red" vs "white mug",
   "with" vs "using the right hand") and so does not.
+
+Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match(a, b) -> Match``):
+
+- :class:`LexicalMatcher`: ``near_duplicate`` above; needs nothing installed (the fallback).
+- :class:`SemanticMatcher`: same meaning with the same object and action. The action classes,
+  attribute, object and hand words of both sentences must agree (``annotate.frames.agree``: a
+  verb-synonym table and the object words in order, so "open"/"close the drawer" or "the red"/"the
+  blue block" never match), and then either the lexical rule holds or the cosine similarity of
+  their all-MiniLM-L6-v2 embeddings (``annotate.embed``, extra ``umi-pipeline[semantic]``) is at
+  least ``SEMANTIC_THRESHOLD``.
+
+``SEMANTIC_THRESHOLD`` = 0.80 was chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
+(the LIBERO instructions of ``../shared/fixtures/instructions`` grouped by task, plus paraphrases
+written for it); ``benchmarks/annotate.py`` measures it: on every pair of that set, precision 1.000
+and recall 0.926 for same-task pairs, 0 pairs of different tasks matched (the lexical rule alone:
+recall 0.090).
 """
 
 from __future__ import annotations
@@ -20,11 +36,31 @@ from __future__ import annotations
 import difflib
 import re
 import unicodedata
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
-__all__ = ["FILLERS", "NEAR_THRESHOLD", "normalize", "similarity", "near_duplicate", "tokens"]
+if TYPE_CHECKING:
+    from annotate.embed import Embedder
+
+__all__ = [
+    "FILLERS",
+    "NEAR_THRESHOLD",
+    "SEMANTIC_THRESHOLD",
+    "normalize",
+    "similarity",
+    "near_duplicate",
+    "tokens",
+    "Match",
+    "Matcher",
+    "LexicalMatcher",
+    "SemanticMatcher",
+    "get_matcher",
+]
 
 FILLERS = frozenset({"the", "a", "an", "your", "please"})
 NEAR_THRESHOLD = 0.85
+SEMANTIC_THRESHOLD = 0.80
 _NON_WORD = re.compile(r"[^\w\s]|_", re.UNICODE)
 
 
@@ -50,3 +86,107 @@ def near_duplicate(a: str, b: str, threshold: float = NEAR_THRESHOLD) -> bool:
     if sm.ratio() < threshold:
         return False
     return all(op != "replace" for op, *_ in sm.get_opcodes())
+
+
+@dataclass(frozen=True)
+class Match:
+    """``near``: a near duplicate; ``method``: "lexical" or "semantic" (which rule said so);
+    ``score``: that rule's similarity (for a non-match, the semantic one where there is a model);
+    ``why_not``: for a non-match, the reason."""
+
+    near: bool
+    score: float
+    method: str
+    why_not: str = ""
+
+
+class Matcher(Protocol):
+    name: str
+    threshold: float
+
+    def prepare(self, texts: Iterable[str]) -> None: ...
+
+    def match(self, a: str, b: str) -> Match: ...
+
+
+class LexicalMatcher:
+    """The word-sequence rule (``near_duplicate``)."""
+
+    name = "lexical"
+
+    def __init__(self, threshold: float = NEAR_THRESHOLD) -> None:
+        self.threshold = threshold
+
+    def prepare(self, texts: Iterable[str]) -> None:
+        return None
+
+    def match(self, a: str, b: str) -> Match:
+        score = similarity(a, b)
+        if near_duplicate(a, b, self.threshold):
+            return Match(True, score, "lexical")
+        why = "a word replaced" if score >= self.threshold else f"{score:.3f} < {self.threshold}"
+        return Match(False, score, "", why)
+
+
+class SemanticMatcher:
+    """Embedding similarity gated by the object/action check (module docstring)."""
+
+    name = "semantic"
+
+    def __init__(
+        self,
+        embedder: Embedder,
+        threshold: float = SEMANTIC_THRESHOLD,
+        lexical_threshold: float = NEAR_THRESHOLD,
+    ) -> None:
+        from annotate.frames import frame
+
+        self.embedder = embedder
+        self.threshold = threshold
+        self.lexical_threshold = lexical_threshold
+        self._frame = frame
+        self._frames: dict[str, object] = {}
+
+    def prepare(self, texts: Iterable[str]) -> None:
+        self.embedder.encode(list(dict.fromkeys(texts)))
+
+    def cosine(self, a: str, b: str) -> float:
+        return self.embedder.cosine(a, b)
+
+    def match(self, a: str, b: str) -> Match:
+        from annotate.frames import Frame, agree
+
+        fa, fb = (self._frames.setdefault(t, self._frame(t)) for t in (a, b))
+        assert isinstance(fa, Frame) and isinstance(fb, Frame)
+        cos = self.cosine(a, b)
+        ok, why = agree(fa, fb)
+        if not ok:
+            return Match(False, cos, "", why)
+        if near_duplicate(a, b, self.lexical_threshold):
+            return Match(True, similarity(a, b), "lexical")
+        if cos >= self.threshold:
+            return Match(True, cos, "semantic")
+        return Match(False, cos, "", f"embedding similarity {cos:.3f} < {self.threshold}")
+
+
+def get_matcher(
+    method: str = "auto",
+    threshold: float | None = None,
+    lexical_threshold: float = NEAR_THRESHOLD,
+) -> tuple[Matcher, str | None]:
+    """(matcher, notice): ``method`` "lexical", "semantic" (the model must be installed) or "auto"
+    (semantic where the model is installed, else lexical with a notice naming the extra)."""
+    from annotate.embed import SemanticUnavailable, load_embedder
+
+    if method not in ("auto", "lexical", "semantic"):
+        raise ValueError(f"unknown method {method!r} (auto, lexical or semantic)")
+    if method == "lexical":
+        return LexicalMatcher(threshold if threshold is not None else lexical_threshold), None
+    try:
+        emb = load_embedder()
+    except SemanticUnavailable as exc:
+        if method == "semantic":
+            raise
+        return LexicalMatcher(lexical_threshold), f"lexical rule only: {exc}"
+    t = threshold if threshold is not None else SEMANTIC_THRESHOLD
+    return SemanticMatcher(emb, t, lexical_threshold), None

@@ -104,3 +104,105 @@ class Scorer:
 
 def load_truth(session_dir: Path) -> dict:
     return json.loads((Path(session_dir) / "ground_truth" / "truth.json").read_text())
+
+
+# ---- near-duplicate detection on a labelled set of same-task groups ----
+
+PARAPHRASES = Path(__file__).resolve().parents[1] / "tests" / "data" / "instruction_paraphrases.tsv"
+HELDOUT = PARAPHRASES.with_name("instruction_paraphrases_heldout.tsv")
+
+
+def load_groups(libero_tsv: Path, *paraphrases: Path) -> list[tuple[str, str]]:
+    """(group, text) for every LIBERO instruction (one group per distinct normalised text, joined
+    with the groups that ``paraphrases`` names) and every paraphrase; distinct texts only."""
+    from annotate.dedup import read_instructions
+    from annotate.textsim import normalize
+
+    parent: dict[str, str] = {}
+    texts: dict[str, str] = {}
+
+    def root(n: str) -> str:
+        while parent.setdefault(n, n) != n:
+            n = parent[n]
+        return n
+
+    for it in read_instructions(libero_tsv):
+        texts.setdefault(normalize(it.text), it.text)
+        root(normalize(it.text))
+    lines = [x for p in paraphrases or (PARAPHRASES,) for x in p.read_text("utf-8").splitlines()]
+    for line in lines:
+        if line.strip() and not line.startswith(("#", "task\t")):
+            task, text, _origin = line.split("\t")
+            a, b = normalize(task), normalize(text)
+            texts.setdefault(a, task)
+            texts.setdefault(b, text)
+            parent[root(b)] = root(a)
+    return sorted((root(n), texts[n]) for n in texts)
+
+
+def pair_scores(matcher, groups: list[tuple[str, str]], focus: set[str] | None = None) -> dict:
+    """Every pair of texts (with ``focus``: pairs with a text of it): precision and recall of
+    ``matcher`` for "same group"; merges across groups listed."""
+    import itertools
+
+    matcher.prepare([t for _, t in groups])
+    tp = fp = fn = 0
+    merges, misses = [], []
+    pairs = [
+        p
+        for p in itertools.combinations(groups, 2)
+        if focus is None or p[0][1] in focus or p[1][1] in focus
+    ]
+    for (ga, a), (gb, b) in pairs:
+        m = matcher.match(a, b)
+        same = ga == gb
+        if m.near and same:
+            tp += 1
+        elif m.near:
+            fp += 1
+            merges.append({"a": a, "b": b, "score": round(m.score, 4), "method": m.method})
+        elif same:
+            fn += 1
+            misses.append({"a": a, "b": b, "score": round(m.score, 4), "why_not": m.why_not})
+    return {
+        "texts": len(groups),
+        "groups": len({g for g, _ in groups}),
+        "positive_pairs": tp + fn,
+        "negative_pairs": len(pairs) - tp - fn,
+        "precision": round(tp / (tp + fp), 4) if tp + fp else 1.0,
+        "recall": round(tp / (tp + fn), 4) if tp + fn else 1.0,
+        "merges_across_tasks": fp,
+        "merges": merges,
+        "misses": misses,
+    }
+
+
+def split_halves(matcher, groups: list[tuple[str, str]]) -> dict:
+    """Each group's texts alternately to train and test; ``dedup`` with ``matcher``: recall =
+    test texts removed of those whose group has a train text; wrong = removed by another group's."""
+    from annotate.dedup import Item, dedup
+
+    by_group: dict[str, list[str]] = {}
+    for g, t in groups:
+        by_group.setdefault(g, []).append(t)
+    train, test, group_of = [], [], {}
+    for g, ts in by_group.items():
+        for k, t in enumerate(ts):
+            (train if k % 2 == 0 else test).append(Item(f"{g}#{k}", t, g))
+            group_of[f"{g}#{k}"] = g
+    result = dedup(train, test, matcher=matcher, within_test=False)
+    train_groups = {group_of[i.key] for i in train}
+    should = [i for i in test if group_of[i.key] in train_groups]
+    removed_ok = sum(
+        1 for r in result.removed if group_of[r.item.key] == group_of[r.match.key]
+    )
+    wrong = [r.as_dict() for r in result.removed if group_of[r.item.key] != group_of[r.match.key]]
+    return {
+        "train": len(train),
+        "test": len(test),
+        "test_with_same_task_in_train": len(should),
+        "removed": len(result.removed),
+        "recall": round(removed_ok / len(should), 4) if should else 1.0,
+        "removed_by_another_task": len(wrong),
+        "wrong": wrong,
+    }
