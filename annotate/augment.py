@@ -16,6 +16,7 @@ variants of a label, nor a variant and the sentence, are exact or near duplicate
 from __future__ import annotations
 
 import random
+from typing import Any
 
 from annotate.textsim import near_duplicate, normalize, similarity
 from schemas.labels import UNKNOWN_OBJECT, render_sentence
@@ -159,8 +160,11 @@ def generate_variants(
     return {"rewrites": chosen, "simplified": simple[: max(n_simplified, len(simple))]}
 
 
-def augment_doc(doc: dict, seed: int = 0, force: bool = False) -> tuple[dict, int, int]:
-    """Fill every step's variants; keeps a person's variants unless ``force``.
+def augment_doc(
+    doc: dict, seed: int = 0, force: bool = False, paraphraser: Any = None
+) -> tuple[dict, int, int]:
+    """Fill every step's variants; keeps a person's variants unless ``force``. With
+    ``paraphraser`` (``annotate.paraphrase.LLMParaphraser``) the variants come from its model.
 
     Returns (document, steps augmented, steps kept as a person edited them).
     """
@@ -171,9 +175,12 @@ def augment_doc(doc: dict, seed: int = 0, force: bool = False) -> tuple[dict, in
             steps.append(st)
             kept += 1
             continue
-        variants = generate_variants(
-            st["primitive"], st["object"], st["hand"], seed, sentence=st["sentence"]
-        )
+        if paraphraser is not None:
+            variants = paraphraser.variants(st, seed)
+        else:
+            variants = generate_variants(
+                st["primitive"], st["object"], st["hand"], seed, sentence=st["sentence"]
+            )
         steps.append({**st, "variants": variants})
         done += 1
     return {**doc, "steps": steps}, done, kept

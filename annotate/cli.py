@@ -13,12 +13,15 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
 from annotate.backends import RuleLabeler, VLMLabeler
+from annotate.chat import config_from_env as chat_config
 from annotate.dedup import dedup as run_dedup
 from annotate.dedup import read_instructions
+from annotate.embed import SemanticUnavailable
+from annotate.paraphrase import LLMParaphraser
 from annotate.pipeline import Account, run_augment, run_steps, run_tasks
 from annotate.review import export_review, import_review
 from annotate.sidecar import episode_paths, labels_target
-from annotate.textsim import NEAR_THRESHOLD
+from annotate.textsim import NEAR_THRESHOLD, SEMANTIC_THRESHOLD, get_matcher
 from annotate.vlm import config_from_env
 from schemas.atomic import write_text_atomic
 from schemas.episode_read import EpisodeReadError, read_episode
@@ -145,13 +148,50 @@ def augment(
     labels_dir: Path | None = LABELS_DIR,
     seed: int = typer.Option(0, help="Same seed, same variants."),
     force: bool = typer.Option(False, "--force", help="Regenerate variants a person edited."),
+    backend: str = typer.Option("grammar", help="grammar (offline, default) or llm."),
+    llm_base_url: str | None = typer.Option(
+        None, help="OpenAI-compatible base URL (env UMI_LLM_BASE_URL)."
+    ),
+    llm_model: str | None = typer.Option(None, help="Model name (env UMI_LLM_MODEL)."),
+    llm_api_key: str | None = typer.Option(
+        None, help="API key (env UMI_LLM_API_KEY or OPENAI_API_KEY).", show_default=False
+    ),
+    llm_cache: Path | None = typer.Option(
+        None, help="Reply cache folder (default: .llm-cache/ beside the first sidecar)."
+    ),
+    llm_timeout: float = typer.Option(60.0, help="Seconds per request."),
 ):
     """Per step label, ~16 rewrites and ~3 simplified variants (no exact or near duplicates),
-    from a grammar over its primitive, object and hand; stored in steps[].variants."""
+    from a grammar over its primitive, object and hand, or (--backend llm) from an LLM, every
+    reply checked and short ones filled from the grammar; stored in steps[].variants."""
     _check_exist(paths)
+    paraphraser = None
+    if backend == "llm":
+        cfg = _llm_config(llm_base_url, llm_model, llm_api_key)
+        cache = llm_cache or (labels_dir or _first_dir(paths)) / ".llm-cache"
+        paraphraser = LLMParaphraser(**cfg, cache_dir=cache, timeout_s=llm_timeout)
+    elif backend != "grammar":
+        console.print(f"[red]error[/]: unknown backend {backend!r} (grammar or llm)")
+        raise typer.Exit(2)
     with _Bar() as bar:
-        acc = run_augment(paths, labels_dir, seed, force, progress=bar)
+        acc = run_augment(paths, labels_dir, seed, force, progress=bar, paraphraser=paraphraser)
     _finish(acc, "augment")
+
+
+def _llm_config(base_url: str | None, model: str | None, api_key: str | None) -> dict[str, str]:
+    cfg = chat_config(base_url, model, api_key, "UMI_LLM")
+    if not cfg["base_url"] or not cfg["model"]:
+        console.print(
+            "[red]error[/]: --backend llm needs --llm-base-url and --llm-model "
+            "(or UMI_LLM_BASE_URL / UMI_LLM_MODEL)"
+        )
+        raise typer.Exit(2)
+    return cfg
+
+
+def _first_dir(paths: list[Path]) -> Path:
+    p = paths[0]
+    return p if p.is_dir() else p.parent
 
 
 @app.command("export")
@@ -213,13 +253,31 @@ def dedup_cmd(
     train: list[Path] = typer.Option([], "--train", help="Training instruction files (repeat)."),
     test: list[Path] = typer.Option(..., "--test", help="Evaluation instruction files (repeat)."),
     out: Path | None = typer.Option(None, "-o", "--out", help="Write the report (JSON) here."),
-    threshold: float = typer.Option(NEAR_THRESHOLD, help="Near-duplicate similarity, 0..1."),
+    threshold: float | None = typer.Option(
+        None,
+        help=f"Near-duplicate similarity, 0..1 (default {NEAR_THRESHOLD} lexical, "
+        f"{SEMANTIC_THRESHOLD} semantic).",
+    ),
+    method: str = typer.Option(
+        "auto",
+        help="lexical, semantic (needs umi-pipeline[semantic]) or auto (semantic when installed).",
+    ),
+    explain: bool = typer.Option(False, "--explain", help="Also print near misses."),
 ):
     """Remove evaluation instructions that duplicate training ones (exact after normalisation,
-    or near: similarity >= threshold with words only added or dropped), and repeats within the
+    or near: lexical, similarity >= threshold with words only added or dropped; or semantic, the
+    same actions and objects and embedding similarity >= threshold), and repeats within the
     test set. Files: labels sidecars, {key: text} JSON, TSV with a 'language' column, or text
     with one instruction per line."""
     _check_exist([*train, *test])
+    try:
+        matcher, notice = get_matcher(method, threshold)
+    except (ValueError, SemanticUnavailable) as exc:
+        console.print(f"[red]error[/]: {exc}")
+        raise typer.Exit(2) from None
+    if notice:
+        console.print(f"[yellow]note[/]: {notice}")
+    threshold = matcher.threshold
     if not 0.0 < threshold <= 1.0:
         console.print("[red]error[/]: --threshold must be in (0, 1]")
         raise typer.Exit(2)
@@ -229,7 +287,8 @@ def dedup_cmd(
     except ValidationError as exc:
         console.print(f"[red]invalid[/] {exc}")
         raise typer.Exit(2) from None
-    result = run_dedup(tr, te, threshold)
+    result = run_dedup(tr, te, threshold, matcher=matcher, explain=explain)
+    result.notice = notice
     report = result.report()
     report["train_in"] = len(tr)
     for r in result.removed:
@@ -238,8 +297,13 @@ def dedup_cmd(
             f"removed {r.item.where} {r.item.text!r}: {r.reason}{score} of "
             f"{r.match.where} {r.match.text!r}"
         )
+    for m in result.near_misses:
+        console.print(
+            f"near miss {m.item.where} {m.item.text!r}: {m.score:.3f} to {m.match.text!r} "
+            f"({m.why_not})"
+        )
     console.print(
-        f"dedup: {len(te)} test in, {len(result.kept)} kept, {len(result.removed)} "
+        f"dedup ({result.method}): {len(te)} test in, {len(result.kept)} kept, {len(result.removed)} "
         f"removed {report['removed_by_reason']}; {len(tr)} train"
     )
     if out:

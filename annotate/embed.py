@@ -57,7 +57,9 @@ def model_dir() -> Path:
         )
     folder = Path(spec.origin).parent / "model"
     missing = [
-        n for n in ("config.json", "tokenizer.json", "model.safetensors") if not (folder / n).is_file()
+        n
+        for n in ("config.json", "tokenizer.json", "model.safetensors")
+        if not (folder / n).is_file()
     ]
     if missing:
         raise SemanticUnavailable(f"{folder}: missing {', '.join(missing)}; reinstall '{EXTRA}'")
@@ -170,8 +172,10 @@ class Embedder:
         return np.stack([self._memo[t] for t in texts])
 
     def cosine(self, a: str, b: str) -> float:
-        va, vb = self.encode([a, b])
-        return float(va @ vb)
+        memo = self._memo
+        if a not in memo or b not in memo:
+            self.encode([a, b])
+        return float(memo[a] @ memo[b])
 
 
 @lru_cache(maxsize=1)

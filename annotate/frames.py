@@ -122,15 +122,19 @@ _COUNTS = {"both": "2", "two": "2", "three": "3", "pair": "2"}
 _HAND_NOUNS = {"hand", "hands", "gripper", "grippers", "arm", "arms"}
 # Words that carry neither action nor object: articles, pronouns, plain prepositions, adverbs,
 # politeness, and verbs that only frame an instruction ("go and", "try to", "use X to").
-_IGNORE = set(
-    """a an the your my its it them they their this that these those one ones and then or also
+_IGNORE = (
+    set(
+        """a an the your my its it them they their this that these those one ones and then or also
     both to of on onto in into inside within at from off out up down over by with using via for
     onto upon atop toward towards near next beside besides by around across through along
     is are be which located sitting lying resting found currently there here
     please now carefully gently slowly quickly just simply go try use make sure kindly robot
     can could would you should will let have need want must
     again first finally afterwards after before once so""".split()
-) - _BOUNDARY - {"both"}
+    )
+    - _BOUNDARY
+    - {"both"}
+)
 _WORD = re.compile(r"[^\w\s]|_", re.UNICODE)
 
 
@@ -171,7 +175,6 @@ def _words(text: str) -> list[str]:
 def frame(text: str) -> Frame:
     words = _words(text)
     actions: list[str] = []
-    keys: list[str] = []
     hand: str | None = None
     skip: set[int] = set()
     # Hand phrases first: "(the) left|right|both hand(s)/gripper(s)/arm(s)".
@@ -204,8 +207,10 @@ def frame(text: str) -> Frame:
                     actions.append(ACTIONS[w])
                 skip.add(i)
             continue
-        if w in ACTIONS and w not in ("open", "close") or (
-            w in ("open", "close") and _is_verb_position(words, i)
+        if (
+            w in ACTIONS
+            and w not in ("open", "close")
+            or (w in ("open", "close") and _is_verb_position(words, i))
         ):
             actions.append(ACTIONS[w])
             skip.add(i)

@@ -162,8 +162,11 @@ def _sidecars(paths, labels_dir) -> list[tuple[str, Path]]:
     return out
 
 
-def run_augment(paths, labels_dir=None, seed=0, force=False, progress=None) -> Account:
-    """Fill the variants of every step of the sidecars given (or of the episodes given)."""
+def run_augment(
+    paths, labels_dir=None, seed=0, force=False, progress=None, paraphraser=None
+) -> Account:
+    """Fill the variants of every step of the sidecars given (or of the episodes given); from the
+    grammar, or from ``paraphraser`` (``annotate.paraphrase.LLMParaphraser``) where given."""
     acc = Account()
     items = _sidecars(paths, labels_dir)
     acc.episodes_in = len(items)
@@ -174,7 +177,7 @@ def run_augment(paths, labels_dir=None, seed=0, force=False, progress=None) -> A
             if not target.exists():
                 acc.skipped.append((name, f"{target}: no labels yet (run tasks and steps first)"))
                 continue
-            doc, _, kept = augment_doc(load_labels(target), seed, force)
+            doc, _, kept = augment_doc(load_labels(target), seed, force, paraphraser)
             if kept:
                 acc.notes.append(f"{target}: kept the variants a person edited on {kept} step(s)")
             _count(acc, doc, target, write_labels(target, doc))
@@ -182,6 +185,14 @@ def run_augment(paths, labels_dir=None, seed=0, force=False, progress=None) -> A
             acc.failed.append((name, str(exc)))
     if progress:
         progress("augment", len(items), len(items))
+    if paraphraser is not None:
+        st = paraphraser.stats
+        acc.notes += st.notes
+        acc.notes.append(
+            f"llm: {st.steps} steps, {st.from_model} variants from the model, "
+            f"{st.from_grammar} from the grammar, {st.rejected} refused by the checks; "
+            f"{st.requests} requests sent, {st.cached} replies from the cache"
+        )
     return acc
 
 

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING, Protocol
 
 if TYPE_CHECKING:
     from annotate.embed import Embedder
+    from annotate.frames import Frame
 
 __all__ = [
     "FILLERS",
@@ -60,7 +61,7 @@ __all__ = [
 
 FILLERS = frozenset({"the", "a", "an", "your", "please"})
 NEAR_THRESHOLD = 0.85
-SEMANTIC_THRESHOLD = 0.80
+SEMANTIC_THRESHOLD = 0.70
 _NON_WORD = re.compile(r"[^\w\s]|_", re.UNICODE)
 
 
@@ -145,7 +146,13 @@ class SemanticMatcher:
         self.threshold = threshold
         self.lexical_threshold = lexical_threshold
         self._frame = frame
-        self._frames: dict[str, object] = {}
+        self._frames: dict[str, Frame] = {}
+
+    def _frame_of(self, text: str) -> Frame:
+        f = self._frames.get(text)
+        if f is None:
+            f = self._frames[text] = self._frame(text)
+        return f
 
     def prepare(self, texts: Iterable[str]) -> None:
         self.embedder.encode(list(dict.fromkeys(texts)))
@@ -154,10 +161,9 @@ class SemanticMatcher:
         return self.embedder.cosine(a, b)
 
     def match(self, a: str, b: str) -> Match:
-        from annotate.frames import Frame, agree
+        from annotate.frames import agree
 
-        fa, fb = (self._frames.setdefault(t, self._frame(t)) for t in (a, b))
-        assert isinstance(fa, Frame) and isinstance(fb, Frame)
+        fa, fb = self._frame_of(a), self._frame_of(b)
         cos = self.cosine(a, b)
         ok, why = agree(fa, fb)
         if not ok:

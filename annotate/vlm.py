@@ -1,4 +1,5 @@
-"""OpenAI-compatible chat completions over HTTP (standard library only), for step labels.
+"""OpenAI-compatible chat completions over HTTP (``annotate.chat``, shared with the LLM
+paraphraser), for step labels.
 
 Request: ``POST {base_url}/chat/completions`` with ``model``, ``messages`` (one system message with
 the vocabulary and the JSON shape; one user message with the proposed steps as JSON and the
@@ -17,64 +18,29 @@ from __future__ import annotations
 
 import base64
 import json
-import os
-import re
-import urllib.error
-import urllib.request
 
 import cv2
 
+from annotate.chat import ChatError, parse_json_object
+from annotate.chat import chat as _chat
+from annotate.chat import config_from_env as _config
 from schemas.episode_read import iter_camera_frames
 from schemas.labels import HANDS, PRIMITIVES, STEP_FIELDS, render_sentence, validate_labels
 
 __all__ = ["VLMRejected", "config_from_env", "chat", "refine", "keyframes"]
 
 
-class VLMRejected(Exception):
+class VLMRejected(ChatError):
     """The server could not be asked, or its answer does not fit the labels schema."""
 
 
 def config_from_env(base_url: str | None, model: str | None, api_key: str | None) -> dict:
-    return {
-        "base_url": base_url or os.environ.get("UMI_VLM_BASE_URL", ""),
-        "model": model or os.environ.get("UMI_VLM_MODEL", ""),
-        "api_key": api_key
-        or os.environ.get("UMI_VLM_API_KEY", "")
-        or os.environ.get("OPENAI_API_KEY", ""),
-    }
+    return _config(base_url, model, api_key, "UMI_VLM")
 
 
 def chat(base_url: str, model: str, api_key: str, messages: list, timeout_s: float) -> str:
-    """The content of the first choice's message."""
-    body = json.dumps(
-        {
-            "model": model,
-            "messages": messages,
-            "temperature": 0,
-            "response_format": {"type": "json_object"},
-        }
-    ).encode("utf-8")
-    headers = {"Content-Type": "application/json"}
-    if api_key:
-        headers["Authorization"] = f"Bearer {api_key}"
-    url = base_url.rstrip("/") + "/chat/completions"
-    req = urllib.request.Request(url, data=body, headers=headers, method="POST")
-    try:
-        with urllib.request.urlopen(req, timeout=timeout_s) as resp:
-            reply = json.loads(resp.read().decode("utf-8"))
-    except urllib.error.HTTPError as exc:
-        raise VLMRejected(f"{url}: HTTP {exc.code} {exc.reason}") from None
-    except (urllib.error.URLError, TimeoutError, OSError) as exc:
-        raise VLMRejected(f"{url}: {exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise VLMRejected(f"{url}: reply is not JSON ({exc})") from None
-    try:
-        content = reply["choices"][0]["message"]["content"]
-    except (KeyError, IndexError, TypeError):
-        raise VLMRejected("reply has no choices[0].message.content") from None
-    if not isinstance(content, str):
-        raise VLMRejected("choices[0].message.content is not text")
-    return content
+    """The content of the first choice's message (:func:`annotate.chat.chat`)."""
+    return _chat(base_url, model, api_key, messages, timeout_s, error=VLMRejected)
 
 
 def keyframes(doc: dict, max_images: int) -> list[int]:
@@ -117,15 +83,8 @@ _SYSTEM = (
 
 
 def _parse(content: str) -> dict:
-    text = content.strip()
-    fence = re.search(r"```(?:json)?\s*(.*?)```", text, re.S)
-    if fence:
-        text = fence.group(1)
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise VLMRejected(f"answer is not JSON: {exc.msg} at line {exc.lineno}") from None
-    if not isinstance(doc, dict) or not isinstance(doc.get("steps"), list):
+    doc = parse_json_object(content, VLMRejected)
+    if not isinstance(doc.get("steps"), list):
         raise VLMRejected('answer is not an object with a "steps" list')
     return doc
 

@@ -193,9 +193,7 @@ def split_halves(matcher, groups: list[tuple[str, str]]) -> dict:
     result = dedup(train, test, matcher=matcher, within_test=False)
     train_groups = {group_of[i.key] for i in train}
     should = [i for i in test if group_of[i.key] in train_groups]
-    removed_ok = sum(
-        1 for r in result.removed if group_of[r.item.key] == group_of[r.match.key]
-    )
+    removed_ok = sum(1 for r in result.removed if group_of[r.item.key] == group_of[r.match.key])
     wrong = [r.as_dict() for r in result.removed if group_of[r.item.key] != group_of[r.match.key]]
     return {
         "train": len(train),

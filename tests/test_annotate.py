@@ -218,7 +218,15 @@ def test_dedup_libero_fixture(tmp_path):
     assert "pick up the book and place it in the back compartment of the caddy" in removed
     assert any(r["reason"] == "exact_train" and not r["identical_text"] for r in removed.values())
     assert all(
-        r["reason"] in ("exact_train", "near_train", "exact_test", "near_test")
+        r["reason"]
+        in (
+            "exact_train",
+            "lexical_train",
+            "semantic_train",
+            "exact_test",
+            "lexical_test",
+            "semantic_test",
+        )
         for r in removed.values()
     )
     assert report["kept"] + report["removed"] == 40
