@@ -24,11 +24,18 @@ Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match
   their all-MiniLM-L6-v2 embeddings (``annotate.embed``, extra ``umi-pipeline[semantic]``) is at
   least ``SEMANTIC_THRESHOLD``.
 
-``SEMANTIC_THRESHOLD`` = 0.80 was chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
-(the LIBERO instructions of ``../shared/fixtures/instructions`` grouped by task, plus paraphrases
-written for it); ``benchmarks/annotate.py`` measures it: on every pair of that set, precision 1.000
-and recall 0.926 for same-task pairs, 0 pairs of different tasks matched (the lexical rule alone:
-recall 0.090).
+``SEMANTIC_THRESHOLD`` = 0.70 was chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
+(the 113 distinct LIBERO instructions of ``../shared/fixtures/instructions`` grouped by task, plus
+174 paraphrases written for it: 287 texts, 118 tasks; pairs within a task are near duplicates, pairs
+across tasks are not), as the highest threshold with recall >= 0.99 (the object/action check keeps
+precision at 1.0 for any threshold from 0.5 up; a high threshold keeps a say for the embedding where
+that check errs). There, on all 41,041 pairs (309 same-task): precision 1.000, recall 0.997, 0 pairs
+of different tasks matched (about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85). The lexical rule on the same pairs: recall 0.026.
+The verb table and object rules were written with that set in view, so it flatters them: on the
+held-out paraphrases (``instruction_paraphrases_heldout.tsv``, written after, scored once) the
+semantic matcher has precision 1.000 and recall 0.729 (107 same-task pairs; misses are verbs and
+nouns outside the tables: "hit", "fire up", "shut off", "microwave oven", "stove top").
+``benchmarks/annotate.py --language-only`` prints all of these.
 """
 
 from __future__ import annotations

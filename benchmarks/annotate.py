@@ -8,9 +8,22 @@ rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs with
 its sentence, that are exact or near duplicates by ``annotate.textsim``). ``--with-faults`` also
 labels sessions with injected faults and reports that nothing crashed (not scored).
 
-    .venv/bin/python benchmarks/annotate.py --json out/annotate.json [--data DIR] [--with-faults]
+Language (``--language-only`` runs just this part): near-duplicate detection on the labelled set
+``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
+task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
+semantic matcher, and the same on the held-out paraphrases written after the rules were fixed) and
+de-duplication with each group's texts split in halves (train / test); diversity of the variants
+over a grid of labels (every primitive x hand x 3 objects): ``distinct_1`` / ``distinct_2``
+(distinct word uni- / bigrams over all n-grams of a label's variants, averaged over labels) and
+``mean_similarity_to_sentence`` (embedding cosine of each variant to the label's sentence: near 1
+is no variety, low is meaning drift), for the grammar and, with ``--llm`` (``UMI_LLM_BASE_URL``,
+``UMI_LLM_MODEL``), for the LLM backend.
 
-Targets: clip IoU, boundary F1, primitive accuracy >= 0.9; >= 19 variants per label; 0 duplicates.
+    .venv/bin/python benchmarks/annotate.py --json out/annotate.json [--data DIR] [--with-faults]
+    .venv/bin/python benchmarks/annotate.py --json out/lang.json --language-only [--llm]
+
+Targets: clip IoU, boundary F1, primitive accuracy >= 0.9; >= 19 variants per label; 0 duplicates;
+near-duplicate recall >= 0.9 at precision >= 0.95 with 0 merges across tasks.
 """
 
 from __future__ import annotations
@@ -72,12 +85,134 @@ def _variant_stats(doc: dict) -> tuple[int, int]:
     return worst, dups
 
 
+LIBERO = ROOT.parent / "shared" / "fixtures" / "instructions" / "libero_task_instructions.tsv"
+GRID_OBJECTS = ("red cup", "plate", "unknown")
+
+
+def _distinct(texts: list[str], n: int) -> float:
+    grams = [
+        tuple(w[i : i + n])
+        for w in (normalize(t).split() for t in texts)
+        for i in range(len(w) - n + 1)
+    ]
+    return len(set(grams)) / len(grams) if grams else 0.0
+
+
+def _diversity(labels: list[tuple[dict, dict]], emb) -> dict:
+    """labels: (step, variants) pairs."""
+    d1, d2, sims, worst, dups = [], [], [], 10**9, 0
+    if emb is not None:  # one batched pass
+        emb.encode(
+            [t for st, v in labels for t in (st["sentence"], *v["rewrites"], *v["simplified"])]
+        )
+    for st, v in labels:
+        every = [*v["rewrites"], *v["simplified"]]
+        d1.append(_distinct(every, 1))
+        d2.append(_distinct(every, 2))
+        worst = min(worst, len({normalize(t) for t in every}))
+        dups += sum(
+            normalize(a) == normalize(b) or near_duplicate(a, b)
+            for a, b in itertools.combinations([*every, st["sentence"]], 2)
+        )
+        if emb is not None:
+            sims += [emb.cosine(st["sentence"], t) for t in every]
+    out = {
+        "labels": len(labels),
+        "distinct_1": round(sum(d1) / len(d1), 4),
+        "distinct_2": round(sum(d2) / len(d2), 4),
+        "min_variants_per_label": worst,
+        "duplicate_variants": dups,
+    }
+    if sims:
+        out["mean_similarity_to_sentence"] = round(sum(sims) / len(sims), 4)
+        out["min_similarity_to_sentence"] = round(min(sims), 4)
+    return out
+
+
+def _language(use_llm: bool) -> dict:
+    from annotate.augment import VERBS, generate_variants
+    from annotate.embed import SemanticUnavailable, load_embedder
+    from annotate.textsim import LexicalMatcher, SemanticMatcher
+    from schemas.labels import render_sentence
+
+    try:
+        emb = load_embedder()
+    except SemanticUnavailable as exc:
+        emb = None
+        print(f"note: {exc}")
+    out: dict = {}
+    if LIBERO.exists():
+        groups = _metrics.load_groups(LIBERO)
+        both = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT)
+        held = {
+            t
+            for line in _metrics.HELDOUT.read_text().splitlines()[1:]
+            if line and not line.startswith("#")
+            for t in [line.split("\t")[1]]
+        }
+        keep = ("precision", "recall", "positive_pairs", "negative_pairs", "merges_across_tasks")
+        matchers = {"lexical": LexicalMatcher()}
+        if emb is not None:
+            matchers["semantic"] = SemanticMatcher(emb)
+        for name, m in matchers.items():
+            r = _metrics.pair_scores(m, groups)
+            h = _metrics.pair_scores(m, both, focus=held)
+            sh = _metrics.split_halves(m, groups)
+            out[f"pairs_{name}"] = {k: r[k] for k in ("texts", "groups", *keep)}
+            out[f"pairs_{name}_heldout"] = {k: h[k] for k in keep} | {"misses": h["misses"]}
+            out[f"halves_{name}"] = {k: v for k, v in sh.items() if k != "wrong"}
+    else:
+        out["pairs"] = f"skipped: {LIBERO} absent"
+    steps = [
+        {"step_id": f"{p}/{o}/{h}", "primitive": p, "object": o, "hand": h,
+         "sentence": render_sentence(p, o, h)}
+        for p in VERBS for h in ("right", "left", "both") for o in GRID_OBJECTS
+    ]  # fmt: skip
+    grammar = [
+        (st, generate_variants(st["primitive"], st["object"], st["hand"], sentence=st["sentence"]))
+        for st in steps
+    ]
+    out["diversity_grammar"] = _diversity(grammar, emb)
+    if use_llm:
+        import os
+
+        from annotate.paraphrase import LLMParaphraser
+
+        para = LLMParaphraser(
+            os.environ["UMI_LLM_BASE_URL"], os.environ["UMI_LLM_MODEL"],
+            os.environ.get("UMI_LLM_API_KEY", ""),
+            cache_dir=Path(tempfile.gettempdir()) / "umi-llm-bench-cache",
+        )  # fmt: skip
+        llm = [(st, para.variants(st)) for st in steps]
+        out["diversity_llm"] = _diversity(llm, emb) | {
+            "from_model": para.stats.from_model, "from_grammar": para.stats.from_grammar,
+        }  # fmt: skip
+    else:
+        out["diversity_llm"] = "not measured (run with --llm and UMI_LLM_BASE_URL / UMI_LLM_MODEL)"
+    return out
+
+
+def _print_language(lang: dict) -> None:
+    for k, v in lang.items():
+        if isinstance(v, dict):
+            v = {a: b for a, b in v.items() if a != "misses"}
+        print(f"{k}: {v}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, required=True, help="write the results here")
     ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
     ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
+    ap.add_argument("--language-only", action="store_true", help="only the language figures")
+    ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
     args = ap.parse_args()
+    lang = _language(args.llm)
+    _print_language(lang)
+    if args.language_only:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"language": lang}, indent=2) + "\n")
+        return 0
     data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
     data.mkdir(parents=True, exist_ok=True)
     total, per_task, rows = Scorer(tol=5), {}, []
@@ -113,6 +248,7 @@ def main() -> int:
         per_task={k: v.result() for k, v in per_task.items()},
         minutes_per_session=MINUTES,
         resolution=[480, 360],
+        language=lang,
     )
     if args.with_faults:
         faulty = []
