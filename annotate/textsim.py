@@ -30,7 +30,8 @@ Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match
 across tasks are not), as the highest threshold with recall >= 0.99 (the object/action check keeps
 precision at 1.0 for any threshold from 0.5 up; a high threshold keeps a say for the embedding where
 that check errs). There, on all 41,041 pairs (309 same-task): precision 1.000, recall 0.997, 0 pairs
-of different tasks matched (about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85). The lexical rule on the same pairs: recall 0.026.
+of different tasks matched (recall about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85). The lexical
+rule on the same pairs: recall 0.026.
 The verb table and object rules were written with that set in view, so it flatters them: on the
 held-out paraphrases (``instruction_paraphrases_heldout.tsv``, written after, scored once) the
 semantic matcher has precision 1.000 and recall 0.729 (107 same-task pairs; misses are verbs and
