@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import replace
+from typing import Any
 
 from annotate.textsim import near_duplicate, normalize, similarity
 from schemas.labels import UNKNOWN_OBJECT, LabelsDocument, Variants, render_sentence
@@ -161,9 +162,10 @@ def generate_variants(
 
 
 def augment_doc(
-    doc: LabelsDocument, seed: int = 0, force: bool = False
+    doc: LabelsDocument, seed: int = 0, force: bool = False, paraphraser: Any = None
 ) -> tuple[LabelsDocument, int, int]:
-    """Fill every step's variants; keeps a person's variants unless ``force``.
+    """Fill every step's variants; keeps a person's variants unless ``force``. With
+    ``paraphraser`` (``annotate.paraphrase.LLMParaphraser``) the variants come from its model.
 
     Returns (document, steps augmented, steps kept as a person edited them).
     """
@@ -174,7 +176,10 @@ def augment_doc(
             steps.append(st)
             kept += 1
             continue
-        v = generate_variants(st.primitive, st.object, st.hand, seed, sentence=st.sentence)
+        if paraphraser is not None:
+            v = paraphraser.variants(st.to_json(), seed)
+        else:
+            v = generate_variants(st.primitive, st.object, st.hand, seed, sentence=st.sentence)
         steps.append(replace(st, variants=Variants(tuple(v["rewrites"]), tuple(v["simplified"]))))
         done += 1
     return replace(doc, steps=tuple(steps)), done, kept
