@@ -5,7 +5,9 @@
 - an episode ``.mcap`` (``schemas/mcap_episode_v1.md``), with its labels sidecar
   (``schemas.labels.labels_path_for``) when present or the ``labels`` file given;
 - a raw session folder (``session.json`` inside; ``schemas/raw_session_v1.md``);
-- a shard folder (``shard-*.tar`` inside; ``schemas/shard_format_v1.md``).
+- a shard folder (``shard-*.tar`` inside; ``schemas/shard_format_v1.md``);
+- any other MCAP file (``"mcap"``: a ROS 2 bag, a Foxglove recording), shown with Rerun's own MCAP
+  support, with an account of every channel (:mod:`viewer.foreign`).
 
 Every entry point returns a :class:`ViewSummary`: the rows logged per entity, what was not logged
 and why. ``decode_tokens`` (``(N, 27) int16 -> (N, 24, 20)``) lets a shard view show the
@@ -34,6 +36,7 @@ from schemas.session import load_session
 from schemas.shard_format import SHARD_GLOB
 from viewer import blueprint as B
 from viewer.episode import log_episode
+from viewer.foreign import ForeignView, is_episode_mcap, is_mcap, log_foreign
 from viewer.session import log_session
 from viewer.shards import log_shards
 from viewer.sink import Sink
@@ -62,13 +65,14 @@ class ViewError(UserError, ValueError):
 
 @dataclass
 class ViewSummary:
-    kind: str  # "episode" | "session" | "shards"
+    kind: str  # "episode" | "session" | "shards" | "mcap"
     source: Path
     rrd: Path | None
     rows: dict[str, int]  # entity path -> time-indexed rows logged (0: static data only)
     dropped: dict[str, int] = field(default_factory=dict)  # "what: reason" -> count
     notes: list[str] = field(default_factory=list)
-    frames: int = 0  # episode frames / camera frames / samples shown
+    frames: int = 0  # episode frames / camera frames / samples / MCAP messages shown
+    channels: list[dict] = field(default_factory=list)  # a foreign MCAP's channels
 
     @property
     def entities(self) -> list[str]:
@@ -85,6 +89,7 @@ class ViewSummary:
             "rows_by_entity": dict(sorted(self.rows.items())),
             "dropped": dict(self.dropped),
             "notes": list(self.notes),
+            **({"channels": list(self.channels)} if self.kind == "mcap" else {}),
         }
 
 
@@ -92,20 +97,27 @@ class ViewSummary:
 class Source:
     kind: str
     path: Path
-    blueprint: rrb.Blueprint
+    blueprint: rrb.Blueprint | None  # None: Rerun's own heuristics (a foreign MCAP)
     labels: dict | None = None
     labels_path: Path | None = None
     session: Path | None = None  # an episode's raw session folder: raw tracker samples too
 
 
 def detect(path: Path) -> str:
-    """``"episode"``, ``"session"`` or ``"shards"``; :class:`ViewError` for anything else."""
+    """``"episode"``, ``"mcap"`` (a foreign MCAP), ``"session"`` or ``"shards"``;
+    :class:`ViewError` for anything else, in one line."""
     if not path.exists():
         raise ViewError(f"{path}: no such file or folder")
     if path.is_file():
-        if path.suffix == ".mcap":
-            return "episode"
-        raise ViewError(f"{path}: not an episode .mcap (nor a session or shard folder)")
+        mcap = is_mcap(path)
+        if not mcap and path.suffix == ".mcap":
+            raise ViewError(f"{path}: not an MCAP file (it does not start with MCAP's magic bytes)")
+        if not mcap:
+            raise ViewError(f"{path}: not an MCAP file (nor a session or shard folder)")
+        try:
+            return "episode" if is_episode_mcap(path) else "mcap"
+        except (McapError, EOFError, struct.error) as exc:
+            raise ViewError(f"{path}: not a readable MCAP ({exc})") from None
     if (path / "session.json").is_file():
         return "session"
     if any(path.glob(SHARD_GLOB)):
@@ -124,6 +136,13 @@ def open_source(
     """Detect what ``path`` is, read what the layout needs, load and validate the labels."""
     path = Path(path)
     kind = detect(path)
+    if kind == "mcap":
+        if labels is not None or session is not None:
+            raise ViewError(
+                f"{path}: a foreign MCAP (no umi.software metadata): --labels and --session "
+                "apply to an episode"
+            )
+        return Source(kind, path, None)
     if labels is not None and kind != "episode":
         raise ViewError(f"{labels}: --labels applies to an episode .mcap, and {path} is a {kind}")
     if session is not None:
@@ -162,7 +181,14 @@ def log_source(
 ) -> ViewSummary:
     """Log everything ``source`` holds into ``rec``; the account of it."""
     sink = Sink(rec)
-    if source.kind == "episode":
+    foreign: ForeignView | None = None
+    if source.kind == "mcap":
+        try:
+            foreign = log_foreign(sink, source.path)
+        except (McapError, EOFError, struct.error) as exc:
+            raise ViewError(f"{source.path}: damaged MCAP ({exc})") from None
+        frames = foreign.messages_shown
+    elif source.kind == "episode":
         try:
             ep = log_episode(sink, source.path, source.labels, source.session)
         except (McapError, EOFError, struct.error) as exc:
@@ -174,7 +200,10 @@ def log_source(
         frames = log_shards(sink, source.path, decode_tokens)
     rows = {e: 0 for e in sink.static_entities}
     rows.update(sink.rows)
-    return ViewSummary(source.kind, source.path, None, rows, dict(sink.dropped), sink.notes, frames)
+    channels = [c.as_dict() for c in foreign.channels] if foreign is not None else []
+    return ViewSummary(
+        source.kind, source.path, None, rows, dict(sink.dropped), sink.notes, frames, channels
+    )
 
 
 def new_recording(source: Source) -> rr.RecordingStream:

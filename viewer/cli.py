@@ -8,6 +8,7 @@ tokenizer.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sys
@@ -19,6 +20,7 @@ from typing import Annotated
 
 import rerun as rr
 import typer
+from rich.markup import escape
 
 from schemas.cli import console, fail, user_errors
 from viewer.api import (
@@ -38,7 +40,9 @@ LoadDecoder = Callable[[Path], DecodeTokens]
 # One paragraph per line: typer keeps a docstring's line breaks.
 HELP = "\n\n".join(
     [
-        "Browse an episode, a raw session or a shard folder in Rerun.",
+        "Browse an episode, a raw session or a shard folder in Rerun; any other MCAP file (a ROS 2 "
+        "bag, a Foxglove recording) is shown with Rerun's own MCAP support, with a summary of "
+        "every channel (topic, schema, encoding, messages, whether it was shown).",
         "Without -o/--out or --web: opens the native viewer when a display exists (DISPLAY or "
         "WAYLAND_DISPLAY), else writes PATH's .rrd beside it (or in the current folder) and "
         "says where; open it later with `rerun FILE.rrd`.",
@@ -56,14 +60,31 @@ def _rerun_executable() -> str | None:
     return str(beside) if beside.is_file() else shutil.which("rerun")
 
 
-def _report(summary: ViewSummary) -> None:
+_UNIT = {"shards": "samples", "mcap": "messages shown"}
+
+
+def _report(summary: ViewSummary, json_out: bool = False) -> None:
+    """The account on stderr; with ``json_out`` also as JSON on stdout."""
     d = summary.as_dict()
     where = f" -> {summary.rrd}" if summary.rrd else ""
     console.print(
         f"[bold]{summary.kind}[/] {summary.source}{where}: {d['frames']} "
-        f"{'samples' if summary.kind == 'shards' else 'frames'}, {d['entities']} entities, "
-        f"{d['rows']} rows"
+        f"{_UNIT.get(summary.kind, 'frames')}, {d['entities']} entities, {d['rows']} rows"
     )
+    if summary.kind == "mcap":
+        console.print(
+            f"  foreign MCAP (not an episode): {len(summary.channels)} channels", highlight=False
+        )
+        for c in summary.channels:
+            why = f" ({c['why']})" if c["why"] else ""
+            console.print(
+                f"  channel {c['id']} {escape(c['topic'])}: {escape(c['schema'] or '-')} "
+                f"({escape(c['schema_encoding'] or '-')} / {escape(c['message_encoding'] or '-')}), "
+                f"{c['messages']} messages, shown: {c['shown']}{escape(why)}",
+                highlight=False,
+            )
+    if json_out:
+        print(json.dumps(d, indent=2), flush=True)
     for what, n in sorted(summary.dropped.items()):
         console.print(f"  [yellow]not shown[/] {n} x {what}")
     for note in summary.notes:
@@ -71,9 +92,15 @@ def _report(summary: ViewSummary) -> None:
 
 
 def serve(
-    source, decode_tokens: DecodeTokens | None, web_port: int, grpc_port: int, block: bool = True
+    source,
+    decode_tokens: DecodeTokens | None,
+    web_port: int,
+    grpc_port: int,
+    block: bool = True,
+    json_out: bool = False,
 ) -> tuple[str, ViewSummary]:
-    """Serve the recording over gRPC and the web viewer; returns the browser URL."""
+    """Serve the recording over gRPC and the web viewer; returns the browser URL. Blocking, it
+    prints the URL on stdout (with ``json_out``: the account as JSON, the URL in ``url``)."""
     rec = new_recording(source)
     grpc_url = rec.serve_grpc(grpc_port=grpc_port, default_blueprint=source.blueprint)
     rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=grpc_url)
@@ -83,7 +110,10 @@ def serve(
     if block:
         _report(summary)
         console.print(f"web viewer: [bold]{url}[/]  (Ctrl-C to stop)")
-        print(url, flush=True)
+        if json_out:
+            print(json.dumps({**summary.as_dict(), "url": url}, indent=2), flush=True)
+        else:
+            print(url, flush=True)
         try:
             while True:
                 time.sleep(1)
@@ -101,7 +131,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             Path,
             typer.Argument(
                 help="An episode .mcap (its labels sidecar is picked up), a raw session folder "
-                "(session.json) or a shard folder (shard-*.tar).",
+                "(session.json), a shard folder (shard-*.tar), or any other .mcap.",
                 show_default=False,
             ),
         ],
@@ -136,6 +166,13 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
                 help="Tokenizer checkpoint: show each shard sample's decoded action tokens.",
             ),
         ] = None,
+        json_out: Annotated[
+            bool,
+            typer.Option(
+                "--json",
+                help="Print the account (rows, dropped, a foreign MCAP's channels) on stdout.",
+            ),
+        ] = False,
         web_port: Annotated[int, typer.Option(help="Port of the web viewer (--web).")] = 9090,
         grpc_port: Annotated[
             int, typer.Option(help="Port of the gRPC data server (--web).")
@@ -158,7 +195,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
                         path, save, labels=labels, decode_tokens=decode_tokens, session=session
                     )
                 )
-            serve(source, decode_tokens, web_port, grpc_port)
+            serve(source, decode_tokens, web_port, grpc_port, json_out=json_out)
             return
         if save is None and has_display():
             exe = _rerun_executable()
@@ -166,14 +203,14 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             rec.spawn(executable_path=exe, default_blueprint=source.blueprint)
             summary = log_source(rec, source, decode_tokens)
             rec.flush()
-            _report(summary)
+            _report(summary, json_out)
             return
         out = save if save is not None else default_rrd_path(path)
         with console.status(f"logging {path} ..."):
             summary = save_rrd(
                 path, out, labels=labels, decode_tokens=decode_tokens, session=session
             )
-        _report(summary)
+        _report(summary, json_out)
         if save is None:
             console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")
 
