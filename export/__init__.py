@@ -2,6 +2,7 @@
 
 - :mod:`export.cli`: ``umi export lerobot`` (and ``umi export umi-zarr``).
 - :mod:`export.lerobot`: the LeRobot v3.0 writer (``schemas/export_lerobot_v3.md``).
+- :mod:`export.umi_zarr`: UMI's zarr replay buffer, ``dataset.zarr.zip`` (``schemas/export_umi_zarr.md``).
 - :mod:`export.frames`: per-frame episode data every exporter shares: both arms' TCP pose
   (position, sign-continuous x y z w quaternion) and gripper width, validity, exposure times, the
   task text per frame from the labels, the raw H.264 packets.

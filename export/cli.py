@@ -13,6 +13,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from export.umi_zarr import umi_zarr_command
 from schemas.cli import EXIT_OK, console, out, progress_bar, user_errors
 
 app = typer.Typer(
@@ -135,6 +136,5 @@ def lerobot_command(
     out.print(table)
 
 
-# umi-zarr: registered from export.umi_zarr
-# (the UMI replay-buffer command, `umi_zarr_command`, is added here as `umi export umi-zarr`:
-#  app.command("umi-zarr")(umi_zarr_command) once export/umi_zarr.py lands)
+# zarr and imagecodecs are imported only when the command runs (the `export` extra).
+app.command("umi-zarr")(umi_zarr_command)
