@@ -14,8 +14,9 @@ passthrough, each episode labelled with one clip. Per repeat, interleaved on the
 ``ratio`` = export frames/s / floor frames/s (the median over repeats of the per-repeat ratios),
 with medians and min/max of each side. Passthrough (``lerobot_h264``) still decodes every frame
 once, for LeRobot's image statistics, so it should sit near 1.0; encoding (``lerobot_av1``) also
-pays the encoder. Another export adds itself with :func:`register` (name -> function writing the
-dataset and returning the frames written and what it did).
+pays the encoder, and ``umi_zarr`` decodes every frame of both cameras, resizes it and pays UMI's
+JPEG XL encoder (``--threads`` worker threads). Another export adds itself with :func:`register`
+(name -> function writing the dataset and returning the frames written and what it did).
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ import av  # noqa: E402
 
 from export.frames import iter_video_packets  # noqa: E402
 from export.lerobot import LeRobotOptions, export_lerobot  # noqa: E402
+from export.umi_zarr import export_umi_zarr  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
-from schemas.labels import save_labels  # noqa: E402
+from schemas.labels import LabelsDocument, save_labels  # noqa: E402
 from schemas.versioning import LABELS  # noqa: E402
 
 # name -> fn(episodes_dir, labels_dir, out_dir, threads) -> (frames written, what it did)
@@ -69,8 +71,21 @@ def _lerobot(codec: str) -> ExportFn:
     return run
 
 
+def _umi_zarr(episodes: Path, labels: Path, out: Path, threads: int) -> tuple[int, dict[str, Any]]:
+    out.mkdir(parents=True, exist_ok=True)
+    s = export_umi_zarr([episodes], out / "dataset.zarr.zip", labels_dir=labels, jobs=threads)
+    did = {
+        "what": "umi export umi-zarr: episode read, every frame of both cameras decoded, cropped "
+        "and resized to 224x224 (INTER_AREA), JPEG XL level 99 (UMI's setting), zarr 2 zip",
+        "jobs": threads,
+        "demonstrations": len(s.episode_ends),
+    }
+    return s.frames, did
+
+
 register("lerobot_h264", _lerobot("h264"))
 register("lerobot_av1", _lerobot("av1"))
+register("umi_zarr", _umi_zarr)
 
 
 def floor(episodes: list[Path], threads: int) -> tuple[int, int]:
@@ -108,7 +123,7 @@ def write_labels(episodes: Path, labels: Path) -> None:
             "clips": [clip],
             "steps": [],
         }
-        save_labels(labels / f"{ep.episode_id}.labels.json", doc)
+        save_labels(labels / f"{ep.episode_id}.labels.json", LabelsDocument.from_json(doc))
 
 
 def _spread(values: list[float]) -> dict[str, float]:

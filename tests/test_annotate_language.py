@@ -343,7 +343,7 @@ def _labels_doc() -> dict[str, Any]:
 def test_augment_cli_llm_backend(
     server: Callable[..., _Server], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from schemas.labels import load_labels, save_labels
+    from schemas.labels import LabelsDocument, load_labels, save_labels
 
     def reply(body: dict[str, Any]) -> tuple[str, float]:
         asked = json.loads(body["messages"][1]["content"])
@@ -354,16 +354,16 @@ def test_augment_cli_llm_backend(
     srv = server(reply)
     sidecar = tmp_path / "labels" / "sess-0001_ep0001.labels.json"
     sidecar.parent.mkdir()
-    save_labels(sidecar, _labels_doc())
+    save_labels(sidecar, LabelsDocument.from_json(_labels_doc()))
     monkeypatch.setenv("UMI_LLM_BASE_URL", srv.url)
     monkeypatch.setenv("UMI_LLM_MODEL", "test-llm")
     res = RUNNER.invoke(app, ["augment", str(sidecar), "--backend", "llm"])
     assert res.exit_code == 0, res.output
     doc = load_labels(sidecar)
-    lift, wipe = doc["steps"]
-    assert lift["variants"]["rewrites"][:4] == GOOD_REWRITES
-    for st in doc["steps"]:
-        assert len(st["variants"]["rewrites"]) == 16 and len(st["variants"]["simplified"]) == 3
+    lift, wipe = doc.steps
+    assert list(lift.variants.rewrites[:4]) == GOOD_REWRITES
+    for st in doc.steps:
+        assert len(st.variants.rewrites) == 16 and len(st.variants.simplified) == 3
     assert "filled from the grammar" in res.output and "requests sent" in res.output
     sent = len(srv.requests)
     assert sent == 4  # each step asked twice: too few distinct variants, then malformed

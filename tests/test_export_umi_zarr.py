@@ -33,7 +33,7 @@ from export.umi_zarr import (  # noqa: E402
     valid_runs,
 )
 from schemas.episode_read import iter_camera_frames, read_episode  # noqa: E402
-from schemas.labels import save_labels  # noqa: E402
+from schemas.labels import LabelsDocument, save_labels  # noqa: E402
 
 # The keys UMI's own numcodecs wrapper (diffusion_policy/codecs/imagecodecs_numcodecs.py) accepts:
 # UMI rebuilds the compressor with JpegXl(**config), so .zarray must hold no other key.
@@ -207,7 +207,9 @@ def test_cli_labelled_clips_are_demonstrations(small_episodes, tmp_path):
     clips = [(2, 2 + 30), (n - 30, n)]  # two clips of 30 frames; the rest is unlabelled
     labels = tmp_path / "labels"
     labels.mkdir()
-    save_labels(labels / f"{ep.episode_id}.labels.json", labels_doc(ep, clips))
+    save_labels(
+        labels / f"{ep.episode_id}.labels.json", LabelsDocument.from_json(labels_doc(ep, clips))
+    )
     out = tmp_path / "clips.zarr.zip"
     r = RUNNER.invoke(
         runner_app(),

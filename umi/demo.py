@@ -40,10 +40,12 @@ def run_demo(
     )
     rrd, qc_html = out_dir / "demo.rrd", out_dir / "qc.html"
     lerobot_dir = out_dir / "lerobot"
+    zarr_path = out_dir / "dataset.zarr.zip"
     for owned in (session_dir, episodes_dir, labels_dir, shards_dir, tokenizer_dir, lerobot_dir):
         if owned.exists():
             # The demo owns these folders: a re-run replaces its own earlier output.
             shutil.rmtree(owned)
+    zarr_path.unlink(missing_ok=True)
     out_dir.mkdir(parents=True, exist_ok=True)
 
     console.print(
@@ -112,7 +114,10 @@ def run_demo(
     print_catalog_summary(episodes_dir, out)
     write_qc_html(episodes_dir, qc_html)
 
-    console.print(f"[bold]7/{STAGES} export[/]: the labelled episodes as a LeRobot v3.0 dataset")
+    console.print(
+        f"[bold]7/{STAGES} export[/]: the labelled episodes as a LeRobot v3.0 dataset, the first "
+        "as UMI's zarr replay buffer"
+    )
     from export.lerobot import LeRobotOptions, export_lerobot
 
     labelled = [
@@ -126,6 +131,13 @@ def run_demo(
         )
     passed = sum(v["passthrough"] for v in lerobot.video.values())
     encoded = sum(v["encoded"] for v in lerobot.video.values())
+    # UMI's JPEG XL setting costs ~50 ms an image here: the demo's replay buffer holds one episode.
+    from export.umi_zarr import export_umi_zarr
+
+    with progress_bar(console) as bar:
+        replay = export_umi_zarr(
+            labelled[:1], zarr_path, labels_dir=labels_dir, jobs=2, progress=bar
+        )
 
     console.print(f"[bold]8/{STAGES} view[/]: the first episode as a Rerun recording")
     from tokenizer import Tokenizer
@@ -177,6 +189,10 @@ def run_demo(
     out.print(
         f"  {lerobot_dir}/  LeRobot v3.0 dataset: {lerobot.episodes} episodes, {lerobot.frames} "
         f"frames, {lerobot.tasks} tasks; camera videos {passed} passed through, {encoded} encoded"
+    )
+    out.print(
+        f"  {zarr_path}  UMI replay buffer (zarr 2): {len(replay.episode_ends)} demonstration(s), "
+        f"{replay.frames} frames, of {labelled[0].stem}"
     )
     out.print(f"  {rrd}  first episode with its labels and raw tracker samples: rerun {rrd}")
     out.print(f"  {out_dir / 'demo_shards.rrd'}  shard samples with decoded tokens")
