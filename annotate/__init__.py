@@ -4,8 +4,11 @@ Labels are v1 sidecars (``schemas/labels_v1.md``); MCAPs are never rewritten. Mo
 ``signals`` (per-frame motion), ``motion`` (strokes, gripper actions), ``clips`` (stage 1),
 ``steps`` (stage 2 rules), ``propose`` (labels documents), ``backends`` / ``vlm`` (labellers),
 ``sidecar`` (paths, human edits, idempotent writes), ``pipeline`` (the stages over many episodes,
-with accounts), ``review`` (export / import), ``augment``, ``textsim`` (normalisation and
-similarity), ``dedup``, ``cli`` (``umi annotate``).
+with accounts), ``review`` (export / import), ``augment`` (grammar variants), ``paraphrase`` (LLM
+variants, checked and cached), ``chat`` (the OpenAI-compatible client of ``vlm`` and
+``paraphrase``), ``textsim`` (normalisation, the lexical and semantic matchers), ``frames`` (a
+sentence's actions, objects and hand), ``embed`` (the packaged sentence-embedding model),
+``dedup``, ``cli`` (``umi annotate``).
 
 For the demo: :func:`annotate.pipeline.label_folder` (tasks + steps + augment into a labels folder).
 """
