@@ -14,7 +14,7 @@ import typer
 from rich.table import Table
 
 from export.umi_zarr import umi_zarr_command
-from schemas.cli import EXIT_OK, console, out, progress_bar, user_errors
+from schemas.cli import EXIT_OK, LabelsDirOption, console, out, progress_bar, user_errors
 
 app = typer.Typer(
     help="Export episodes to other trainers' dataset formats (LeRobot v3.0, UMI zarr).",
@@ -52,12 +52,7 @@ def lerobot_command(
     out_dir: Annotated[
         Path, typer.Option("-o", "--out", help="Dataset folder to create (new or empty).")
     ],
-    labels_dir: Annotated[
-        Path | None,
-        typer.Option(
-            "--labels-dir", help="Folder of DIR/{episode_id}.labels.json (default: beside each)."
-        ),
-    ] = None,
+    labels_dir: LabelsDirOption = None,
     fps: Annotated[
         int, typer.Option(min=1, help="Frame rate the episodes were recorded at (info.json fps).")
     ] = 30,

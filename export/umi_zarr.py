@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
 from export.frames import find_labels, read_labels
 from schemas import mcap_format as M
 from schemas.atomic import atomic_path
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, progress_bar, user_errors
+from schemas.cli import EXIT_FAILED, EXIT_OK, LabelsDirOption, console, progress_bar, user_errors
 from schemas.episode_read import Episode, iter_camera_frames, read_episode
 from schemas.errors import MissingExtra, UserError
 from schemas.labels import LabelsDocument
@@ -531,13 +531,7 @@ def umi_zarr_command(
         Path,
         typer.Option("-o", "--out", help="The replay buffer to write: dataset.zarr.zip (new)."),
     ],
-    labels_dir: Annotated[
-        Path | None,
-        typer.Option(
-            "--labels-dir",
-            help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
-        ),
-    ] = None,
+    labels_dir: LabelsDirOption = None,
     min_frames: Annotated[
         int, typer.Option(help="Shortest replay-buffer episode (UMI's min_episode_length).")
     ] = MIN_FRAMES,

@@ -8,6 +8,7 @@
 - ``fail(message)``: print ``error: message`` on stderr and exit 2.
 - ``@user_errors`` on a command: a :class:`schemas.errors.UserError` (or an ``OSError``: a path that
   cannot be read or written) becomes ``fail(str(exc))``; any other exception becomes exit 70.
+- ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read.
 - ``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``
   (``total`` 0: not known yet).
 """
@@ -19,7 +20,8 @@ import sys
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import NoReturn, ParamSpec, TypeVar
+from pathlib import Path
+from typing import Annotated, NoReturn, ParamSpec, TypeVar
 
 import typer
 from rich.console import Console
@@ -45,6 +47,17 @@ __all__ = [
     "fail",
     "user_errors",
     "progress_bar",
+    "LabelsDirOption",
+]
+
+# Options every stage that reads labels spells alike (README, "One grammar across the stages").
+LabelsDirOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--labels-dir",
+        metavar="DIR",
+        help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
+    ),
 ]
 
 EXIT_OK = 0

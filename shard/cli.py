@@ -23,7 +23,16 @@ from rich.markup import escape
 from rich.table import Table
 
 from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, progress_bar, user_errors
+from schemas.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    LabelsDirOption,
+    console,
+    fail,
+    out,
+    progress_bar,
+    user_errors,
+)
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
 
@@ -114,13 +123,7 @@ def make_shard_command(
             Path,
             typer.Option("-o", "--out", help="Shards folder (train shards; val/ for validation)."),
         ],
-        labels_dir: Annotated[
-            Path | None,
-            typer.Option(
-                "--labels-dir",
-                help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
-            ),
-        ] = None,
+        labels_dir: LabelsDirOption = None,
         labels_old: Annotated[
             Path | None, typer.Option("--labels", hidden=True, help="Old name of --labels-dir.")
         ] = None,
