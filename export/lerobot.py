@@ -20,8 +20,8 @@ from typing import Any
 
 import av
 import numpy as np
-import pyarrow as pa  # type: ignore[import-untyped]
-import pyarrow.parquet as pq  # type: ignore[import-untyped]
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from export.frames import (
     EpisodeFrames,

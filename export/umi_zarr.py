@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 import typer
 from mcap.exceptions import McapError
-from scipy.spatial.transform import Rotation  # type: ignore[import-untyped]
+from scipy.spatial.transform import Rotation
 
 from export.frames import find_labels, read_labels
 from schemas import mcap_format as M
@@ -93,7 +93,7 @@ class ExportError(UserError, ValueError):
 
 def _zarr() -> Any:
     try:
-        import zarr  # type: ignore[import-untyped]
+        import zarr
     except ImportError:
         raise MissingExtra("umi export umi-zarr", EXTRA, "zarr (2.x)") from None
     if int(zarr.__version__.split(".")[0]) != 2:
@@ -125,7 +125,7 @@ def _jpegxl_compressor() -> Any:
     base: Any = getattr(codecs, "Jpegxl", None) or getattr(codecs, "JpegXl")  # noqa: B009
     keys = tuple(k for k in JPEGXL_CONFIG if k != "id")
 
-    class UmiJpegXl(base):  # type: ignore[misc]
+    class UmiJpegXl(base):
         def get_config(self) -> dict[str, Any]:
             return {"id": self.codec_id, **{k: getattr(self, k) for k in keys}}
 
