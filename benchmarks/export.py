@@ -17,6 +17,10 @@ once, for LeRobot's image statistics, so it should sit near 1.0; encoding (``ler
 pays the encoder, and ``umi_zarr`` decodes every frame of both cameras, resizes it and pays UMI's
 JPEG XL encoder (``--threads`` worker threads). Another export adds itself with :func:`register`
 (name -> function writing the dataset and returning the frames written and what it did).
+
+``lerobot_h264_passthrough_only`` repeats ``lerobot_h264`` and the floor on the episodes whose
+streams can all be copied (a frame dropped mid-episode leaves a decode-only message that LeRobot's
+gap-free frame grid cannot hold, so such a stream is re-encoded): passthrough's own cost.
 """
 
 from __future__ import annotations
@@ -126,6 +130,23 @@ def write_labels(episodes: Path, labels: Path) -> None:
         save_labels(labels / f"{ep.episode_id}.labels.json", LabelsDocument.from_json(doc))
 
 
+def passthrough_clean(episodes: list[Path]) -> list[Path]:
+    """The episodes whose every camera stream LeRobot's layout lets us copy as it is: no
+    decode-only message between two episode frames (a frame dropped mid-episode forces a re-encode,
+    ``schemas/export_lerobot_v3.md``)."""
+    clean = []
+    for path in episodes:
+        ep = read_episode(path)
+        ok = True
+        for side in ep.cameras:
+            frames = [p.frame for p in iter_video_packets(path, side, ep.t_ns)]
+            lead = next((i for i, f in enumerate(frames) if f is not None), len(frames))
+            ok &= all(f is not None for f in frames[lead:])
+        if ok:
+            clean.append(path)
+    return clean
+
+
 def _spread(values: list[float]) -> dict[str, float]:
     return {"median": statistics.median(values), "min": min(values), "max": max(values)}
 
@@ -152,6 +173,11 @@ def main() -> None:
         ingest_many([session], work / "episodes", IngestOptions())
         write_labels(work / "episodes", work / "labels")
         episodes = sorted((work / "episodes").glob("*.mcap"))
+        # The same export on the episodes it can pass through whole, against the floor on those.
+        clean_dir = work / "episodes_passthrough"
+        clean_dir.mkdir()
+        clean = [shutil.copy2(p, clean_dir / p.name) for p in passthrough_clean(episodes)]
+        clean_runs: dict[str, list[float]] = {"floor_fps": [], "fps": [], "ratio": []}
         names = args.only or list(EXPORTS)
         floor_fps: list[float] = []
         runs: dict[str, dict[str, list[float]]] = {n: {"fps": [], "ratio": []} for n in names}
@@ -170,6 +196,18 @@ def main() -> None:
                 runs[name]["fps"].append(fps)
                 runs[name]["ratio"].append(fps / f_fps)
                 shutil.rmtree(out, ignore_errors=True)
+            if clean:
+                t = time.perf_counter()
+                n_clean, _ = floor([Path(p) for p in clean], args.threads)
+                c_fps = n_clean / (time.perf_counter() - t)
+                out = work / f"out_clean_{r}"
+                t = time.perf_counter()
+                n, _ = EXPORTS["lerobot_h264"](clean_dir, work / "labels", out, args.threads)
+                fps = n / (time.perf_counter() - t)
+                clean_runs["floor_fps"].append(c_fps)
+                clean_runs["fps"].append(fps)
+                clean_runs["ratio"].append(fps / c_fps)
+                shutil.rmtree(out, ignore_errors=True)
         result = {
             "episodes": len(episodes),
             "frames": frames,
@@ -181,6 +219,14 @@ def main() -> None:
                 "once, frames left in YUV; nothing else",
                 "video_messages_decoded": decoded,
                 "frames_per_s": _spread(floor_fps),
+            },
+            "lerobot_h264_passthrough_only": {
+                "what": "lerobot_h264 and the floor on the episodes whose camera streams are all "
+                "copied (no decode-only message between episode frames)",
+                "episodes": len(clean),
+                "floor_frames_per_s": _spread(clean_runs["floor_fps"]) if clean else None,
+                "frames_per_s": _spread(clean_runs["fps"]) if clean else None,
+                "ratio": _spread(clean_runs["ratio"]) if clean else None,
             },
             "exports": {
                 name: {
