@@ -4,7 +4,8 @@ Training, as RDT2's loader does it (``schemas/external_v1.md`` section 4), for o
 sets mixed by weight::
 
     shard set A: resampled shards (this node's, this worker's) -> raw samples ┐
-                 (members are views of the memory-mapped shard: MappedTarSamples)
+                 (local shards: members are views of the memory-mapped file;
+                  any other URL: read as a stream; MappedTarSamples)
     shard set B: ...                                                        ├ wds.RandomMix(weights)
                                                                             ┘
     -> shuffle (8192 raw samples) -> refuse pickle members -> explicit decoders
@@ -50,6 +51,18 @@ A DataLoader a trainer can lift::
 
 ``batch_size=None`` in the DataLoader because the pipeline batches itself (``wds`` convention).
 
+Shards may be local paths or any URL webdataset 1.x opens (``webdataset.gopen``): ``pipe:CMD``
+(CMD's stdout), ``http://`` / ``https://`` (read with ``curl``), ``gs://``, ``hf://``, ``ais://`` ...;
+URLs of any other scheme (``s3://``, ``gcs://``, ``memory://``) are opened with fsspec, whose
+``s3://`` needs ``s3fs`` (the extra ``umi-pipeline[remote]``). Only a local file (a path or
+``file:``) is memory-mapped; a remote shard is streamed once per visit and its members are bytes.
+A remote set's ``instructions.json`` is read beside its first shard (or its parent folder, as for
+``val/``), or from the folder or URL given in ``instructions=``; a ``pipe:`` set needs that.
+
+Each reader keeps the member index (and map) of its ``INDEX_CACHE_SHARDS`` most recently used local
+shards (an LRU); an evicted shard's map is closed, or, while samples in the shuffle buffer still hold
+views of it, unmapped when the last of them is dropped.
+
 Evaluation: :class:`ShardMapDataset` indexes every sample of a shard folder (member offsets only, no
 image kept in memory) and decodes ``dataset[i]`` the same way, in file order.
 """
@@ -61,24 +74,32 @@ import io
 import json
 import mmap
 import random
+import shutil
 import tarfile
+from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
+from urllib.parse import urlparse
+from urllib.request import url2pathname
 
 import cv2
 import numpy as np
 import torch
 import webdataset as wds
 from torch.utils.data import Dataset, IterableDataset
+from webdataset.gopen import gopen, gopen_schemes
 
 from schemas import shard_format as S
-from schemas.errors import UserError
+from schemas.errors import MissingExtra, UserError
 
 __all__ = [
     "UnsafeSampleError",
+    "ShardReadError",
+    "local_path",
+    "check_url",
     "shard_urls",
     "load_instructions",
     "SampleDecoder",
@@ -92,17 +113,101 @@ __all__ = [
 ]
 
 SHUFFLE_BUFFER = 8192
+INDEX_CACHE_SHARDS = 16  # local shards whose index and map a reader keeps (MappedTarSamples)
 
 
 class UnsafeSampleError(UserError, ValueError):
     """A sample carries a pickle-based member; the message names the shard, the key and member."""
 
 
+class ShardReadError(UserError, OSError):
+    """A shard (or a set's instructions) that cannot be opened or read; the message names its URL."""
+
+
+class ShardNotFound(ShardReadError, FileNotFoundError):
+    """A local shard file that does not exist."""
+
+
+def local_path(url: str | PathLike) -> str | None:
+    """The file a local shard URL names (a path, or ``file:``), or None for any other URL."""
+    url = str(url)
+    scheme = urlparse(url).scheme
+    if scheme == "" or (len(scheme) == 1 and url[1:2] == ":"):  # a path (a drive letter too)
+        return url
+    if scheme == "file":
+        return url2pathname(urlparse(url).path)
+    return None
+
+
+def _fsspec_class(url: str) -> type:
+    """fsspec's filesystem for a URL of a scheme webdataset does not open itself."""
+    scheme = urlparse(url).scheme
+    try:
+        import fsspec
+    except ImportError:
+        raise MissingExtra(f"reading {scheme}:// shards ({url})", "remote", "fsspec") from None
+    try:
+        return fsspec.get_filesystem_class(scheme)
+    except ImportError:
+        from fsspec.registry import known_implementations
+
+        missing = known_implementations.get(scheme, {}).get("class", scheme).split(".")[0]
+        raise MissingExtra(f"reading {scheme}:// shards ({url})", "remote", missing) from None
+    except ValueError:
+        known = sorted(k for k in gopen_schemes if not k.startswith("__"))
+        raise ShardReadError(
+            f"{url}: no reader for the scheme '{scheme}:' (a local path or file:, what webdataset "
+            f"opens: {', '.join(k + ':' for k in known)}, or an fsspec protocol)"
+        ) from None
+
+
+def check_url(url: str) -> None:
+    """Raise a :class:`UserError` naming ``url`` unless some reader opens its scheme."""
+    if local_path(url) is None and urlparse(url).scheme not in gopen_schemes:
+        _fsspec_class(url)
+
+
+def _open_remote(url: str) -> IO[bytes]:
+    """A stream of a non-local URL: webdataset's ``gopen`` for the schemes it knows, else fsspec."""
+    scheme = urlparse(url).scheme
+    try:
+        if scheme in gopen_schemes:
+            if scheme in ("http", "https", "sftp", "ftps", "scp") and shutil.which("curl") is None:
+                raise ShardReadError(
+                    f"{url}: webdataset reads {scheme}: URLs with curl, not on PATH"
+                )
+            return gopen(url, "rb")
+        _fsspec_class(url)
+        import fsspec
+
+        return fsspec.open(url, "rb").open()
+    except UserError:
+        raise
+    except Exception as exn:
+        raise ShardReadError(f"{url}: cannot open: {exn}") from exn
+
+
+def _read_remote(url: str) -> bytes:
+    stream = _open_remote(url)
+    try:
+        data = stream.read()
+        stream.close()
+    except Exception as exn:
+        raise ShardReadError(f"{url}: cannot read: {exn}") from exn
+    return data
+
+
 def shard_urls(source: str | PathLike | Sequence[str | PathLike]) -> list[str]:
-    """Shard paths of a set: a folder (its ``shard-*.tar``, sorted), a shard file or a list."""
+    """Shard URLs of a set: a folder (its ``shard-*.tar``, sorted), a shard file, a URL or a list.
+
+    A URL string (or a path that does not exist, with braces) is expanded as webdataset expands
+    one: ``::`` separates URLs, braces expand (``http://host/shard-{000000..000009}.tar``).
+    """
     if not isinstance(source, str | PathLike):
         return [str(u) for u in source]
-    p = Path(source)
+    if local_path(source) is None or ("{" in str(source) and not Path(source).exists()):
+        return list(wds.shardlists.expand_urls(str(source)))
+    p = Path(local_path(source) or source)
     if p.is_dir():
         urls = sorted(str(u) for u in p.glob(S.SHARD_GLOB))
         if not urls:
@@ -114,15 +219,35 @@ def shard_urls(source: str | PathLike | Sequence[str | PathLike]) -> list[str]:
 def load_instructions(folder: str | PathLike) -> tuple[dict[str, str], dict[str, list[str]]]:
     """(``instructions.json``, ``instructions_augmented.json``) of a shard folder ({} if absent).
 
-    A validation folder (``SHARDS/val``) shares its parent's files.
+    A validation folder (``SHARDS/val``) shares its parent's files. ``folder`` may be a URL (not
+    ``pipe:``): its files are read with the shards' reader.
     """
-    p = Path(folder)
+    if local_path(folder) is None:
+        return _remote_instructions(str(folder))
+    p = Path(local_path(folder) or folder)
     for base in (p, p.parent):
         if (base / S.INSTRUCTIONS_FILE).is_file():
             plain = json.loads((base / S.INSTRUCTIONS_FILE).read_text(encoding="utf-8"))
             aug_path = base / S.INSTRUCTIONS_AUGMENTED_FILE
             aug = json.loads(aug_path.read_text(encoding="utf-8")) if aug_path.is_file() else {}
             return plain, aug
+    return {}, {}
+
+
+def _remote_instructions(folder: str) -> tuple[dict[str, str], dict[str, list[str]]]:
+    if folder.startswith("pipe:"):
+        raise ShardReadError(f"{folder}: a pipe: URL is no folder to read instructions.json from")
+    base = folder.rstrip("/")
+    for url in (base, base.rsplit("/", 1)[0]):
+        try:
+            plain = json.loads(_read_remote(f"{url}/{S.INSTRUCTIONS_FILE}"))
+        except ShardReadError:
+            continue
+        try:
+            aug = json.loads(_read_remote(f"{url}/{S.INSTRUCTIONS_AUGMENTED_FILE}"))
+        except ShardReadError:
+            aug = {}
+        return plain, aug
     return {}, {}
 
 
@@ -255,24 +380,35 @@ class ResampledShardShare(IterableDataset):
 
 
 class MappedTarSamples:
-    """Pipeline stage: ``{"url": shard}`` items -> raw samples, members as memoryviews of the mapped
-    shard file (webdataset's key rule: the name up to its first dot).
+    """Pipeline stage: ``{"url": shard}`` items -> raw samples (webdataset's key rule: the name up
+    to its first dot). A local shard's members are memoryviews of the mapped file; any other URL is
+    streamed (:func:`_open_remote`) and its members are bytes.
 
     What ``wds.tarfile_to_samples`` does, without copying each member into a new bytes object: the
     8192-sample shuffle buffer then holds views into the page cache instead of ~650 MB of private
     copies, whose allocation and churn cost a fifth of the loader's speed. The member index of a
-    shard is read once per process.
+    local shard is read once per process while it stays among the ``cache_size`` most recently used
+    (an LRU); an evicted shard's map is closed, or, while views of it are still held, unmapped when
+    the last of them is dropped.
     """
 
-    def __init__(self):
-        self._index: dict[str, tuple[memoryview, list]] = {}
+    def __init__(self, cache_size: int = INDEX_CACHE_SHARDS):
+        if cache_size < 1:
+            raise ValueError(f"cache_size {cache_size}: at least 1")
+        self.cache_size = cache_size
+        self._index: OrderedDict[str, tuple[mmap.mmap, memoryview, list]] = OrderedDict()
 
-    def _shard(self, url: str) -> tuple[memoryview, list]:
-        if url not in self._index:
-            with open(url, "rb") as f:
-                view = memoryview(mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ))
+    def _shard(self, url: str, path: str) -> tuple[memoryview, list]:
+        if url in self._index:
+            self._index.move_to_end(url)
+        else:
+            try:
+                with open(path, "rb") as f:
+                    mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            except FileNotFoundError as exn:
+                raise ShardNotFound(f"{url}: no such shard") from exn
             samples: list[tuple[str, list[tuple[str, int, int]]]] = []
-            with tarfile.open(url, mode="r:") as tar:
+            with tarfile.open(path, mode="r:") as tar:
                 for info in tar:
                     if not info.isfile():
                         continue
@@ -280,13 +416,64 @@ class MappedTarSamples:
                     if not samples or samples[-1][0] != key:
                         samples.append((key, []))
                     samples[-1][1].append((ext, info.offset_data, info.size))
-            self._index[url] = (view, samples)
-        return self._index[url]
+            self._index[url] = (mapped, memoryview(mapped), samples)
+            while len(self._index) > self.cache_size:
+                self._evict(*self._index.popitem(last=False)[1][:2])
+        _, view, samples = self._index[url]
+        return view, samples
+
+    @staticmethod
+    def _evict(mapped: mmap.mmap, view: memoryview) -> None:
+        view.release()
+        try:
+            mapped.close()
+        except BufferError:  # samples still hold views: unmapped when the last one is dropped
+            pass
+
+    def close(self) -> None:
+        """Drop every cached index, closing the maps no sample holds a view of."""
+        while self._index:
+            self._evict(*self._index.popitem(last=False)[1][:2])
+
+    def _streamed(self, url: str) -> Iterator[dict]:
+        stream = _open_remote(url)
+        done = False
+        try:
+            sample: dict | None = None
+            with tarfile.open(fileobj=stream, mode="r|") as tar:
+                for info in tar:
+                    if not info.isfile():
+                        continue
+                    key, _, ext = info.name.partition(".")
+                    member = tar.extractfile(info)
+                    data = member.read() if member is not None else b""
+                    if sample is None or sample["__key__"] != key:
+                        if sample is not None:
+                            yield sample
+                        sample = {"__key__": key, "__url__": url}
+                    sample[ext] = data
+            if sample is not None:
+                yield sample
+            done = True
+        except UserError:
+            raise
+        except Exception as exn:
+            raise ShardReadError(f"{url}: cannot read the shard: {exn}") from exn
+        finally:
+            try:
+                stream.close()  # a pipe's close checks its command's exit status
+            except Exception as exn:
+                if done:
+                    raise ShardReadError(f"{url}: cannot read the shard: {exn}") from exn
 
     def __call__(self, src):
         for item in src:
             url = item["url"]
-            view, samples = self._shard(url)
+            path = local_path(url)
+            if path is None:
+                yield from self._streamed(url)
+                continue
+            view, samples = self._shard(url, path)
             for key, members in samples:
                 sample = {"__key__": key, "__url__": url}
                 for ext, offset, size in members:
@@ -294,7 +481,7 @@ class MappedTarSamples:
                 yield sample
 
     def __getstate__(self):  # DataLoader workers map the shards themselves
-        return {"_index": {}}
+        return {"cache_size": self.cache_size, "_index": OrderedDict()}
 
 
 class _Tagged(IterableDataset):
@@ -345,31 +532,62 @@ def make_train_dataset(
     augment_instructions: bool = False,
     seed: int | None = None,
     decode_threads: int = 2,
+    instructions: Sequence[str | PathLike | None] | None = None,
+    index_cache_shards: int = INDEX_CACHE_SHARDS,
 ) -> IterableDataset:
     """The training pipeline (module docstring) over one or several shard sets.
 
-    ``sources``: shard folders (or lists of shard paths); ``weights``: mixing weights, equal when
-    None. ``batch_size=None`` yields single samples. ``resampled=False`` reads each (node, worker)
-    share of every set once, in order (for checks), then stops when a set runs out.
-    ``decode_threads``: samples decoded at once per reader (:class:`ThreadedDecode`).
+    ``sources``: shard folders, shard URLs (local paths or any URL webdataset opens, braces
+    expanded) or lists of them; ``weights``: mixing weights, equal when None. ``batch_size=None``
+    yields single samples. ``resampled=False`` reads each (node, worker) share of every set once,
+    in order (for checks), then stops when a set runs out. ``decode_threads``: samples decoded at
+    once per reader (:class:`ThreadedDecode`). ``instructions``: per set, the folder (or URL) of its
+    ``instructions.json``, None for the default (the set's folder, else beside its first shard).
+    ``index_cache_shards``: local shards whose index and map each reader keeps (an LRU).
+
+    A URL whose scheme nothing reads, or an ``s3://`` one without s3fs, raises here (a
+    :class:`UserError` naming it); a shard that cannot be read raises :class:`ShardReadError`.
     """
     if isinstance(sources, (str, PathLike)):
         sources = [sources]
     sources = list(sources)
     if weights is not None and len(weights) != len(sources):
         raise ValueError(f"{len(weights)} weights for {len(sources)} shard sets")
+    if instructions is not None and len(instructions) != len(sources):
+        raise ValueError(f"{len(instructions)} instruction folders for {len(sources)} shard sets")
     sets, texts = [], []
     for i, src in enumerate(sources):
         urls = shard_urls(src)
-        folder = Path(src) if isinstance(src, str | PathLike) and Path(src).is_dir() else None
-        texts.append(load_instructions(folder or Path(urls[0]).parent))
+        for scheme_url in {urlparse(u).scheme: u for u in urls}.values():
+            check_url(scheme_url)
+        given = instructions[i] if instructions is not None else None
+        if given is not None:
+            texts.append(load_instructions(given))
+        elif all(local_path(u) is not None for u in urls):
+            local = local_path(src) if isinstance(src, str | PathLike) else None
+            folder = Path(local) if local is not None and Path(local).is_dir() else None
+            texts.append(load_instructions(folder or Path(local_path(urls[0]) or urls[0]).parent))
+        else:
+            first = urls[0]
+            if first.startswith("pipe:"):
+                raise UserError(
+                    f"{first}: a pipe: shard set has no folder to read {S.INSTRUCTIONS_FILE} from; "
+                    "pass its folder (or URL) with instructions=[...]"
+                )
+            found = load_instructions(first.rsplit("/", 1)[0])
+            if not found[0]:
+                raise ShardReadError(
+                    f"{first}: no {S.INSTRUCTIONS_FILE} beside it or in its parent folder; "
+                    "pass its folder (or URL) with instructions=[...]"
+                )
+            texts.append(found)
         if resampled:
             shards = ResampledShardShare(urls, seed=seed, set_index=i)
         else:
             shards = wds.DataPipeline(
                 wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker
             )
-        raw = wds.DataPipeline(shards, MappedTarSamples())
+        raw = wds.DataPipeline(shards, MappedTarSamples(index_cache_shards))
         sets.append(_Tagged(raw, i))
     stream = sets[0] if len(sets) == 1 else _Mix(sets, weights, seed)
     stages: list[Any] = [stream]
