@@ -3,14 +3,23 @@
     python benchmarks/ingest.py --json out.json [--minutes 1] [--resolution 1440x1080] [--repeat 3]
 
 On one simulated two-camera session, measured in the same run (these machines are noisy):
-- ``decode_floor_ratio``: ingest wall time / wall time of only decoding the same videos once
-  (the fastest of ``--repeat`` alternating runs of each);
+- ``decode_floor_ratio``: ingest wall time / wall time of only decoding the same videos once,
+  with ingest's parallelism and decoder settings: each camera in its own thread, both at once
+  (ingest's one thread per camera pass), FFmpeg frame+slice threading ``AUTO`` (the fastest of
+  ``--repeat`` alternating runs of each; ``decode_floor_ratio_runs``: the ratio of each ingest
+  run to the floors timed either side of it, with its spread);
+- ``decode_floor_ratio_sequential``: the same against decoding the cameras one after the other
+  (the floor this benchmark used before: it flatters ingest); ``parallel_speedup``: sequential
+  floor / concurrent floor, the part of that flattery that is only decoding in more threads;
+- ``floor_threads`` / ``measured_threads``: what each side ran (camera threads, codec threading,
+  and the most OS threads seen at once, FFmpeg's workers included); ``codec``, ``resolution``;
 - ``realtime_factor``: recorded seconds / ingest wall seconds;
 - ``pos_rmse_mm`` / ``rot_err_deg``: TCP pose error at the episode frames against ground truth,
   for ``interp`` (linear + SLERP between trusted samples), ``kf_forward`` (a forward-only filterpy
   Kalman filter) and ``ours`` (what ingest wrote into the episode MCAPs), all queried at the same
   frame times and passed through the same world frame and extrinsics;
-- ``offset_err_ms``: the estimated camera-to-tracker offset minus the true one (right camera).
+- ``offset_err_ms``: the estimated camera-to-tracker offset minus the true one (right camera);
+  ``offset_err_ms_by_camera`` every camera's, ``max_abs_offset_err_ms`` the worst of them.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import shutil
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import av
@@ -31,6 +41,7 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.fairness import PeakThreads, peak_of, spread  # noqa: E402
 from schemas.poses import T_from_pos_quat_xyzw  # noqa: E402
 from schemas.session import load_session  # noqa: E402
 from umi_ingest.fusion.baselines import interpolate_poses, kf_forward  # noqa: E402
@@ -41,18 +52,35 @@ from umi_ingest.run import ingest_many  # noqa: E402
 from umi_ingest.session import IngestOptions  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 
+CODEC_THREAD_TYPE = "AUTO"  # as umi_ingest.camera.video.H264Passthrough sets it
 
-def decode_only(session: Path) -> float:
-    """Seconds to decode every camera's video once, the way ingest's decoder is set up."""
+
+def _decode_camera(video: Path) -> dict:
+    with av.open(str(video)) as c:
+        stream = c.streams.video[0]
+        stream.thread_type = CODEC_THREAD_TYPE
+        n = 0
+        for _ in c.decode(stream):
+            n += 1
+        cc = stream.codec_context
+        return {"codec": cc.name, "frames": n, "codec_thread_count": cc.thread_count}
+
+
+def decode_only(session: Path, concurrent: bool = True) -> tuple[float, int | None, list[dict]]:
+    """(seconds, peak OS threads, per camera info) to decode every camera's video once, the way
+    ingest's decoder is set up: with ``concurrent`` each camera in its own thread, all at once
+    (as ``umi_ingest.session.ingest_session`` runs its camera passes), else one after another."""
     doc = load_session(session)
-    t0 = time.perf_counter()
-    for cam in doc["cameras"]:
-        with av.open(str(session / cam["video_file"])) as c:
-            stream = c.streams.video[0]
-            stream.thread_type = "AUTO"
-            for _ in c.decode(stream):
-                pass
-    return time.perf_counter() - t0
+    videos = [session / cam["video_file"] for cam in doc["cameras"]]
+    with PeakThreads() as peak:
+        t0 = time.perf_counter()
+        if concurrent:
+            with ThreadPoolExecutor(len(videos)) as pool:
+                info = list(pool.map(_decode_camera, videos))
+        else:
+            info = [_decode_camera(v) for v in videos]
+        seconds = time.perf_counter() - t0
+    return seconds, peak.peak, info
 
 
 def episode_poses(out: Path, side: str) -> tuple[np.ndarray, np.ndarray]:
@@ -93,19 +121,36 @@ def main() -> None:
         simulate(session, SimConfig(seed=args.seed, minutes=args.minutes, resolution=(w, h)))
     truth = json.loads((session / "ground_truth" / "truth.json").read_text())
 
-    # Decode and ingest alternate, each timed --repeat times (the floor once more, so that it
-    # is measured on both sides of every ingest); each side keeps its fastest run, as timeit
+    # Decode and ingest alternate, each timed --repeat times (the floors once more, so that they
+    # are measured on both sides of every ingest); each side keeps its fastest run, as timeit
     # does: a slower run measures the machine's other tenants, not the code.
     out = work / "episodes"
-    decode_s = [decode_only(session)]
-    ingest_s = []
+    conc_s, seq_s, ingest_s, floor_peaks, seq_peaks, ingest_peaks = [], [], [], [], [], []
+
+    def floors() -> list[dict]:
+        s_, p_, info_ = decode_only(session, concurrent=True)
+        conc_s.append(s_)
+        floor_peaks.append(p_)
+        s_, p_, _ = decode_only(session, concurrent=False)
+        seq_s.append(s_)
+        seq_peaks.append(p_)
+        return info_
+
+    cam_info = floors()
     for _ in range(args.repeat):
         shutil.rmtree(out, ignore_errors=True)
-        t0 = time.perf_counter()
-        (outcome,) = ingest_many([session], out, IngestOptions())
-        ingest_s.append(time.perf_counter() - t0)
-        decode_s.append(decode_only(session))
-    t_ingest, floor = min(ingest_s), min(decode_s)
+        with PeakThreads() as peak:
+            t0 = time.perf_counter()
+            (outcome,) = ingest_many([session], out, IngestOptions())
+            ingest_s.append(time.perf_counter() - t0)
+        ingest_peaks.append(peak.peak)
+        floors()
+    t_ingest, floor, floor_seq = min(ingest_s), min(conc_s), min(seq_s)
+    # Each ingest run against the floors timed just before and after it (the faster of the two).
+    ratio_runs = [t / min(conc_s[i], conc_s[i + 1]) for i, t in enumerate(ingest_s)]
+    ratio_seq_runs = [t / min(seq_s[i], seq_s[i + 1]) for i, t in enumerate(ingest_s)]
+    speedup_runs = [a / b for a, b in zip(seq_s, conc_s, strict=True)]
+    n_cams = len(cam_info)
 
     inputs = read_inputs(session)
     t_ref, T_ref, ok_ref, _ = clean_samples(inputs.logs["static_reference"])
@@ -136,6 +181,9 @@ def main() -> None:
         result["rot_err_deg"][name] = float(np.rad2deg(rot))
 
     est = outcome.clock["right_camera"]["offset_ms"]
+    offsets = {
+        cam: c["offset_ms"] - truth["clock"][cam]["offset_ms"] for cam, c in outcome.clock.items()
+    }
     recorded_s = args.minutes * 60
     result.update(
         {
@@ -144,14 +192,45 @@ def main() -> None:
             "episodes": len(outcome.episodes),
             "frames_in": outcome.frames_in,
             "frames_written": outcome.frames_written,
+            "codec": sorted({c["codec"] for c in cam_info}),
+            "cameras": n_cams,
             "ingest_s": t_ingest,
             "decode_only_s": floor,
+            "decode_only_sequential_s": floor_seq,
             "ingest_runs_s": ingest_s,
-            "decode_runs_s": decode_s,
+            "decode_runs_s": conc_s,
+            "decode_sequential_runs_s": seq_s,
             "decode_floor_ratio": t_ingest / floor,
+            "decode_floor_ratio_runs": ratio_runs,
+            "decode_floor_ratio_spread": spread(ratio_runs),
+            "decode_floor_ratio_sequential": t_ingest / floor_seq,
+            "decode_floor_ratio_sequential_spread": spread(ratio_seq_runs),
+            "parallel_speedup": floor_seq / floor,
+            "parallel_speedup_spread": spread(speedup_runs),
+            "floor_threads": {
+                "camera_threads": n_cams,
+                "codec_thread_type": CODEC_THREAD_TYPE,
+                "codec_thread_count": [c["codec_thread_count"] for c in cam_info],
+                "peak_os_threads": peak_of(floor_peaks),
+                "decode": "PyAV container decode, frames not converted",
+            },
+            "sequential_floor_threads": {
+                "camera_threads": 1,
+                "codec_thread_type": CODEC_THREAD_TYPE,
+                "peak_os_threads": peak_of(seq_peaks),
+            },
+            "measured_threads": {
+                "camera_threads": n_cams,
+                "tracker_fusion_threads": 1,
+                "codec_thread_type": CODEC_THREAD_TYPE,
+                "peak_os_threads": peak_of(ingest_peaks),
+                "decode": "H264Passthrough(decode='gray'): luma plane view",
+            },
             "realtime_factor": recorded_s / t_ingest,
             "offset_err_ms": est - truth["clock"]["right_camera"]["offset_ms"],
             "offset_confidence": outcome.clock["right_camera"]["confidence"],
+            "offset_err_ms_by_camera": offsets,
+            "max_abs_offset_err_ms": max(abs(v) for v in offsets.values()),
         }
     )
     r = result
@@ -162,9 +241,15 @@ def main() -> None:
         f"\nours / interp = {r['pos_rmse_mm']['ours'] / r['pos_rmse_mm']['interp']:.3f}, "
         f"ours / kf_forward = {r['pos_rmse_mm']['ours'] / r['pos_rmse_mm']['kf_forward']:.3f}"
     )
+    sp = r["decode_floor_ratio_spread"]
     print(
-        f"ingest {t_ingest:.1f} s, decode only {floor:.1f} s: decode_floor_ratio "
-        f"{r['decode_floor_ratio']:.2f}; realtime_factor {r['realtime_factor']:.2f}; "
+        f"ingest {t_ingest:.1f} s, decode only {floor:.1f} s ({n_cams} cameras at once; "
+        f"{floor_seq:.1f} s one after another): decode_floor_ratio "
+        f"{r['decode_floor_ratio']:.2f} (runs {sp['min']:.2f}..{sp['max']:.2f}), sequential "
+        f"{r['decode_floor_ratio_sequential']:.2f}, parallel_speedup "
+        f"{r['parallel_speedup']:.2f}; peak threads floor {r['floor_threads']['peak_os_threads']}"
+        f", ingest {r['measured_threads']['peak_os_threads']}; "
+        f"realtime_factor {r['realtime_factor']:.2f}; "
         f"offset_err_ms {r['offset_err_ms']:+.2f} (confidence {r['offset_confidence']:.2f})"
     )
     args.json.write_text(json.dumps(result, indent=2))
