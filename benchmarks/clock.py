@@ -12,7 +12,12 @@ optical flow, homography; ms per frame, on those frames). Cameras whose hand (ne
 moves get no estimate or a low confidence; they are listed and counted, but not in the error
 figures.
 
-Figures: ``max_abs_err_ms`` over cameras with confidence >= 0.5 (target <= 2),
+Figures, over every camera of every session (the worst camera named, not one camera of one
+session): ``max_abs_err_ms`` over cameras with confidence >= 0.5 (target <= 2; ``worst_camera``
+says which, ``p95_abs_err_ms`` / ``median_abs_err_ms`` the tail and a typical one), the same over
+every camera with an estimate whatever its confidence (``max_abs_err_ms_any_confidence``,
+``worst_camera_any_confidence``), the worst drift (``worst_drift_camera``) and each cost's worst
+camera (``*_max`` beside the means),
 ``confident_wrong`` (confidence >= 0.5 and |error| > 2 ms; target 0), and the image-motion cost
 per frame, wall and one-core CPU (``image_cpu_ms_per_frame``; target < 2 at 480x360 equivalent:
 the work is done at 320 px whatever the input). ``--cache DIR`` keeps the simulated sessions
@@ -115,10 +120,27 @@ def measure_camera(session: Path, name: str, max_frames: int) -> dict:
     }
 
 
+def _who(row: dict, *keys: str) -> dict:
+    return {"session": row["session"], "camera": row["camera"]} | {k: row[k] for k in keys}
+
+
+def _worst(rows: list[dict], key: str) -> dict | None:
+    if not rows:
+        return None
+    row = max(rows, key=lambda r: abs(r[key]))
+    return _who(row, key, "confidence", "method")
+
+
 def summarise(rows: list[dict]) -> dict:
     sure = [r for r in rows if r["confidence"] >= CONFIDENT]
     errs = np.abs([r["err_ms"] for r in sure]) if sure else np.zeros(0)
+    estimated = [r for r in rows if r["confidence"] > 0 and np.isfinite(r["err_ms"])]
+    costs = {
+        k: max(rows, key=lambda r, k=k: r[k])
+        for k in ("image_ms_per_frame", "image_cpu_ms_per_frame", "decode_ms_per_frame", "align_s")
+    }
     return {
+        "n_sessions": len({r["session"] for r in rows}),
         "n_cameras": len(rows),
         "n_confident": len(sure),
         "n_low_confidence": sum(0 < r["confidence"] < CONFIDENT for r in rows),
@@ -132,6 +154,18 @@ def summarise(rows: list[dict]) -> dict:
         "image_cpu_ms_per_frame": float(np.mean([r["image_cpu_ms_per_frame"] for r in rows])),
         "decode_ms_per_frame": float(np.mean([r["decode_ms_per_frame"] for r in rows])),
         "align_s_mean": float(np.mean([r["align_s"] for r in rows])),
+        "p95_abs_err_ms": float(np.percentile(errs, 95)) if len(errs) else None,
+        "worst_camera": _worst(sure, "err_ms"),
+        "max_abs_err_ms_any_confidence": (
+            float(max(abs(r["err_ms"]) for r in estimated)) if estimated else None
+        ),
+        "worst_camera_any_confidence": _worst(estimated, "err_ms"),
+        "worst_drift_camera": _worst(rows, "drift_err_ppm"),
+        "lowest_confidence_camera": _who(
+            min(rows, key=lambda r: r["confidence"]), "confidence", "err_ms"
+        ),
+        **{f"{k}_max": float(r[k]) for k, r in costs.items()},
+        "worst_cost_camera": {k: _who(r, k) for k, r in costs.items()},
     }
 
 
@@ -155,7 +189,17 @@ def print_table(rows: list[dict], summary: dict, res: tuple[int, int]) -> None:
         )
     print("-" * len(head))
     for key, value in summary.items():
-        print(f"{key:>24}: {value:.3f}" if isinstance(value, float) else f"{key:>24}: {value}")
+        if isinstance(value, float):
+            print(f"{key:>30}: {value:.3f}")
+        elif isinstance(value, dict) and "session" in value:
+            rest = ", ".join(
+                f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                for k, v in value.items()
+                if k not in ("session", "camera")
+            )
+            print(f"{key:>30}: {value['session']} {value['camera']} ({rest})")
+        elif key != "worst_cost_camera":
+            print(f"{key:>30}: {value}")
 
 
 def main(argv: list[str] | None = None) -> int:

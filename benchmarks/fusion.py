@@ -4,16 +4,23 @@
 
 1. Simulates a session (``umi_sim``, the default glitches: outlier bursts, dropouts, duplicated
    and out-of-order rows) and fuses both gripper trackers three ways, each from the same cleaned
-   samples: ``interp`` (linear + SLERP between trusted samples), ``kf_forward`` (a causal filterpy
-   Kalman filter with the same models and gate), ``ours`` (:func:`umi_ingest.fusion.fuse.fuse_tracker`).
-   TCP poses (world frame from the static reference, extrinsics from session.json) are compared
-   with ground truth at the true exposure times, on the frames all three call valid, so the
-   clock-offset estimate is not part of this benchmark.
+   samples: ``interp`` (linear + SLERP between trusted samples), ``interp_gated`` (the same
+   between only the samples our gate accepts: the gain from gating alone), ``kf_forward`` (a
+   causal filterpy Kalman filter with the same models and gate), ``ours``
+   (:func:`umi_ingest.fusion.fuse.fuse_tracker`). TCP poses (world frame from the static
+   reference, extrinsics from session.json) are compared with ground truth at the true exposure
+   times, on the frames all of them call valid, so the clock-offset estimate is not part of this
+   benchmark.
 2. Runs the fusion on the real libsurvive recordings in ``../shared/fixtures/vive_libsurvive``
    and counts what it rejected, by reason (skipped with a note when the folder is absent).
 
-Figures: ``pos_rmse_mm`` and ``rot_err_deg`` (RMS geodesic angle) per method; targets: ours <=
-0.5 x interp and <= 0.8 x kf_forward in position RMSE.
+Figures: ``pos_rmse_mm`` and ``rot_err_deg`` (RMS geodesic angle) per method, and beside them
+the tails, pooled over both arms: ``pos_median_mm``, ``pos_p95_mm``, ``pos_p99_mm``,
+``pos_max_mm`` (``rot_*_deg`` the same; ``pos_mm`` / ``rot_deg``: all of them per method). RMSE
+is dominated by a few outlier frames; the median is a typical frame. ``gains``: error ratios
+(RMSE, median, p95, p99) of ``interp / interp_gated`` (gating), ``interp_gated / ours``
+(smoothing: what the filter adds over interpolating the same accepted samples) and ``interp /
+ours`` (both). Targets: ours <= 0.5 x interp and <= 0.8 x kf_forward in position RMSE.
 """
 
 from __future__ import annotations
@@ -54,7 +61,7 @@ REAL = (
     ("haagh-tracking.rec.gz", "replay_T20"),
     ("haagh-tracking.rec.gz", "replay_KN1"),
 )
-METHODS = ("interp", "kf_forward", "ours")
+METHODS = ("interp", "interp_gated", "kf_forward", "ours")
 TARGETS = {"interp": 0.5, "kf_forward": 0.8}
 
 
@@ -67,8 +74,17 @@ def _stats(x: np.ndarray) -> dict:
         "rms": float(np.sqrt(np.mean(x**2))),
         "median": float(np.median(x)),
         "p95": float(np.percentile(x, 95)),
+        "p99": float(np.percentile(x, 99)),
         "max": float(x.max()),
     }
+
+
+GAIN_STATS = ("rms", "median", "p95", "p99")
+GAINS = {
+    "gating": ("interp", "interp_gated"),
+    "smoothing": ("interp_gated", "ours"),
+    "total": ("interp", "ours"),
+}
 
 
 def bench_sim(seed: int, minutes: float, config: FusionConfig) -> dict:
@@ -118,12 +134,19 @@ def bench_sim(seed: int, minutes: float, config: FusionConfig) -> dict:
             fused = fuse_tracker(t, T, trusted, q, config=config)
             seconds["ours"] = time.perf_counter() - start
             results["ours"] = (fused.T, fused.valid)
+            start = time.perf_counter()
+            results["interp_gated"] = interpolate_poses(t, T, trusted & fused.accepted, q)
+            seconds["interp_gated"] = time.perf_counter() - start
+            results = {m: results[m] for m in METHODS}
 
             common = np.logical_and.reduce([v for _, v in results.values()])
+            without_gated = [v for m, (_, v) in results.items() if m != "interp_gated"]
             row: dict = {
                 "n_samples": len(t),
                 "n_frames": len(q),
                 "n_frames_compared": int(common.sum()),
+                "n_frames_lost_to_interp_gated": int(np.logical_and.reduce(without_gated).sum())
+                - int(common.sum()),
                 "clean": clean.as_dict(),
                 "outlier_recall": float(fused.rejected[kind == OUTLIER].mean()),
                 "n_outliers": int((kind == OUTLIER).sum()),
@@ -149,6 +172,19 @@ def bench_sim(seed: int, minutes: float, config: FusionConfig) -> dict:
         out["pos_rmse_mm"] = {m: float(np.sqrt(np.mean(pos[m] ** 2))) for m in METHODS}
         out["rot_err_deg"] = {m: float(np.sqrt(np.mean(rot[m] ** 2))) for m in METHODS}
         out["pos_median_mm"] = {m: float(np.median(pos[m])) for m in METHODS}
+        out["pos_mm"] = {m: _stats(pos[m]) for m in METHODS}
+        out["rot_deg"] = {m: _stats(rot[m]) for m in METHODS}
+        for key in ("p95", "p99", "max"):
+            out[f"pos_{key}_mm"] = {m: out["pos_mm"][m][key] for m in METHODS}
+        for key in ("median", "p95", "p99", "max"):
+            out[f"rot_{key}_deg"] = {m: out["rot_deg"][m][key] for m in METHODS}
+        out["gains"] = {
+            name: {
+                "pos": {k: out["pos_mm"][a][k] / out["pos_mm"][b][k] for k in GAIN_STATS},
+                "rot": {k: out["rot_deg"][a][k] / out["rot_deg"][b][k] for k in GAIN_STATS},
+            }
+            for name, (a, b) in GAINS.items()
+        }
         ours = out["pos_rmse_mm"]["ours"]
         out["targets"] = {
             f"ours <= {k} x {m}": bool(ours <= k * out["pos_rmse_mm"][m])
@@ -204,11 +240,22 @@ def bench_real(config: FusionConfig) -> dict:
 def _print(result: dict) -> None:
     sim = result["sim"]
     print(f"Simulated session: seed {result['seed']}, {result['minutes']} min")
-    print(f"{'method':<12}{'pos RMSE mm':>14}{'pos median mm':>16}{'rot RMS deg':>14}")
+    print(
+        f"{'method':<14}{'pos RMSE mm':>12}{'median':>9}{'p95':>9}{'p99':>9}{'max':>9}"
+        f"{'rot RMS deg':>13}{'median':>9}{'p99':>9}{'max':>9}"
+    )
     for m in METHODS:
+        pm, rd = sim["pos_mm"][m], sim["rot_deg"][m]
         print(
-            f"{m:<12}{sim['pos_rmse_mm'][m]:>14.3f}{sim['pos_median_mm'][m]:>16.3f}"
-            f"{sim['rot_err_deg'][m]:>14.4f}"
+            f"{m:<14}{pm['rms']:>12.3f}{pm['median']:>9.3f}{pm['p95']:>9.3f}{pm['p99']:>9.3f}"
+            f"{pm['max']:>9.3f}{rd['rms']:>13.4f}{rd['median']:>9.4f}{rd['p99']:>9.4f}"
+            f"{rd['max']:>9.4f}"
+        )
+    for name, (a, b) in GAINS.items():
+        g = sim["gains"][name]["pos"]
+        print(
+            f"  {name} gain ({a} / {b}), position: RMSE {g['rms']:.2f}x, median"
+            f" {g['median']:.2f}x, p95 {g['p95']:.2f}x, p99 {g['p99']:.2f}x"
         )
     for side, row in sim["trackers"].items():
         times = ", ".join(f"{m} {row['methods'][m]['seconds']:.2f} s" for m in METHODS)
