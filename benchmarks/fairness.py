@@ -36,11 +36,14 @@ def os_threads() -> int | None:
 
 class PeakThreads:
     """``with PeakThreads() as p: ...``; then ``p.peak``: the most OS threads seen at once, the
-    sampler's own thread not counted (None where /proc is not there)."""
+    sampler's own thread not counted, and ``p.added``: that minus the threads there were before
+    the block (the threads the block started; leftovers of earlier blocks are in ``peak`` only);
+    both None where /proc is not there."""
 
     def __init__(self, every_s: float = 0.005):
         self.every_s = every_s
         self.peak: int | None = None
+        self.before: int | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -52,7 +55,14 @@ class PeakThreads:
             if self._stop.wait(self.every_s):
                 return
 
+    @property
+    def added(self) -> int | None:
+        if self.peak is None or self.before is None:
+            return None
+        return max(0, self.peak - self.before)
+
     def __enter__(self) -> PeakThreads:
+        self.before = os_threads()
         self._thread = threading.Thread(target=self._sample, name="peak-threads", daemon=True)
         self._thread.start()
         return self
@@ -63,9 +73,18 @@ class PeakThreads:
         self._thread.join()
 
 
-def peak_of(values: Iterable[int | None]) -> int | None:
-    vals = [v for v in values if v is not None]
-    return max(vals) if vals else None
+Peak = tuple[int | None, int | None]  # (PeakThreads.peak, PeakThreads.added)
+
+
+def peak_of(values: Iterable[Peak]) -> dict:
+    """The most OS threads at once over several blocks, and the most any block started."""
+    values = list(values)
+    peaks = [p for p, _ in values if p is not None]
+    added = [a for _, a in values if a is not None]
+    return {
+        "peak_os_threads": max(peaks) if peaks else None,
+        "added_os_threads": max(added) if added else None,
+    }
 
 
 _END = object()

@@ -80,7 +80,7 @@ def decode_only(session: Path, concurrent: bool = True) -> tuple[float, int | No
         else:
             info = [_decode_camera(v) for v in videos]
         seconds = time.perf_counter() - t0
-    return seconds, peak.peak, info
+    return seconds, (peak.peak, peak.added), info
 
 
 def episode_poses(out: Path, side: str) -> tuple[np.ndarray, np.ndarray]:
@@ -143,7 +143,7 @@ def main() -> None:
             t0 = time.perf_counter()
             (outcome,) = ingest_many([session], out, IngestOptions())
             ingest_s.append(time.perf_counter() - t0)
-        ingest_peaks.append(peak.peak)
+        ingest_peaks.append((peak.peak, peak.added))
         floors()
     t_ingest, floor, floor_seq = min(ingest_s), min(conc_s), min(seq_s)
     # Each ingest run against the floors timed just before and after it (the faster of the two).
@@ -211,19 +211,19 @@ def main() -> None:
                 "camera_threads": n_cams,
                 "codec_thread_type": CODEC_THREAD_TYPE,
                 "codec_thread_count": [c["codec_thread_count"] for c in cam_info],
-                "peak_os_threads": peak_of(floor_peaks),
+                **peak_of(floor_peaks),
                 "decode": "PyAV container decode, frames not converted",
             },
             "sequential_floor_threads": {
                 "camera_threads": 1,
                 "codec_thread_type": CODEC_THREAD_TYPE,
-                "peak_os_threads": peak_of(seq_peaks),
+                **peak_of(seq_peaks),
             },
             "measured_threads": {
                 "camera_threads": n_cams,
                 "tracker_fusion_threads": 1,
                 "codec_thread_type": CODEC_THREAD_TYPE,
-                "peak_os_threads": peak_of(ingest_peaks),
+                **peak_of(ingest_peaks),
                 "decode": "H264Passthrough(decode='gray'): luma plane view",
             },
             "realtime_factor": recorded_s / t_ingest,

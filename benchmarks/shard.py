@@ -49,7 +49,7 @@ import cv2  # noqa: E402
 import webdataset as wds  # noqa: E402
 from test_shard_support import write_truth_labels  # noqa: E402
 
-from benchmarks.fairness import PeakThreads, in_thread, ordered_map, peak_of, spread  # noqa: E402
+from benchmarks.fairness import Peak, PeakThreads, in_thread, ordered_map, peak_of, spread  # noqa: E402
 from schemas import shard_format as S  # noqa: E402
 from schemas.episode_read import iter_camera_frames, read_episode  # noqa: E402
 from shard.episode import encode_image  # noqa: E402
@@ -90,7 +90,7 @@ DECODE_THREADS = 2  # make_train_dataset's default decode_threads
 
 def floor(
     episodes: Path, frames: dict[str, list[int]], quality: int, threaded: bool = True
-) -> tuple[float, int | None]:
+) -> tuple[float, Peak]:
     """(seconds, peak OS threads) to decode, resize and JPEG-encode exactly those frames; with
     ``threaded`` each camera's stream runs in its own thread (as ``run_shard``'s do)."""
     times = {e: read_episode(episodes / f"{e}.mcap").t_ns for e in frames}  # not timed
@@ -105,16 +105,16 @@ def floor(
                 images = {s: img for s, (_, img) in zip(S.IMAGE_SIDE_ORDER, pair, strict=True)}
                 encode_image(images, quality)
         seconds = time.perf_counter() - t0
-    return seconds, peak.peak
+    return seconds, (peak.peak, peak.added)
 
 
-def _rate(it, n: int, per: int = 1) -> tuple[float, int | None]:
+def _rate(it, n: int, per: int = 1) -> tuple[float, Peak]:
     with PeakThreads() as peak:
         t0 = time.perf_counter()
         for _, _ in zip(it, range(n // per), strict=False):
             pass
         rate = (n // per) * per / (time.perf_counter() - t0)
-    return rate, peak.peak
+    return rate, (peak.peak, peak.added)
 
 
 def loader_rates(shards_dir: Path, n: int, repeats: int) -> dict:
@@ -126,9 +126,9 @@ def loader_rates(shards_dir: Path, n: int, repeats: int) -> dict:
     decoder = SampleDecoder([load_instructions(shards_dir)])
     urls = shard_urls(shards_dir)
     rates: dict[str, list[float]] = {"bare": [], "bare_single": [], "cold": [], "warm": []}
-    peaks: dict[str, list[int | None]] = {k: [] for k in rates}
+    peaks: dict[str, list[Peak]] = {k: [] for k in rates}
 
-    def note(name: str, got: tuple[float, int | None]) -> None:
+    def note(name: str, got: tuple[float, Peak]) -> None:
         rates[name].append(got[0])
         peaks[name].append(got[1])
 
@@ -144,7 +144,7 @@ def loader_rates(shards_dir: Path, n: int, repeats: int) -> dict:
         note("cold", _rate(it, n, 32))
         _rate(it, 4200 - n, 32)  # fill the shuffle buffer
         note("warm", _rate(it, n, 32))
-    return {"rates": rates, "peaks": {k: peak_of(v) for k, v in peaks.items()}}
+    return {"rates": rates, "peaks": peaks}
 
 
 def peak_rss(labels: Path, out: Path, episodes: list[Path]) -> dict:
@@ -187,7 +187,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 acc = run_shard([episodes], out, options)
                 write_s.append(time.perf_counter() - t0)
-            write_peaks.append(peak.peak)
+            write_peaks.append((peak.peak, peak.added))
             n_samples = sum(acc.samples.values())
             kept = frames_written(out)
             for times, peaks, threaded in ((floor_s, floor_peaks, True), (seq_s, seq_peaks, False)):
@@ -251,30 +251,30 @@ def main() -> None:
                 "h264_decoder": "iter_camera_frames: av.CodecContext h264, PyAV default threading",
                 "resize": "cv2.resize INTER_AREA to 384x384",
                 "cv2_threads": cv2.getNumThreads(),
-                "peak_os_threads": peak_of(floor_peaks),
+                **peak_of(floor_peaks),
             },
             "floor_sequential_threads": {
                 "camera_threads": 1,
-                "peak_os_threads": peak_of(seq_peaks),
+                **peak_of(seq_peaks),
             },
             "measured_threads": {
                 "camera_threads": len(S.IMAGE_SIDE_ORDER),
                 "h264_decoder": "iter_camera_frames (same)",
                 "jobs": options.jobs,
                 "cv2_threads": cv2.getNumThreads(),
-                "peak_os_threads": peak_of(write_peaks),
+                **peak_of(write_peaks),
             },
             "loader_floor_threads": {
                 "decode_threads": DECODE_THREADS,
-                "peak_os_threads": lp["bare"],
+                **peak_of(lp["bare"]),
             },
             "loader_floor_single_thread_threads": {
                 "decode_threads": 1,
-                "peak_os_threads": lp["bare_single"],
+                **peak_of(lp["bare_single"]),
             },
             "loader_measured_threads": {
                 "decode_threads": DECODE_THREADS,
-                "peak_os_threads": peak_of([lp["cold"], lp["warm"]]),
+                **peak_of(lp["cold"] + lp["warm"]),
             },
             "codec": {"camera_video": "h264", "sample_image": "jpeg"},
             "peak_rss_mb": {
