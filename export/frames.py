@@ -16,11 +16,13 @@ Shared by every export (LeRobot, UMI zarr): what "frame k" holds is decided here
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from mcap.exceptions import McapError
 
 from schemas import mcap_format as M
 from schemas.actions import ARMS
@@ -34,6 +36,7 @@ from schemas.versioning import SchemaVersionError
 
 __all__ = [
     "ExportInputError",
+    "read_export_episode",
     "EpisodeFrames",
     "VideoPacket",
     "find_labels",
@@ -137,15 +140,29 @@ def continuous_quaternions(q_xyzw: np.ndarray) -> np.ndarray:
     return q
 
 
+def read_export_episode(path: Path) -> Episode:
+    """:func:`schemas.episode_read.read_episode`, with a damaged or foreign file (the mcap library's
+    own errors included) as one :data:`ExportInputError` naming it."""
+    try:
+        return read_episode(path)
+    except (
+        EpisodeReadError,
+        SchemaVersionError,
+        McapError,
+        EOFError,
+        struct.error,
+        ValueError,  # UnicodeDecodeError too
+        OSError,
+    ) as exc:
+        raise ExportInputError(f"{path}: not a readable episode MCAP: {exc}") from None
+
+
 def read_frames(
     path: Path, labels_path: Path | None, *, require_labels: bool = True
 ) -> EpisodeFrames:
     """Read one episode for export. ``require_labels``: refuse an episode without a sidecar
     (else its frames get the session's task brief, or its task id)."""
-    try:
-        ep = read_episode(path)
-    except (EpisodeReadError, SchemaVersionError, ValueError, OSError) as exc:
-        raise ExportInputError(f"{path}: not a readable episode MCAP: {exc}") from None
+    ep = read_export_episode(path)
     labels = None
     if labels_path is not None:
         labels = read_labels(labels_path, ep)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import os
-import struct
 import zipfile
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
@@ -33,15 +32,14 @@ from typing import Annotated, Any
 import cv2
 import numpy as np
 import typer
-from mcap.exceptions import McapError
 from scipy.spatial.transform import Rotation
 
-from export.frames import find_labels, read_labels
+from export.frames import ExportInputError, find_labels, read_export_episode, read_labels
 from schemas import mcap_format as M
 from schemas.atomic import atomic_path
 from schemas.cli import EXIT_FAILED, EXIT_OK, LabelsDirOption, console, progress_bar, user_errors
-from schemas.episode_read import Episode, iter_camera_frames, read_episode
-from schemas.errors import MissingExtra, UserError
+from schemas.episode_read import Episode, iter_camera_frames
+from schemas.errors import MissingExtra
 from schemas.labels import LabelsDocument
 from schemas.versioning import software_version
 
@@ -84,8 +82,8 @@ EXTRA = "export"
 LOWDIM_CHUNK_BYTES = 1 << 20  # rows per chunk of the low-dimensional arrays: about 1 MiB
 
 
-class ExportError(UserError, ValueError):
-    """Bad input for an export: the message names the file (and field)."""
+# Bad input for an export (the message names the file and field): the stage's one input error.
+ExportError = ExportInputError
 
 
 # --- optional packages ------------------------------------------------------------------------
@@ -241,13 +239,6 @@ def _episode_paths(inputs: Sequence[Path]) -> list[Path]:
     return unique
 
 
-def _read(path: Path) -> Episode:
-    try:
-        return read_episode(path)
-    except (McapError, EOFError, struct.error, UnicodeDecodeError) as exc:
-        raise ExportError(f"{path}: not a readable episode MCAP ({exc})") from None
-
-
 def _labels_for(ep: Episode, labels_dir: Path | None) -> tuple[LabelsDocument | None, Path | None]:
     p = find_labels(ep.path, ep.episode_id, labels_dir)
     return (None, None) if p is None else (read_labels(p, ep), p)
@@ -339,14 +330,14 @@ def export_umi_zarr(
     ldir = Path(labels_dir) if labels_dir is not None else None
     if ldir is not None and not ldir.is_dir():
         raise ExportError(f"--labels-dir: {ldir} is not a folder")
-    paths = _episode_paths([Path(p) for p in inputs])
+    paths = _episode_paths([Path(p) for p in inputs])  # in the order given: the buffer's order
     if not paths:
         raise ExportError("no episodes given")
     progress = progress or (lambda *_: None)
 
     episodes = []
     for i, p in enumerate(paths):
-        episodes.append(_read(p))
+        episodes.append(read_export_episode(p))
         progress("reading", i + 1, len(paths))
     robots, cameras = _check_layout(episodes)
     account = UmiZarrAccount(out_path, robots, cameras)
