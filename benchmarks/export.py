@@ -41,7 +41,7 @@ sys.path.insert(0, str(ROOT))
 
 import av  # noqa: E402
 
-from export.frames import iter_video_packets  # noqa: E402
+from export.frames import decode_only_inside, iter_video_packets  # noqa: E402
 from export.lerobot import LeRobotOptions, export_lerobot  # noqa: E402
 from export.umi_zarr import export_umi_zarr  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
@@ -139,9 +139,7 @@ def passthrough_clean(episodes: list[Path]) -> list[Path]:
         ep = read_episode(path)
         ok = True
         for side in ep.cameras:
-            frames = [p.frame for p in iter_video_packets(path, side, ep.t_ns)]
-            lead = next((i for i, f in enumerate(frames) if f is not None), len(frames))
-            ok &= all(f is not None for f in frames[lead:])
+            ok &= not decode_only_inside(list(iter_video_packets(path, side, ep.t_ns)))
         if ok:
             clean.append(path)
     return clean

@@ -17,7 +17,7 @@ Shared by every export (LeRobot, UMI zarr): what "frame k" holds is decided here
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,6 +37,7 @@ from schemas.versioning import SchemaVersionError
 __all__ = [
     "ExportInputError",
     "read_export_episode",
+    "decode_only_inside",
     "EpisodeFrames",
     "VideoPacket",
     "find_labels",
@@ -210,6 +211,13 @@ class VideoPacket:
     frame: int | None  # episode frame index; None for a decode-only message
     data: bytes
     keyframe: bool  # holds an IDR slice
+
+
+def decode_only_inside(packets: Sequence[VideoPacket]) -> bool:
+    """Whether a decode-only message lies between two of the episode's frames (one before the
+    first frame is a lead-in from an earlier keyframe, which a copied stream can hold)."""
+    lead = next((i for i, p in enumerate(packets) if p.frame is not None), len(packets))
+    return any(p.frame is None for p in packets[lead:])
 
 
 def iter_video_packets(path: Path, side: str, t_ns: np.ndarray) -> Iterator[VideoPacket]:

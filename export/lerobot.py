@@ -26,6 +26,7 @@ import pyarrow.parquet as pq
 from export.frames import (
     EpisodeFrames,
     ExportInputError,
+    decode_only_inside,
     find_labels,
     iter_video_packets,
     read_frames,
@@ -242,7 +243,7 @@ class _Videos:
             list(iter_video_packets(fr.episode.path, side, fr.t_ns)) if kind == "video" else []
         )
         lead = next((i for i, p in enumerate(packets) if p.frame is not None), len(packets))
-        inner_decode_only = any(p.frame is None for p in packets[lead:])
+        inner_decode_only = decode_only_inside(packets)
         if kind == "image":
             mode, reason = "encode", "JPEG images in the episode"
         elif codec != "h264":
