@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from schemas import catalog
@@ -113,7 +113,7 @@ def parse_filter(f: Filter | str) -> F.Expr:
     if isinstance(f, str):
         return F.parse(f, "--where")
     where = F.parse(f.where, "--where")  # its errors point into what the user typed
-    rest = Filter(**{**f.__dict__, "where": None}).expression()
+    rest = replace(f, where=None).expression()
     return F.all_of([F.parse(rest, "options"), where])
 
 

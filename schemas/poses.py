@@ -114,7 +114,10 @@ def relative_poses(T_world_now: np.ndarray, T_world_future: np.ndarray) -> np.nd
     ``T_world_now`` is ``(..., 4, 4)``; ``T_world_future`` is ``(..., K, 4, 4)`` (or any shape that
     broadcasts against it after adding a step axis).
     """
-    return invert_T(T_world_now)[..., None, :, :] @ np.asarray(T_world_future, dtype=np.float64)
+    rel: np.ndarray = invert_T(T_world_now)[..., None, :, :] @ np.asarray(
+        T_world_future, dtype=np.float64
+    )
+    return rel
 
 
 def is_rotation(R: np.ndarray, tol: float = 1e-6) -> np.ndarray:

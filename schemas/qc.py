@@ -183,7 +183,7 @@ def runs(mask: npt.ArrayLike, min_len: int = 1) -> list[tuple[int, int]]:
 
 def frame_rate_hz(t_ns: npt.NDArray[np.int64]) -> float:
     """Frame rate from the median frame interval (30 Hz, the UMI rig's, for a single frame)."""
-    dt = np.diff(np.asarray(t_ns, np.int64))
+    dt = np.diff(np.asarray(t_ns, np.int64)).astype(np.float64)
     return 1e9 / float(np.median(dt)) if dt.size else 30.0
 
 

@@ -173,7 +173,7 @@ def log_shards(sink: Sink, folder: Path, decode_tokens: DecodeTokens | None = No
         base = f"action/{arm}"
         sink.static(base, rr.TransformAxes3D(0.03))
         # Each chunk starts at the current TCP (the origin) so the path reads as "from here".
-        strips = np.concatenate([np.zeros((k.size, 1, 3)), pos], axis=1)
+        strips = np.concatenate([np.zeros((k.size, 1, 3)), pos], axis=1).astype(np.float32)
         sink.columns(
             f"{base}/chunk",
             aidx,

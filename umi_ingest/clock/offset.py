@@ -384,7 +384,7 @@ def estimate_offset(
     if len(cam_t) < 2 or len(trk_t_ns) < 2:
         return none("no_samples", len(cam_t))
     if cam_dt_ns is None:
-        cam_dt = np.full(len(cam_t), float(np.median(np.diff(np.sort(cam_t)))))
+        cam_dt = np.full(len(cam_t), float(np.median(np.diff(np.sort(cam_t)).astype(np.float64))))
     else:
         cam_dt = np.asarray(cam_dt_ns, dtype=np.float64)
     order = np.argsort(cam_t, kind="stable")
