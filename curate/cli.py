@@ -16,7 +16,16 @@ from rich.table import Table
 
 from curate.catalog_query import Filter, filter_episodes, load_catalog, summarize
 from schemas.catalog_filter import FilterError
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, user_errors
+from schemas.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    ExecutorOption,
+    RayAddressOption,
+    console,
+    fail,
+    out,
+    user_errors,
+)
 
 catalog_app = typer.Typer(
     help="Query the Parquet episode catalog that `umi ingest` writes.", no_args_is_help=True
@@ -199,11 +208,20 @@ def summary_cmd(
 def detect_cmd(
     episodes: Annotated[list[Path], typer.Argument(help="Episode .mcap files or catalog folders.")],
     detector: Annotated[list[str] | None, typer.Option(help="Run only these (repeatable).")] = None,
+    jobs: Annotated[int, typer.Option(min=1, help="Episodes checked in parallel.")] = 1,
+    executor: ExecutorOption = "local",
+    ray_address: RayAddressOption = None,
 ) -> None:
-    """Run the QC detectors; upsert qc_flags.parquet and qc_episodes.parquet beside the catalog."""
+    """Run the QC detectors; upsert qc_flags.parquet and qc_episodes.parquet beside the catalog.
+
+    Each episode is one task (--executor ray: a Ray task; a worker that dies is retried).
+    """
     from rich.progress import Progress
 
     from curate.detect import detect
+    from schemas.executor import ExecutorOptions
+
+    run_on = ExecutorOptions(kind=executor, jobs=jobs, ray_address=ray_address)
 
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("qc detect", total=None)
@@ -211,6 +229,7 @@ def detect_cmd(
             episodes,
             detector,
             lambda _n, done, total: bar.update(task, completed=done, total=total),
+            executor=run_on,
         )
     n_flags = sum(len(f) for f in report.flags.values())
     for eid, flags in report.flags.items():

@@ -23,6 +23,7 @@ from curate.flags import CATALOG_DETECTORS, EPISODE_DETECTORS, FEATURES, NEEDS_I
 from schemas import catalog
 from schemas.episode_read import EpisodeReadError
 from schemas.errors import UserError
+from schemas.executor import Executor, ExecutorOptions, Report, TaskFailed
 
 DETECTOR_NAMES = (*EPISODE_DETECTORS, *CATALOG_DETECTORS)
 
@@ -120,30 +121,65 @@ def find_episodes(paths: list[Path]) -> list[tuple[Path, Path]]:
     return out
 
 
+@dataclass(frozen=True)
+class EpisodeCheck:
+    """One episode to check (its catalog folder, file and catalog row): what an executor runs."""
+
+    folder: Path
+    path: Path
+    row: dict | None
+    detectors: tuple[str, ...] | None
+
+
+@dataclass
+class CheckOutcome:
+    """An episode's result and frame times, or why it could not be read."""
+
+    result: EpisodeResult | None
+    t_ns: np.ndarray | None
+    error: str = ""
+
+
+def check_task(task: EpisodeCheck, report: Report) -> CheckOutcome:
+    """What an executor runs per episode: every detector and feature on it."""
+    try:
+        view = EpisodeView.open(task.path, task.row)
+        return CheckOutcome(check_episode(view, task.detectors), view.t_ns)
+    except (EpisodeReadError, OSError, ValueError) as exc:
+        return CheckOutcome(None, None, str(exc))
+
+
 def detect(
     paths: list[Path],
     detectors: list[str] | None = None,
     progress: Callable[[str, int, int], None] | None = None,
+    executor: ExecutorOptions | None = None,
 ) -> DetectReport:
-    """Check the episodes in ``paths`` and upsert their flags into each catalog folder."""
+    """Check the episodes in ``paths`` (each a task of ``executor``; default: here, one at a time)
+    and upsert their flags into each catalog folder."""
     unknown = sorted(set(detectors or []) - set(DETECTOR_NAMES))
     if unknown:
         raise UserError(f"unknown detector(s) {unknown}; known: {', '.join(DETECTOR_NAMES)}")
     found = find_episodes(paths)
+    rows = {
+        folder: {r["path"]: r for r in catalog.read_rows(folder / catalog.EPISODES_FILE)}
+        for folder in dict.fromkeys(folder for folder, _ in found)
+    }
+    names = tuple(detectors) if detectors else None
+    tasks = (EpisodeCheck(f, p, rows[f].get(p.name), names) for f, p in found)
     report = DetectReport()
     by_dir: dict[Path, list[tuple[EpisodeResult, object]]] = {}
-    for i, (folder, path) in enumerate(found):
-        rows = {r["path"]: r for r in catalog.read_rows(folder / catalog.EPISODES_FILE)}
-        try:
-            view = EpisodeView.open(path, rows.get(path.name))
-            res = check_episode(view, detectors)
-        except (EpisodeReadError, OSError, ValueError) as exc:
-            report.failed[str(path)] = str(exc)
-            continue
-        finally:
+    with Executor(executor or ExecutorOptions()) as pool:
+        # In the episodes' order, whichever finishes first: the report reads the same either way.
+        for i, (task, out) in enumerate(pool.map(check_task, tasks, ordered=True)):
+            if isinstance(out, TaskFailed):
+                report.failed[str(task.path)] = out.reason
+            elif out.result is None:
+                report.failed[str(task.path)] = out.error
+            else:
+                by_dir.setdefault(task.folder, []).append((out.result, out.t_ns))
             if progress:
                 progress("qc detect", i + 1, len(found))
-        by_dir.setdefault(folder, []).append((res, view.t_ns))
     for folder, results in by_dir.items():
         _store(folder, results, detectors, report)
     return report

@@ -9,6 +9,8 @@
 - ``@user_errors`` on a command: a :class:`schemas.errors.UserError` (or an ``OSError``: a path that
   cannot be read or written) becomes ``fail(str(exc))``; any other exception becomes exit 70.
 - ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read.
+- ``ExecutorOption``, ``RayAddressOption``: ``--executor local|ray`` and ``--ray-address ADDR`` of
+  the batch commands (``schemas.executor``), spelt alike wherever work is spread over workers.
 - ``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``
   (``total`` 0: not known yet).
 """
@@ -36,6 +38,7 @@ from rich.progress import (
 )
 
 from schemas.errors import UserError
+from schemas.executor import ExecutorKind
 
 __all__ = [
     "EXIT_OK",
@@ -48,6 +51,8 @@ __all__ = [
     "user_errors",
     "progress_bar",
     "LabelsDirOption",
+    "ExecutorOption",
+    "RayAddressOption",
 ]
 
 # Options every stage that reads labels spells alike (README, "One grammar across the stages").
@@ -57,6 +62,24 @@ LabelsDirOption = Annotated[
         "--labels-dir",
         metavar="DIR",
         help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
+    ),
+]
+ExecutorOption = Annotated[
+    ExecutorKind,
+    typer.Option(
+        "--executor",
+        help="Where the tasks run: local (--jobs processes on this machine) or ray (--jobs tasks "
+        "at a time on Ray; pip install 'umi-pipeline[ray]'). Outputs are the same byte for byte.",
+    ),
+]
+RayAddressOption = Annotated[
+    str | None,
+    typer.Option(
+        "--ray-address",
+        metavar="ADDR",
+        show_default=False,
+        help="With --executor ray: the cluster to join (auto: the one this machine is part of; "
+        "or HOST:PORT). Default: start a Ray on this machine with --jobs CPUs.",
     ),
 ]
 

@@ -26,7 +26,9 @@ from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
 from schemas.cli import (
     EXIT_FAILED,
     EXIT_OK,
+    ExecutorOption,
     LabelsDirOption,
+    RayAddressOption,
     console,
     fail,
     out,
@@ -128,6 +130,8 @@ def make_shard_command(
             Path | None, typer.Option("--labels", hidden=True, help="Old name of --labels-dir.")
         ] = None,
         jobs: Annotated[int, typer.Option(min=1, help="Episodes encoded in parallel.")] = 1,
+        executor: ExecutorOption = "local",
+        ray_address: RayAddressOption = None,
         split: Annotated[
             str,
             typer.Option(help="Validation share of episodes (split by episode): val=FRACTION."),
@@ -180,6 +184,8 @@ def make_shard_command(
             labels_dir=labels_dir,
             jobs=jobs,
             image_transform=transform,
+            executor=executor,
+            ray_address=ray_address,
         )
         after = None
         if tokenizer is not None:
@@ -204,7 +210,8 @@ SHARD_HELP = """Write RDT2-layout WebDataset shards (image.jpg, action.npy, meta
 instructions.json, stats.json and manifest.json.
 
 One sample per labelled frame whose 24 future steps are valid for both arms; every other frame
-is counted by reason. Same inputs and seed give byte-identical shards; an interrupted run
+is counted by reason. Same inputs and seed give byte-identical shards, whatever --jobs and
+--executor (ray: groups of episodes as Ray tasks, a worker that dies retried); an interrupted run
 resumes where it stopped. Exits 1 when episodes failed or nothing was written, 2 on bad input.
 """
 

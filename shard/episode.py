@@ -19,7 +19,8 @@ to 384 x 384 with ``cv2.INTER_AREA``, left | right, JPEG at ``jpeg_quality``. A 
 black half.
 
 Every episode leaves ``SPOOL/E.actions.npy`` (its chunks, for the statistics) and ``SPOOL/E.json``
-(its account, written last). With ``--jobs N > 1`` a worker also spools the samples to
+(its account, written last). With ``--jobs N > 1`` or ``--executor ray`` a worker (a task of
+:func:`encode_group`: consecutive episodes of the shard order) also spools the samples to
 ``SPOOL/E.tar`` (in frame order, exact shard member bytes) for the writer to copy; with one job the
 writer takes them straight from :func:`plan_samples`, so nothing is encoded or tarred twice.
 """
@@ -39,6 +40,7 @@ from schemas import shard_format as S
 from schemas.actions import ARMS, CHUNK_STEPS, action_chunks
 from schemas.atomic import open_atomic, write_text_atomic
 from schemas.episode_read import Episode, EpisodeReadError, iter_camera_frames, read_episode
+from schemas.executor import Report
 from schemas.labels import LabelsDocument, Step, load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
@@ -54,6 +56,8 @@ __all__ = [
     "plan_samples",
     "save_account",
     "encode_episode",
+    "encode_group",
+    "failed_account",
     "spool_paths",
     "encode_image",
 ]
@@ -141,7 +145,8 @@ def _augmented(step: Step) -> list[str]:
     return list(dict.fromkeys(t for t in texts if t.strip()))
 
 
-def _fail(job: EpisodeJob, message: str, frames: int = 0) -> dict:
+def failed_account(job: EpisodeJob, message: str, frames: int = 0) -> dict:
+    """The account of an episode that gives no samples, and why."""
     return {
         "episode": job.episode_id,
         "file": job.path.name,
@@ -160,23 +165,23 @@ def _plan(job: EpisodeJob):
     try:
         ep = read_episode(job.path)
     except (EpisodeReadError, SchemaVersionError, OSError, ValueError) as exc:
-        return _fail(job, f"{job.path}: cannot read the episode: {exc}")
+        return failed_account(job, f"{job.path}: cannot read the episode: {exc}")
     n = ep.n_frames
     labels: LabelsDocument | None = None
     if job.labels_path is not None:
         try:
             labels = load_labels(job.labels_path)
         except (ValidationError, SchemaVersionError, OSError) as exc:
-            return _fail(job, f"{job.labels_path}: invalid labels: {exc}", n)
+            return failed_account(job, f"{job.labels_path}: invalid labels: {exc}", n)
         if labels.episode_id != ep.episode_id:
-            return _fail(
+            return failed_account(
                 job,
                 f"{job.labels_path}: field 'episode_id': labels are for {labels.episode_id}, "
                 f"the episode is {ep.episode_id}",
                 n,
             )
         if labels.frame_count != n:
-            return _fail(
+            return failed_account(
                 job,
                 f"{job.labels_path}: field 'frame_count': {labels.frame_count}, but "
                 f"{job.path} has {n} frames",
@@ -327,3 +332,15 @@ def encode_episode(job: EpisodeJob) -> dict:
             sink.write(sample)
         sink.close()
     return save_account(plan)
+
+
+def encode_group(jobs: tuple[EpisodeJob, ...], report: Report) -> list[dict]:
+    """Spool a group of episodes (an executor's task under ``--jobs N > 1`` or ``--executor ray``);
+    their accounts in order. An episode that raises gets a failure account; the others go on."""
+    accounts = []
+    for job in jobs:
+        try:
+            accounts.append(encode_episode(job))
+        except Exception as exc:  # noqa: BLE001 - one damaged episode must not sink its group
+            accounts.append(failed_account(job, f"{job.path}: {type(exc).__name__}: {exc}"))
+    return accounts

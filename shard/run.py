@@ -7,9 +7,11 @@ each episode's samples go in frame order; training shards in ``OUT/``, validatio
 records the split.
 
 Work happens in ``OUT/.work/``: each episode's account and chunks go there (``shard.episode``).
-With ``jobs > 1``, spawned processes also spool the episodes' samples there and this process copies
-them into the shards in the order above; with one job the samples go straight into the shards. The
-order is the same either way, so ``--jobs`` never changes a byte. ``OUT/.work/journal.json``
+With ``jobs > 1`` or the Ray executor, tasks of consecutive episodes (``episode_groups``; spawned
+processes or Ray tasks, ``schemas.executor``) also spool the episodes' samples there and this
+process copies them into the shards in the order above; with one local job the samples go straight
+into the shards. The order is the same either way, so neither ``--jobs`` nor ``--executor`` ever
+changes a byte. ``OUT/.work/journal.json``
 records every shard renamed into place and how many samples of each split they hold; a re-run with
 the same inputs and options reads it, keeps those shards, skips what they hold (without encoding
 their images) and carries on, so an interrupted run ends with the same shards as an uninterrupted
@@ -21,10 +23,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import multiprocessing
 import shutil
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from itertools import islice
@@ -35,6 +35,7 @@ import numpy as np
 
 from schemas import shard_format as S
 from schemas.atomic import write_text_atomic
+from schemas.executor import Executor, ExecutorKind, ExecutorOptions, TaskFailed
 from schemas.hashing import sha256_file
 from schemas.labels import labels_path_for
 from schemas.shard_manifest import (
@@ -60,7 +61,8 @@ from shard.episode import (
     EpisodeJob,
     EpisodePlan,
     ImageTransform,
-    encode_episode,
+    encode_group,
+    failed_account,
     plan_episode,
     plan_samples,
     save_account,
@@ -89,6 +91,8 @@ class ShardOptions:
     labels_dir: Path | None = None  # sidecars as DIR/{episode_id}.labels.json; else beside
     jobs: int = 1
     image_transform: ImageTransform | None = None  # (side, rgb) -> rgb, before the resize
+    executor: ExecutorKind = "local"  # where the episode groups are encoded (schemas.executor)
+    ray_address: str | None = None  # with executor "ray": the cluster to join; None: start one
 
     def check(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -101,7 +105,7 @@ class ShardOptions:
             raise InputError(f"--jobs must be at least 1, got {self.jobs}")
 
     def key(self) -> dict:
-        """What the output depends on besides the inputs (``jobs`` is not in it)."""
+        """What the output depends on besides the inputs (``jobs`` and the executor are not)."""
         t = self.image_transform
         return {
             "val_fraction": self.val_fraction,
@@ -217,39 +221,70 @@ def _load_result(json_path: Path) -> dict | None:
         return None
 
 
+# About this many frames make one task of the executor (a couple of minutes of video at 30 fps):
+# short episodes travel together, a long one alone.
+GROUP_FRAMES = 3600
+
+
+def episode_groups(
+    episodes: Sequence[str], frames: Callable[[str], int | None], workers: int
+) -> list[tuple[str, ...]]:
+    """``episodes`` cut, in order, into the executor's tasks: consecutive episodes of about
+    ``GROUP_FRAMES`` frames (one of unknown length alone), and at least two tasks per worker while
+    there are episodes enough."""
+    most = max(1, -(-len(episodes) // (2 * workers)))
+    groups: list[tuple[str, ...]] = []
+    group: list[str] = []
+    n = 0
+    for e in episodes:
+        f = frames(e)
+        if group and (len(group) >= most or f is None or n + f > GROUP_FRAMES):
+            groups.append(tuple(group))
+            group, n = [], 0
+        group.append(e)
+        n += GROUP_FRAMES if f is None else f
+    if group:
+        groups.append(tuple(group))
+    return groups
+
+
 class _Runner:
-    """Feeds episodes to the spooler (in-process or a spawn pool) and hands results out in order."""
+    """Hands out each episode's account, then its samples, in the shard order: spooled by the
+    executor's tasks (``--jobs N > 1`` or ``--executor ray``), left in the spool by an earlier run,
+    or (one local job) planned right here."""
 
-    def __init__(self, jobs: dict[str, EpisodeJob], order: list[str], n_workers: int):
-        self.jobs, self.order = jobs, order
-        self.pool = None
-        if n_workers > 1:
-            ctx = multiprocessing.get_context("spawn")
-            self.pool = ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx)
-        self.lookahead = 2 * n_workers
-        self.futures: dict[str, Future] = {}
-        self.pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
-        self.plans: dict[
-            str, EpisodePlan | dict
-        ] = {}  # in-process: the plan behind an account just made
-
-    def _submit_ahead(self) -> None:
-        if self.pool is None:
-            return
-        while self.pending and len(self.futures) < self.lookahead:
-            e = self.pending.pop(0)
-            self.futures[e] = self.pool.submit(encode_episode, self.jobs[e])
+    def __init__(
+        self,
+        jobs: dict[str, EpisodeJob],
+        order: list[str],
+        executor: ExecutorOptions,
+        frames: Callable[[str], int | None],
+    ):
+        self.jobs = jobs
+        # In-process: the plan behind an account just made.
+        self.plans: dict[str, EpisodePlan | dict] = {}
+        self.ready: dict[str, dict] = {}  # accounts from the executor, not yet handed out
+        pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
+        self.by_task = set() if executor.in_process else set(pending)
+        self.pool: Executor | None = None
+        if self.by_task:
+            self.pool = Executor(executor).__enter__()
+            groups = episode_groups(pending, frames, executor.jobs)
+            self.accounts = self.pool.map(
+                encode_group, (tuple(jobs[e] for e in g) for g in groups), ordered=True
+            )
 
     def result(self, episode_id: str) -> dict:
-        """The episode's account; with workers, its spool is written (or there from a past run)."""
+        """The episode's account; with tasks, its spool is written (or there from a past run)."""
         job = self.jobs[episode_id]
-        self._submit_ahead()
-        if episode_id in self.futures:
-            result = self.futures.pop(episode_id).result()
-            self._submit_ahead()
-            return result
-        if episode_id in self.pending:
-            self.pending.remove(episode_id)
+        if episode_id in self.by_task:
+            while episode_id not in self.ready:
+                group, accounts = next(self.accounts)
+                if isinstance(accounts, TaskFailed):
+                    accounts = [failed_account(j, f"{j.path}: {accounts.reason}") for j in group]
+                self.ready.update((j.episode_id, a) for j, a in zip(group, accounts, strict=True))
+            self.by_task.discard(episode_id)
+            return self.ready.pop(episode_id)
         result = _load_result(spool_paths(job.spool, episode_id)[2])
         if result is not None:
             return result
@@ -272,9 +307,9 @@ class _Runner:
     def forget(self, episode_id: str) -> None:
         self.plans.pop(episode_id, None)
 
-    def close(self, cancel: bool = False) -> None:
+    def close(self) -> None:
         if self.pool is not None:
-            self.pool.shutdown(wait=True, cancel_futures=cancel)
+            self.pool.close()
 
 
 def run_shard(
@@ -294,6 +329,9 @@ def run_shard(
     :class:`InputError` for bad usage or input.
     """
     options.check()
+    executor = ExecutorOptions(
+        kind=options.executor, jobs=options.jobs, ray_address=options.ray_address
+    )
     out_dir = Path(out_dir)
     progress = progress or (lambda *_: None)
     conditions = parse_where(options.where)
@@ -370,7 +408,12 @@ def run_shard(
         for e in by_id
     }
     order = [e for s in SPLITS for e in splits.episodes(s)]
-    runner = _Runner(jobs, order, options.jobs)
+
+    def frames_of(e: str) -> int | None:
+        frames = by_id[e].row.get("frames")
+        return int(frames) if frames is not None else None
+
+    runner = _Runner(jobs, order, executor, frames_of)
     results: dict[str, dict] = {}
     done = 0
     progress("episodes", 0, len(order))
@@ -423,10 +466,8 @@ def run_shard(
             for p in sorted(folder.glob(S.SHARD_GLOB)):
                 if int(p.stem.split("-")[1]) >= n_shards:
                     p.unlink()
-    except BaseException:
-        runner.close(cancel=True)
-        raise
-    runner.close()
+    finally:
+        runner.close()
 
     _write_instructions(out_dir, results)
     _write_stats(out_dir, spool, splits, results)

@@ -7,7 +7,17 @@ from typing import Annotated
 
 import typer
 
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, progress_bar, user_errors
+from schemas.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    ExecutorOption,
+    RayAddressOption,
+    console,
+    fail,
+    out,
+    progress_bar,
+    user_errors,
+)
 from schemas.errors import UserError
 
 
@@ -38,6 +48,8 @@ def ingest_command(
     ],
     out_dir: Annotated[Path, typer.Option("-o", "--out", help="Output folder for episodes.")],
     jobs: Annotated[int, typer.Option(min=1, help="Sessions processed in parallel.")] = 1,
+    executor: ExecutorOption = "local",
+    ray_address: RayAddressOption = None,
     image_codec: Annotated[
         str,
         typer.Option(help="video: H.264 passed through as CompressedVideo; jpeg: CompressedImage."),
@@ -60,15 +72,18 @@ def ingest_command(
 
     Writes OUT/<session>_epNNNN.mcap (format v1), OUT/episodes.parquet (one QC row per episode),
     OUT/sessions.parquet (the frame account of each session) and OUT/quarantine/<session>.json for
-    sessions that could not be used. Unchanged sessions are skipped on a re-run. Exits 1 when any
-    session was quarantined, 2 when the output cannot be written.
+    sessions that could not be used. Unchanged sessions are skipped on a re-run. Each session is
+    one task (--executor ray: a Ray task; a worker that dies is retried). Exits 1 when any session
+    was quarantined, 2 when the output cannot be written.
     """
+    from schemas.executor import ExecutorOptions
     from umi_ingest.report import print_outcome, print_summary
     from umi_ingest.run import find_sessions, ingest_many
     from umi_ingest.session import IngestOptions
 
     if image_codec not in ("video", "jpeg"):
         fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
+    run_on = ExecutorOptions(kind=executor, jobs=jobs, ray_address=ray_address)
     sources = find_sessions(sessions)
     options = IngestOptions(
         image_codec=image_codec, offset_ms=offset_ms, pseudonym_secret=pseudonym_secret
@@ -78,7 +93,7 @@ def ingest_command(
             sources,
             out_dir,
             options,
-            jobs=jobs,
+            executor=run_on,
             progress=lambda src, name, done, total: bar(f"{Path(src).name} {name}", done, total),
             on_done=lambda o: print_outcome(console, o),
         )

@@ -3,7 +3,8 @@
 Per session: skip it when its inputs (by content hash, with the options) were ingested already and
 every episode file is whole; else ingest it and replace its catalog rows and stale episode files;
 or, when it cannot be ingested, write a quarantine record (``quarantine/<session>.json``) with the
-reason. The catalogs are written by this process only, after each session, atomically.
+reason. Each session is a task of an executor (``schemas.executor``: a local process pool, or
+Ray); the catalogs are written by this process only, after each session, atomically.
 """
 
 from __future__ import annotations
@@ -11,15 +12,14 @@ from __future__ import annotations
 import json
 import os
 import traceback
-from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Literal
 
 from schemas import catalog
 from schemas.atomic import write_text_atomic
+from schemas.executor import Executor, ExecutorOptions, Report, TaskFailed
 from schemas.mcap_format import read_episode_info
 from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
@@ -212,21 +212,52 @@ def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
     return outcome
 
 
-def _worker(source: str, out_dir: str, options: IngestOptions, queue) -> SessionOutcome:
-    def progress(name: str, done: int, total: int) -> None:
-        queue.put((source, name, done, total))
+@dataclass(frozen=True)
+class SessionTask:
+    """One session to ingest: the unit of work an executor runs."""
 
-    return ingest_one(Path(source), Path(out_dir), options, progress)
+    source: str
+    out_dir: str
+    options: IngestOptions
+
+
+def ingest_task(task: SessionTask, report: Report) -> SessionOutcome:
+    """What an executor runs per session; ``report(source, name, done, total)`` shows progress."""
+
+    def progress(name: str, done: int, total: int) -> None:
+        report(task.source, name, done, total)
+
+    return ingest_one(Path(task.source), Path(task.out_dir), task.options, progress)
+
+
+def _unfinished(task: SessionTask, failed: TaskFailed) -> SessionOutcome:
+    """The quarantine of a session whose task gave no outcome (its worker died, or a bug)."""
+    if isinstance(failed.error, OutputError):
+        raise failed.error  # the output folder cannot be written: no session can be
+    source = Path(task.source)
+    notes = (
+        traceback.format_exception(failed.error) if failed.error is not None else [failed.reason]
+    )
+    return SessionOutcome(
+        task.source,
+        _session_id(source),
+        "quarantined",
+        failed.reason,
+        notes=[line for chunk in notes for line in chunk.rstrip().splitlines()],
+    )
 
 
 def ingest_many(
-    sources: list[Path],
+    sources: Iterable[Path],
     out_dir: Path,
     options: IngestOptions,
     jobs: int = 1,
     progress: Callable[[str, str, int, int], None] | None = None,
     on_done: Callable[[SessionOutcome], None] | None = None,
+    executor: ExecutorOptions | None = None,
 ) -> list[SessionOutcome]:
+    """Ingest ``sources`` into ``out_dir``, each session a task of ``executor`` (default: local,
+    ``jobs`` processes); the outcomes as recorded, in the order the sessions finished."""
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -235,43 +266,21 @@ def ingest_many(
         probe.unlink()
     except OSError as exc:
         raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
+    sources = list(sources)
+    run_on = executor or ExecutorOptions(jobs=jobs)
+    if run_on.kind == "local" and len(sources) <= 1:
+        run_on = ExecutorOptions()  # no pool to start for one session
     outcomes = []
-
-    def finish(outcome: SessionOutcome) -> None:
-        try:
-            outcome = record(out_dir, outcome)
-        except OSError as exc:
-            raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
-        outcomes.append(outcome)
-        if on_done:
-            on_done(outcome)
-
-    if jobs <= 1 or len(sources) <= 1:
-        for s in sources:
-            cb = (lambda n, d, t, s=s: progress(str(s), n, d, t)) if progress else None
-            finish(ingest_one(Path(s), out_dir, options, cb))
-        return outcomes
-    # Spawned, not forked: forking a process that already runs decoder and BLAS threads can leave
-    # a child holding a lock no thread will release (seen as crashes under load).
-    context = get_context("spawn")
-    with context.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=context) as pool:
-        queue = manager.Queue()
-        futures = [pool.submit(_worker, str(s), str(out_dir), options, queue) for s in sources]
-        pending = set(futures)
-        while pending:
-            while not queue.empty():
-                item = queue.get()
-                if progress:
-                    progress(*item)
-            done = [f for f in pending if f.done()]
-            for f in done:
-                pending.discard(f)
-                finish(f.result())
-            if pending:
-                try:
-                    item = queue.get(timeout=0.2)
-                    if progress:
-                        progress(*item)
-                except Exception:  # noqa: BLE001 - queue.Empty: nothing new to show yet
-                    pass
+    tasks = (SessionTask(str(s), str(out_dir), options) for s in sources)
+    with Executor(run_on, progress) as pool:
+        for task, result in pool.map(ingest_task, tasks):
+            outcome = _unfinished(task, result) if isinstance(result, TaskFailed) else result
+            try:
+                outcome = record(out_dir, outcome)
+            except OSError as exc:
+                raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
+            # Its episode rows are in the catalog now: the driver keeps only the account.
+            outcomes.append(replace(outcome, rows=()))
+            if on_done:
+                on_done(outcome)
     return outcomes
