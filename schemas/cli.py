@@ -68,8 +68,9 @@ ExecutorOption = Annotated[
     ExecutorKind,
     typer.Option(
         "--executor",
+        # "\\[": rich would read "[ray]" as markup and drop it.
         help="Where the tasks run: local (--jobs processes on this machine) or ray (--jobs tasks "
-        "at a time on Ray; pip install 'umi-pipeline[ray]'). Outputs are the same byte for byte.",
+        "at a time on Ray; pip install 'umi-pipeline\\[ray]'). Outputs are the same byte for byte.",
     ),
 ]
 RayAddressOption = Annotated[

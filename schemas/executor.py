@@ -224,8 +224,7 @@ class Executor:
             if self.options.kind == "ray":
                 self._start_ray()
             elif not self.options.in_process and self.progress is not None:
-                # Spawned, not forked, as the pool's workers: a forked manager would inherit the
-                # decoder and BLAS threads' locks.
+                # Spawned, as the pool's workers are (see _map_pool).
                 self._manager = get_context("spawn").Manager()
                 self._queue = self._manager.Queue()
         except BaseException:
@@ -311,6 +310,8 @@ class Executor:
         timeout = _POLL_S if self._queue is not None else None
         while True:
             if self._pool is None:
+                # Spawned, not forked: forking a process that already runs decoder and BLAS
+                # threads can leave a child holding a lock no thread will release.
                 self._pool = ProcessPoolExecutor(self.options.jobs, mp_context=get_context("spawn"))
             for index, item, attempt in again:
                 futures[self._pool.submit(fn, item, report)] = (index, item, attempt)

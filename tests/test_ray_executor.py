@@ -17,14 +17,17 @@ from pathlib import Path
 
 import psutil
 import pytest
+from typer.testing import CliRunner
 
 from curate.detect import detect
 from schemas import catalog
 from schemas.episode_read import read_episode
+from schemas.errors import MissingExtra
 from schemas.executor import Executor, ExecutorOptions, TaskFailed
 from schemas.labels import LabelsDocument, render_sentence, save_labels
 from schemas.versioning import LABELS
 from shard.run import ShardOptions, run_shard
+from umi.cli import app
 from umi_ingest.run import ingest_many
 from umi_ingest.session import IngestOptions
 from umi_sim.session import SimConfig, simulate
@@ -304,3 +307,19 @@ def test_ray_shard_writes_the_local_executors_bytes(local_ingest, ray_cluster, t
     for f in files.values():
         f.pop("manifest.json")
     assert files["ray"] == files["local"] and any(n.endswith(".tar") for n in files["ray"])
+
+
+def test_without_ray_installed_the_error_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # what `import ray` meets where it is absent
+    with pytest.raises(MissingExtra, match=r"umi-pipeline\[ray\]"):
+        Executor(ExecutorOptions(kind="ray")).__enter__()
+
+
+@pytest.mark.parametrize(
+    "command", [["ingest", "-o", "{out}"], ["qc", "detect"], ["shard", "-o", "{out}"]]
+)
+def test_a_ray_address_without_the_ray_executor_is_a_usage_error(command, tmp_path):
+    args = [a.format(out=tmp_path / "out") for a in command]
+    result = CliRunner().invoke(app, [*args, str(tmp_path), "--ray-address", "auto"])
+    assert result.exit_code == 2
+    assert "--ray-address needs --executor ray" in result.output
