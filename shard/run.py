@@ -11,12 +11,12 @@ With ``jobs > 1`` or the Ray executor, tasks of consecutive episodes (``episode_
 processes or Ray tasks, ``schemas.executor``) also spool the episodes' samples there and this
 process copies them into the shards in the order above; with one local job the samples go straight
 into the shards. The order is the same either way, so neither ``--jobs`` nor ``--executor`` ever
-changes a byte. ``OUT/.work/journal.json``
-records every shard renamed into place and how many samples of each split they hold; a re-run with
-the same inputs and options reads it, keeps those shards, skips what they hold (without encoding
-their images) and carries on, so an interrupted run ends with the same shards as an uninterrupted
-one. When everything is written, ``.work`` is removed; a re-run that finds a manifest with the
-same fingerprint and its shards is up to date and writes nothing.
+changes a byte. ``OUT/.work/journal.json`` records every shard renamed into place and how many
+samples of each split they hold; a re-run with the same inputs and options reads it, keeps those
+shards, skips what they hold (without encoding their images) and carries on, so an interrupted run
+ends with the same shards as an uninterrupted one. When everything is written, ``.work`` is
+removed; a re-run that finds a manifest with the same fingerprint and its shards is up to date and
+writes nothing.
 """
 
 from __future__ import annotations

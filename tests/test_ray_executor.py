@@ -15,6 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+import executor_tasks as tasks
 import psutil
 import pytest
 from typer.testing import CliRunner
@@ -26,7 +27,7 @@ from schemas.errors import MissingExtra
 from schemas.executor import Executor, ExecutorOptions, TaskFailed
 from schemas.labels import LabelsDocument, render_sentence, save_labels
 from schemas.versioning import LABELS
-from shard.run import ShardOptions, run_shard
+from shard.run import GROUP_FRAMES, ShardOptions, episode_groups, run_shard
 from umi.cli import app
 from umi_ingest.run import ingest_many
 from umi_ingest.session import IngestOptions
@@ -44,8 +45,8 @@ def ray_cluster():
     import ray
 
     ray.init(address="local", num_cpus=RAY_CPUS, include_dashboard=False)
-    # This module's own task functions travel by value: Ray's workers cannot import tests/.
-    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    # The tests' own task functions travel by value: Ray's workers cannot import tests/.
+    ray.cloudpickle.register_pickle_by_value(tasks)
     assert ray.util.get_node_ip_address() == "127.0.0.1"
     yield ray
     ray.shutdown()
@@ -171,25 +172,13 @@ class _MarkerKiller(_Killer):
             time.sleep(0.02)
 
 
-def _sleep_until_killed(marker: Path, _report) -> int:
-    """First attempt: write its pid into ``marker`` and wait to be killed; a retry finds the
-    marker and returns its own pid. Without a ``marker`` name: return at once."""
-    if marker.exists() or marker.name.startswith("quick"):
-        return os.getpid()
-    tmp = marker.with_suffix(".tmp")
-    tmp.write_text(str(os.getpid()))
-    tmp.replace(marker)  # whole, or not there: the killer never reads half a pid
-    time.sleep(300)
-    return -1
-
-
 def test_a_ray_worker_killed_more_often_than_retried_is_a_failure_record(ray_cluster, tmp_path):
     markers = [tmp_path / "quick0", tmp_path / "slow", tmp_path / "quick1"]
     killer = _MarkerKiller(markers[1])
     killer.start()
     try:
         with Executor(ExecutorOptions(kind="ray", jobs=2, max_retries=0)) as pool:
-            results = dict(pool.map(_sleep_until_killed, markers))
+            results = dict(pool.map(tasks.sleep_until_killed, markers))
     finally:
         killer.stop.set()
         killer.join()
@@ -206,19 +195,12 @@ def test_the_local_pool_runs_again_the_tasks_of_a_pool_a_killed_worker_broke(tmp
     killer.start()
     try:
         with Executor(ExecutorOptions(jobs=2, max_retries=1)) as pool:
-            results = dict(pool.map(_sleep_until_killed, markers))
+            results = dict(pool.map(tasks.sleep_until_killed, markers))
     finally:
         killer.stop.set()
         killer.join()
     assert killer.killed is not None
     assert all(isinstance(r, int) and r not in (-1, killer.killed) for r in results.values())
-
-
-def _double(x: int, report) -> int:
-    report("doubled", x)
-    if x == 5:
-        raise ValueError("five is not allowed")
-    return 2 * x
 
 
 @pytest.mark.parametrize("ordered", [True, False])
@@ -236,7 +218,9 @@ def test_no_more_than_the_window_is_in_flight(ordered, ray_cluster):
     shown = []
     options = ExecutorOptions(kind="ray", jobs=RAY_CPUS, window=window)
     with Executor(options, progress=lambda *a: shown.append(a)) as pool:
-        for received, (item, result) in enumerate(pool.map(_double, items(), ordered=ordered), 1):
+        for received, (item, result) in enumerate(
+            pool.map(tasks.double, items(), ordered=ordered), 1
+        ):
             # Taken from the iterable but not yet handed back: at most the window.
             out_of_driver.append(pulled - (received - 1))
             assert pulled - received < window
@@ -323,3 +307,14 @@ def test_a_ray_address_without_the_ray_executor_is_a_usage_error(command, tmp_pa
     result = CliRunner().invoke(app, [*args, str(tmp_path), "--ray-address", "auto"])
     assert result.exit_code == 2
     assert "--ray-address needs --executor ray" in result.output
+
+
+def test_episode_groups_keep_the_order_and_size_tasks_by_frames():
+    frames = {"a": 1000, "b": 1000, "c": 2000, "d": None, "e": 10, "f": 10, "g": 10, "h": 4000}
+    groups = episode_groups(list(frames), frames.get, workers=1)
+    assert [e for g in groups for e in g] == list(frames)
+    # At most GROUP_FRAMES a group (one longer episode alone), an unknown length alone, and with
+    # 8 episodes for one worker no more than 4 a group (two tasks per worker at least).
+    assert groups == [("a", "b"), ("c",), ("d",), ("e", "f", "g"), ("h",)]
+    assert GROUP_FRAMES == 3600
+    assert episode_groups(list(frames), frames.get, workers=4) == [(e,) for e in frames]
