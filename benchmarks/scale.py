@@ -12,7 +12,8 @@ Data: simulated sessions (``umi simulate``; the shared fixtures hold no raw sess
   goes first; ``..._runs`` the ratio of each pair, with its spread. The Ray is started once before
   the runs (as a cluster is up before a job joins it; ``ray_start_s`` is that start), its workers
   warm after the first run, while the local side starts its process pool in every run as the
-  command does (``local_pool_start_s``: what that start costs, measured apart);
+  command does (``local_pool_start_s``: what that start costs, measured apart;
+  ``ray_over_local_without_pool_start``: the best Ray run over the best local run less it);
   ``ray_over_local_cold``: the Ray run that starts and stops its own Ray (``--executor ray``
   without ``--ray-address``, one command on one machine) over the local run. Target: <= 1.1.
   ``outputs_identical``: the two sides wrote the same bytes (every file of the output folder).
@@ -241,6 +242,8 @@ def main() -> None:
             "ray_over_local": best["ray"] / best["local"],
             "ray_over_local_runs": spread(pairs),
             "ray_over_local_cold": cold["wall_s"] / median_local,
+            # The warm Ray pays no pool start; the local side's, measured apart, taken off.
+            "ray_over_local_without_pool_start": best["ray"] / (best["local"] - pool_start),
             "target_ray_over_local": 1.1,
             "wall_s": {k: spread(x["wall_s"] for x in v) for k, v in runs.items()},
             "best_wall_s": best,
