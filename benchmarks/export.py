@@ -5,15 +5,18 @@
 On one simulated two-camera session (a seed the tests do not use), ingested with H.264
 passthrough, each episode labelled with one clip. Per repeat, interleaved on the same machine:
 
-- ``floor``: every video message of every episode and camera decoded once with PyAV's H.264
-  decoder (``--threads`` FFmpeg threads, frames left in YUV: no colour conversion, nothing
-  written); frames/s counts dataset frames (episode frames, both cameras together per frame).
+- ``floor``: one pass over each episode MCAP's video messages, every one decoded once with PyAV's
+  H.264 decoder (one per camera, ``--threads`` FFmpeg threads, frames left in YUV: no colour
+  conversion, nothing written); frames/s counts dataset frames (episode frames, both cameras
+  together per frame).
 - each export of :data:`EXPORTS` on the same episodes and the same ``--threads``, into a fresh
   folder; frames/s of the dataset frames it wrote.
 
 ``ratio`` = export frames/s / floor frames/s (the median over repeats of the per-repeat ratios),
-with medians and min/max of each side. Passthrough (``lerobot_h264``) still decodes every frame
-once, for LeRobot's image statistics, so it should sit near 1.0; encoding (``lerobot_av1``) also
+with medians and min/max of each side. Passthrough (``lerobot_h264``) decodes a copied stream
+only as far as LeRobot's image-statistics sample needs (each sampled frame from the keyframe
+before it: nearly every frame of a short episode, whose sample is every frame up to 100, fewer of
+a long one), so it should sit near 1.0; encoding (``lerobot_av1``) also
 pays the encoder, and ``umi_zarr`` decodes every frame of both cameras, resizes it and pays UMI's
 JPEG XL encoder (``--threads`` worker threads). Another export adds itself with :func:`register`
 (name -> function writing the dataset and returning the frames written and what it did).
@@ -40,10 +43,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import av  # noqa: E402
+from mcap.reader import make_reader  # noqa: E402
+from mcap_protobuf.decoder import DecoderFactory  # noqa: E402
 
-from export.frames import decode_only_inside, iter_video_packets  # noqa: E402
+from export.frames import decode_only_inside, video_packets  # noqa: E402
 from export.lerobot import LeRobotOptions, export_lerobot  # noqa: E402
 from export.umi_zarr import export_umi_zarr  # noqa: E402
+from schemas import mcap_format as M  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
 from schemas.labels import LabelsDocument, save_labels  # noqa: E402
 from schemas.versioning import LABELS  # noqa: E402
@@ -63,10 +69,13 @@ def _lerobot(codec: str) -> ExportFn:
         opts = LeRobotOptions(labels_dir=labels, video_codec=codec, threads=threads)
         s = export_lerobot([episodes], out, opts)
         did = {
-            "what": f"umi export lerobot --video-codec {codec}: episode read, state/action, "
-            "data Parquet, stats (vectors; images sampled, decoded from the episode), MP4s",
+            "what": f"umi export lerobot --video-codec {codec}: episode read (one pass over the "
+            "MCAP, video included), state/action, data Parquet, stats (vectors; images: "
+            "LeRobot's sample, decoded from the episode only as far as the sample needs where "
+            "the stream is copied, whole where it is encoded), MP4s",
             "video": s.video,
             "frames_decoded": s.frames_decoded,
+            "packets_not_decoded": s.packets_not_decoded,
             "frames_encoded": s.frames_encoded,
             "packets_copied": s.packets_copied,
         }
@@ -93,17 +102,25 @@ register("umi_zarr", _umi_zarr)
 
 
 def floor(episodes: list[Path], threads: int) -> tuple[int, int]:
-    """(dataset frames, video messages decoded): every camera's video decoded once."""
+    """(dataset frames, video messages decoded): one pass over each MCAP's video messages, every
+    one decoded once (one decoder per camera); the frame count comes from the MCAP summary."""
     frames = decoded = 0
     for path in episodes:
-        ep = read_episode(path)
-        frames += ep.n_frames
-        for side in ep.cameras:
+        info = M.read_episode_info(path)
+        poses = [M.topic(s, "tcp_pose") for s in M.SIDES if M.topic(s, "tcp_pose") in info.channels]
+        frames += info.message_counts[poses[0]]
+        topics = {M.topic(s, "video"): s for s in M.SIDES if M.topic(s, "video") in info.channels}
+        codecs = {}
+        for side in topics.values():
             codec = av.CodecContext.create("h264", "r")
             codec.thread_count = threads
             codec.thread_type = "AUTO"
-            for p in iter_video_packets(path, side, ep.t_ns):
-                decoded += len(codec.decode(av.Packet(p.data)))
+            codecs[side] = codec
+        with path.open("rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, _, msg in reader.iter_decoded_messages(topics=list(topics)):
+                decoded += len(codecs[topics[channel.topic]].decode(av.Packet(msg.data)))
+        for codec in codecs.values():
             decoded += len(codec.decode(None))
     return frames, decoded
 
@@ -136,11 +153,8 @@ def passthrough_clean(episodes: list[Path]) -> list[Path]:
     ``schemas/export_lerobot_v3.md``)."""
     clean = []
     for path in episodes:
-        ep = read_episode(path)
-        ok = True
-        for side in ep.cameras:
-            ok &= not decode_only_inside(list(iter_video_packets(path, side, ep.t_ns)))
-        if ok:
+        ep = read_episode(path, video=True)
+        if not any(decode_only_inside(video_packets(ep, side)) for side in ep.video):
             clean.append(path)
     return clean
 
@@ -213,8 +227,9 @@ def main() -> None:
             "threads": args.threads,
             "repeats": args.repeats,
             "floor": {
-                "what": "PyAV H.264 decode of every video message of every episode and camera, "
-                "once, frames left in YUV; nothing else",
+                "what": "one pass over each MCAP's video messages, each decoded once by PyAV's "
+                "H.264 decoder (one per camera, the export's threads), frames left in YUV; "
+                "nothing else (frame count from the MCAP summary)",
                 "video_messages_decoded": decoded,
                 "frames_per_s": _spread(floor_fps),
             },

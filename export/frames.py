@@ -17,7 +17,7 @@ Shared by every export (LeRobot, UMI zarr): what "frame k" holds is decided here
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +38,8 @@ __all__ = [
     "ExportInputError",
     "read_export_episode",
     "decode_only_inside",
+    "needed_for_decoding",
+    "video_packets",
     "EpisodeFrames",
     "VideoPacket",
     "find_labels",
@@ -46,13 +48,21 @@ __all__ = [
     "read_frames",
     "hold_invalid",
     "continuous_quaternions",
-    "iter_video_packets",
 ]
 
 
 # An input an export cannot use (the message names the file and the field): the error of the
 # shared episode finder, so one except clause covers both.
 ExportInputError = EpisodeInputError
+
+
+@dataclass(frozen=True)
+class VideoPacket:
+    """One ``/{side}_camera/video`` message: an H.264 Annex B access unit."""
+
+    frame: int | None  # episode frame index; None for a decode-only message
+    data: bytes
+    keyframe: bool  # holds an IDR slice
 
 
 @dataclass
@@ -68,6 +78,7 @@ class EpisodeFrames:
     valid: dict[str, np.ndarray]  # arm -> (n,) bool: pose and width measured at this frame
     tasks: list[str]  # (n,) task text per frame
     labels_path: Path | None
+    video: dict[str, list[VideoPacket]]  # side -> its H.264 messages (read in the same pass)
 
     @property
     def n_frames(self) -> int:
@@ -141,11 +152,11 @@ def continuous_quaternions(q_xyzw: np.ndarray) -> np.ndarray:
     return q
 
 
-def read_export_episode(path: Path) -> Episode:
+def read_export_episode(path: Path, *, video: bool = False) -> Episode:
     """:func:`schemas.episode_read.read_episode`, with a damaged or foreign file (the mcap library's
     own errors included) as one :data:`ExportInputError` naming it."""
     try:
-        return read_episode(path)
+        return read_episode(path, video=video)
     except (
         EpisodeReadError,
         SchemaVersionError,
@@ -163,7 +174,7 @@ def read_frames(
 ) -> EpisodeFrames:
     """Read one episode for export. ``require_labels``: refuse an episode without a sidecar
     (else its frames get the session's task brief, or its task id)."""
-    ep = read_export_episode(path)
+    ep = read_export_episode(path, video=True)
     labels = None
     if labels_path is not None:
         labels = read_labels(labels_path, ep)
@@ -201,16 +212,8 @@ def read_frames(
         valid=valid,
         tasks=tasks_per_frame(labels, ep.n_frames, fallback),
         labels_path=labels_path,
+        video={side: video_packets(ep, side) for side in ep.video},
     )
-
-
-@dataclass(frozen=True)
-class VideoPacket:
-    """One ``/{side}_camera/video`` message: an H.264 Annex B access unit."""
-
-    frame: int | None  # episode frame index; None for a decode-only message
-    data: bytes
-    keyframe: bool  # holds an IDR slice
 
 
 def decode_only_inside(packets: Sequence[VideoPacket]) -> bool:
@@ -220,16 +223,28 @@ def decode_only_inside(packets: Sequence[VideoPacket]) -> bool:
     return any(p.frame is None for p in packets[lead:])
 
 
-def iter_video_packets(path: Path, side: str, t_ns: np.ndarray) -> Iterator[VideoPacket]:
-    """Every video message of one camera in stream order, with its episode frame (or None)."""
-    from mcap.reader import make_reader
-    from mcap_protobuf.decoder import DecoderFactory
+def video_packets(ep: Episode, side: str) -> list[VideoPacket]:
+    """The video messages of one camera (``read_episode(video=True)``) in stream order, each with
+    its episode frame (or None: a decode-only message)."""
+    out = []
+    for log_time, data in ep.video.get(side, []):
+        k = int(np.searchsorted(ep.t_ns, log_time))
+        is_frame = k < ep.t_ns.size and ep.t_ns[k] == log_time
+        out.append(VideoPacket(k if is_frame else None, data, NAL_IDR in nal_unit_types(data)))
+    return out
 
-    topic = M.topic(side, "video")
-    with path.open("rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, _, message, msg in reader.iter_decoded_messages(topics=[topic]):
-            k = int(np.searchsorted(t_ns, message.log_time))
-            is_frame = k < t_ns.size and t_ns[k] == message.log_time
-            data = bytes(msg.data)
-            yield VideoPacket(k if is_frame else None, data, NAL_IDR in nal_unit_types(data))
+
+def needed_for_decoding(packets: Sequence[VideoPacket], wanted: set[int]) -> list[bool]:
+    """Which messages must be decoded to get the frames ``wanted``: each wanted frame's message
+    and those from the IDR keyframe before it (the decoder's references start there). The rest
+    (a keyframe interval's messages after its last wanted frame) are skipped; the decoder
+    resumes cleanly at the next IDR."""
+    need = [False] * len(packets)
+    carry = False  # a wanted frame follows within this keyframe interval
+    for i in range(len(packets) - 1, -1, -1):
+        p = packets[i]
+        carry = carry or (p.frame is not None and p.frame in wanted)
+        need[i] = carry
+        if p.keyframe:
+            carry = False
+    return need

@@ -28,7 +28,7 @@ from export.frames import (
     ExportInputError,
     decode_only_inside,
     find_labels,
-    iter_video_packets,
+    needed_for_decoding,
     read_frames,
 )
 from export.stats import ImageStats, sample_indices, to_json, vector_stats
@@ -92,6 +92,7 @@ class ExportSummary:
     files: dict[str, int] = field(default_factory=dict)  # "data" / video key -> file count
     time_gaps: int = 0  # frames whose exposure spacing differs from 1/fps by over half a period
     frames_decoded: int = 0
+    packets_not_decoded: int = 0  # copied messages no sampled frame needed (stats: a sample)
     frames_encoded: int = 0
     packets_copied: int = 0
     wall_s: float = 0.0
@@ -239,9 +240,7 @@ class _Videos:
         ep_stats = ImageStats()
         codec = self.options.video_codec
         kind = fr.cameras[side]
-        packets = (
-            list(iter_video_packets(fr.episode.path, side, fr.t_ns)) if kind == "video" else []
-        )
+        packets = fr.video.get(side, []) if kind == "video" else []
         lead = next((i for i, p in enumerate(packets) if p.frame is not None), len(packets))
         inner_decode_only = decode_only_inside(packets)
         if kind == "image":
@@ -297,6 +296,13 @@ class _Videos:
 
         if kind == "video":
             assert decoder is not None
+            # A copied stream is decoded only as far as the sampled frames need; an encoded one
+            # is decoded whole.
+            need = (
+                needed_for_decoding(packets, sampled)
+                if mode == "passthrough"
+                else [True] * len(packets)
+            )
             for i, p in enumerate(packets):
                 if mode == "passthrough":
                     assert w is not None
@@ -304,6 +310,9 @@ class _Videos:
                         first_slot = w.slots
                     w.write_packet(p.data, p.keyframe)
                     self.summary.packets_copied += 1
+                if not need[i]:
+                    self.summary.packets_not_decoded += 1
+                    continue
                 pending.append(p.frame)
                 decoded(decoder.decode(av.Packet(p.data)))
             decoded(decoder.decode(None))

@@ -73,6 +73,9 @@ class Episode:
     metadata: dict[str, dict[str, str]]
     cameras: dict[str, str] = field(default_factory=dict)  # side -> "video" | "image"
     logs: list[tuple[int, str]] = field(default_factory=list)  # (t_ns, message) from /log
+    # side -> every /{side}_camera/video message as (log_time ns, Annex B bytes), in file order;
+    # filled only by read_episode(video=True)
+    video: dict[str, list[tuple[int, bytes]]] = field(default_factory=dict)
 
     @property
     def n_frames(self) -> int:
@@ -94,11 +97,13 @@ def _frame_index(t_ns: np.ndarray, log_time: int, path: Path, topic: str) -> int
     return k
 
 
-def read_episode(path: str | PathLike[str]) -> Episode:
+def read_episode(path: str | PathLike[str], *, video: bool = False) -> Episode:
     """Per-frame poses, widths and validity of every arm, the metadata and the log of one episode.
 
     Refuses another major schema version (via :func:`mcap_format.read_episode_info`). Reads every
-    message but the video ones; images come from :func:`iter_camera_frames`.
+    message but the video ones; images come from :func:`iter_camera_frames`. ``video``: keep the
+    H.264 messages too (``Episode.video``), from the same pass over the file, for a reader that
+    needs both (an exporter copying the stream) without reading the file twice.
     """
     path = Path(path)
     info = M.read_episode_info(path)
@@ -113,7 +118,9 @@ def read_episode(path: str | PathLike[str]) -> Episode:
     grips: dict[str, list[Any]] = {s: [] for s in sides}
     quals: dict[str, list[Any]] = {s: [] for s in sides}
     logs: list[tuple[int, str]] = []
-    topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC]
+    video_topics = {M.topic(s, "video"): s for s in M.SIDES} if video else {}
+    videos: dict[str, list[tuple[int, bytes]]] = {}
+    topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC, *video_topics]
     with path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
@@ -125,6 +132,8 @@ def read_episode(path: str | PathLike[str]) -> Episode:
                 grips[grip_topics[topic]].append((t, msg.width_m, msg.valid, msg.gap_ms))
             elif topic in qual_topics:
                 quals[qual_topics[topic]].append((t, msg.valid, msg.gap_ms))
+            elif topic in video_topics:
+                videos.setdefault(video_topics[topic], []).append((t, bytes(msg.data)))
             else:
                 logs.append((t, msg.message))
     if not sides or not poses[sides[0]]:
@@ -168,6 +177,7 @@ def read_episode(path: str | PathLike[str]) -> Episode:
         metadata=info.metadata,
         cameras=cameras,
         logs=logs,
+        video=videos,
     )
 
 

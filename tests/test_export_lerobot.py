@@ -15,8 +15,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 from typer.testing import CliRunner
 
-from export.frames import ExportInputError
+from export.frames import ExportInputError, VideoPacket, needed_for_decoding
 from export.lerobot import LeRobotOptions, export_lerobot, state_names
+from export.stats import downsample, sample_indices
 from schemas.episode_read import iter_camera_frames, read_episode
 from schemas.errors import UserError
 from schemas.labels import LabelsDocument, render_sentence, save_labels
@@ -264,6 +265,42 @@ def test_stats_cover_every_feature_in_lerobot_layout(exported):
     assert ep["stats/observation.images.left/count"] == [ep["length"]]  # all frames up to 100
     tasks = pq.read_table(root / "meta/tasks.parquet")
     assert json.loads(tasks.schema.metadata[b"pandas"])["index_columns"] == ["task"]
+
+
+def test_image_stats_are_lerobots_sample_of_the_episode(exported, small_episodes):
+    """Each episode's image statistics, recomputed here the way LeRobot's compute_stats does:
+    its sample of frames (all up to 100), each whole frame to RGB, strided, per channel."""
+    root, summary = exported
+    for row in episode_rows(root)[:2]:
+        path = small_episodes[0] / f"{row['umi/episode_id']}.mcap"
+        ep = read_episode(path)
+        want = sample_indices(ep.n_frames)
+        imgs = [downsample(rgb) for _, rgb in iter_camera_frames(path, "left", ep.t_ns, want)]
+        x = np.stack(imgs).reshape(-1, 3).astype(np.float64) / 255.0
+        key = "stats/observation.images.left"
+        assert row[f"{key}/count"] == [len(want)]
+        assert np.allclose(np.ravel(row[f"{key}/mean"]), x.mean(axis=0), atol=1e-9)
+        assert np.allclose(np.ravel(row[f"{key}/std"]), x.std(axis=0), atol=1e-9)
+        assert np.allclose(np.ravel(row[f"{key}/q50"]), np.quantile(x, 0.5, axis=0))
+        assert np.allclose(np.ravel(row[f"{key}/max"]), x.max(axis=0))
+    # every video message was decoded to a frame or skipped as not needed by the sample (none
+    # lost); a copied short episode's sample is all its frames, so only lead-in/tail is skipped
+    messages = sum(
+        len(m)
+        for p in small_episodes[0].glob("*.mcap")
+        for m in read_episode(p, video=True).video.values()
+    )
+    assert summary.frames_decoded + summary.packets_not_decoded == messages
+
+
+def test_decoding_stops_after_a_keyframe_intervals_last_wanted_frame():
+    # frames 0..9, IDR at 0 and 5, a lead-in decode-only message before frame 0
+    kinds = [(None, True)] + [(k, k in (5,)) for k in range(10)]
+    packets = [VideoPacket(k, b"", kf) for k, kf in kinds]
+    need = needed_for_decoding(packets, {0, 2, 7})
+    # lead-in + 0..2 (interval 1 up to its last wanted frame), 5..7 (from the IDR at 5)
+    assert need == [True, True, True, True, False, False, True, True, True, False, False]
+    assert all(needed_for_decoding(packets, set(range(10))))
 
 
 def test_files_split_at_the_size_limits(small_episodes, tmp_path):
