@@ -15,11 +15,16 @@ passthrough, each episode labelled with one clip. Per repeat, interleaved on the
 ``ratio`` = export frames/s / floor frames/s (the median over repeats of the per-repeat ratios),
 with medians and min/max of each side. Passthrough (``lerobot_h264``) decodes a copied stream
 only as far as LeRobot's image-statistics sample needs (each sampled frame from the keyframe
-before it: nearly every frame of a short episode, whose sample is every frame up to 100, fewer of
-a long one), so it should sit near 1.0; encoding (``lerobot_av1``) also
-pays the encoder, and ``umi_zarr`` decodes every frame of both cameras, resizes it and pays UMI's
-JPEG XL encoder (``--threads`` worker threads). Another export adds itself with :func:`register`
-(name -> function writing the dataset and returning the frames written and what it did).
+before it) and converts the sampled frames to RGB for the statistics, which the floor does not:
+LeRobot's sample is every frame of an episode up to 100 frames and 100 frames up to about 500,
+so on short episodes nearly every frame is decoded and most are converted, and passthrough sits
+below 1.0 by that conversion (``frames_sampled`` says how many); on long episodes the sample
+thins (n ** 0.75: 177 of 1000 frames) and more of the stream is copied undecoded
+(``packets_not_decoded``), which this session's short episodes do not show. Encoding
+(``lerobot_av1``) also pays the encoder, and ``umi_zarr`` decodes every frame of both cameras,
+resizes it and pays UMI's JPEG XL encoder (``--threads`` worker threads). Another export adds
+itself with :func:`register` (name -> function writing the dataset and returning the frames
+written and what it did).
 
 ``lerobot_h264_passthrough_only`` repeats ``lerobot_h264`` and the floor on the episodes whose
 streams can all be copied (a frame dropped mid-episode leaves a decode-only message that LeRobot's
@@ -76,6 +81,7 @@ def _lerobot(codec: str) -> ExportFn:
             "video": s.video,
             "frames_decoded": s.frames_decoded,
             "packets_not_decoded": s.packets_not_decoded,
+            "frames_sampled": s.frames_sampled,
             "frames_encoded": s.frames_encoded,
             "packets_copied": s.packets_copied,
         }

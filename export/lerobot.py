@@ -93,6 +93,7 @@ class ExportSummary:
     time_gaps: int = 0  # frames whose exposure spacing differs from 1/fps by over half a period
     frames_decoded: int = 0
     packets_not_decoded: int = 0  # copied messages no sampled frame needed (stats: a sample)
+    frames_sampled: int = 0  # camera frames converted to RGB for the image statistics
     frames_encoded: int = 0
     packets_copied: int = 0
     wall_s: float = 0.0
@@ -237,6 +238,7 @@ class _Videos:
         """Write one episode's frames of camera ``side``; its row fields and image statistics."""
         n = fr.n_frames
         sampled = set(sample_indices(n))
+        self.summary.frames_sampled += len(sampled)
         ep_stats = ImageStats()
         codec = self.options.video_codec
         kind = fr.cameras[side]
