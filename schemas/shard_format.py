@@ -50,6 +50,7 @@ __all__ = [
     "TOKEN_MAX",
     "META_REQUIRED_KEYS",
     "FORBIDDEN_EXTENSIONS",
+    "is_pickle_member",
     "KEY_PATTERN",
     "SHARD_PATTERN",
     "SHARD_GLOB",
@@ -144,7 +145,8 @@ def instruction_key(episode_id: str, step_id: str) -> str:
     return f"{episode_id}/{step_id}"
 
 
-def _is_forbidden(ext: str) -> bool:
+def is_pickle_member(ext: str) -> bool:
+    """A member extension that default decoders unpickle (:data:`FORBIDDEN_EXTENSIONS`)."""
     return any(ext.lower() == e[1:] or ext.lower().endswith(e) for e in FORBIDDEN_EXTENSIONS)
 
 
@@ -250,7 +252,7 @@ def validate_sample(
         add("__key__", f"invalid sample key {key!r}: use letters, digits, '_' and '-' (no dots)")
     exts = [k for k in sample if not k.startswith("__")]
     for ext in exts:
-        if _is_forbidden(ext):
+        if is_pickle_member(ext):
             add(ext, f"pickle-based extension {ext!r} is forbidden (default decoders unpickle it)")
         elif ext not in _CHECKS and ext != META_EXT:
             tail = next(

@@ -12,16 +12,27 @@ out in ``schemas/shard_format_v1.md`` ("Tar bytes") for any other writer:
   sorted); samples in the writer's order.
 
 :func:`iter_samples` reads a shard back raw (``{"__key__": key, ext: bytes}`` per sample, as
-``webdataset`` yields them undecoded) without webdataset, for rewriting.
+``webdataset`` yields them undecoded) without webdataset, for rewriting; :func:`read_index` lists
+where each member's bytes are (what the loader maps); :func:`iter_stream_samples` reads a stream.
+
+Reading is strict: Python's ``tarfile`` (and so webdataset) ends an archive quietly at the first
+damaged header after the first, or at a file cut at a header, which turns a damaged shard into a
+shorter one. Every reader here checks that each member's data lies inside the file and that what
+follows the last member is the end-of-archive marker (at least two zero blocks, nothing else), and
+raises :class:`ShardTarError` naming the shard, the member and the byte offset otherwise.
 """
 
 from __future__ import annotations
 
 import io
+import os
 import tarfile
 from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
 from os import PathLike
-from typing import Any, BinaryIO, Protocol
+from typing import IO, Any, BinaryIO, Protocol
+
+from schemas.errors import UserError
 
 __all__ = [
     "TAR_FORMAT",
@@ -32,7 +43,11 @@ __all__ = [
     "ordered_exts",
     "ShardTarWriter",
     "sample_tar_size",
+    "ShardTarError",
+    "SampleIndex",
+    "read_index",
     "iter_samples",
+    "iter_stream_samples",
 ]
 
 TAR_FORMAT = tarfile.PAX_FORMAT
@@ -112,25 +127,169 @@ def sample_tar_size(sample: Mapping[str, object]) -> int:
     return sum(512 + -(-n // 512) * 512 for n in sizes)
 
 
-def iter_samples(path: str | PathLike[str]) -> Iterator[dict[str, Any]]:
-    """Samples of a shard, raw, in file order: ``{"__key__": key, ext: bytes, ...}``.
+class ShardTarError(UserError, ValueError):
+    """A shard that is not a whole tar: cut short, a damaged header, not a tar at all. The message
+    names the shard, and the member and byte offset where reading stopped."""
+
+
+BLOCK = 512
+END_BLOCKS = 2  # the end-of-archive marker: two zero blocks
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    """Where one sample's members are in its shard: ``ext -> (data offset, size)``, file order."""
+
+    key: str
+    members: dict[str, tuple[int, int]]
+
+
+def _padded(n: int) -> int:
+    return -(-n // BLOCK) * BLOCK
+
+
+def _split_name(name: str) -> tuple[str, str]:
+    """(key, extension) of a member, as webdataset splits it: at the first dot of the base name."""
+    key, _, ext = name.rsplit("/", 1)[-1].partition(".")
+    return key, ext
+
+
+def _after(last: str | None) -> str:
+    return f"after member {last}" if last else "at the first member"
+
+
+def _check_tail(shard: str, tail: bytes | None, offset: int, size: int, last: str | None) -> None:
+    """``tail``: the bytes from ``offset`` (the end of the last member) to the end of the file."""
+    if tail is None or size - offset < END_BLOCKS * BLOCK:
+        raise ShardTarError(
+            f"{shard}: the tar ends early at byte {size} {_after(last)} (no end-of-archive "
+            "marker): the file was cut short; write the shard again (umi shard)"
+        )
+    zeros = len(tail) - len(tail.lstrip(b"\0"))
+    if zeros < len(tail):
+        raise ShardTarError(
+            f"{shard}: damaged tar header at byte {offset + zeros - zeros % BLOCK} {_after(last)}: "
+            "the members after it cannot be read; write the shard again (umi shard)"
+        )
+
+
+def _tar_problem(exc: tarfile.TarError) -> str:
+    if "unexpected end" in str(exc):
+        return "the tar was cut short (a member's data ends early)"
+    return f"not a readable tar ({exc})"
+
+
+def read_index(path: str | PathLike[str]) -> list[SampleIndex]:
+    """Every sample of a local shard with its members' data offsets, checked whole (module
+    docstring); raises :class:`ShardTarError` naming the shard and member."""
+    shard = os.fspath(path)
+    size = os.path.getsize(shard)
+    samples: list[SampleIndex] = []
+    end, last = 0, None
+    try:
+        with tarfile.open(shard, mode="r:") as tar:
+            for info in tar:
+                if info.offset_data + info.size > size:
+                    raise ShardTarError(
+                        f"{shard}: member {info.name} (at byte {info.offset}) needs "
+                        f"{info.size} bytes of data, but the file ends at byte {size}: the tar "
+                        "was cut short; write the shard again (umi shard)"
+                    )
+                end, last = info.offset_data + _padded(info.size), info.name
+                if not info.isfile():
+                    continue
+                key, ext = _split_name(info.name)
+                if not samples or samples[-1].key != key:
+                    samples.append(SampleIndex(key, {}))
+                samples[-1].members[ext] = (info.offset_data, info.size)
+    except tarfile.TarError as exc:
+        if size == 0:
+            raise ShardTarError(f"{shard}: empty (0 bytes), not a tar") from None
+        raise ShardTarError(f"{shard}: {_tar_problem(exc)} {_after(last)}") from None
+    with open(shard, "rb") as f:
+        f.seek(end)
+        _check_tail(shard, f.read(), end, size, last)
+    return samples
+
+
+def iter_samples(
+    path: str | PathLike[str], exts: Iterable[str] | None = None
+) -> Iterator[dict[str, Any]]:
+    """Samples of a shard, raw, in file order: ``{"__key__": key, ext: bytes, ...}``; only the
+    members in ``exts`` when given (the others are not read).
 
     (``Any``: the key is a str, every other value bytes, which a dict type cannot say.)
 
-    Splits a member name at its first dot, as webdataset does.
+    The whole shard is checked (:func:`read_index`) before the first sample is yielded, so a
+    rewrite never starts on a shard that cannot be read whole.
     """
-    current: dict[str, Any] | None = None
-    with tarfile.open(path, mode="r:") as tar:
-        for info in tar:
-            if not info.isfile():
-                continue
-            key, _, ext = info.name.partition(".")
-            if current is not None and current["__key__"] != key:
-                yield current
-                current = None
-            if current is None:
-                current = {"__key__": key}
-            f = tar.extractfile(info)
-            current[ext] = f.read() if f is not None else b""
-    if current is not None:
-        yield current
+    wanted = None if exts is None else set(exts)
+    index = read_index(path)
+    with open(path, "rb") as f:
+        for s in index:
+            sample: dict[str, Any] = {"__key__": s.key}
+            for ext, (offset, size) in s.members.items():
+                if wanted is None or ext in wanted:
+                    f.seek(offset)
+                    sample[ext] = f.read(size)
+            yield sample
+
+
+class _Tail:
+    """A stream that keeps the last bytes read, so the end of an archive can be checked after
+    ``tarfile`` (which reads ahead in 10 kB records) stops."""
+
+    KEEP = 1 << 16
+
+    def __init__(self, stream: IO[bytes]):
+        self.stream, self.read_bytes, self.kept = stream, 0, b""
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.stream.read(n)
+        self.read_bytes += len(data)
+        self.kept = (self.kept + data)[-self.KEEP :]
+        return data
+
+    def rest(self, offset: int) -> bytes | None:
+        """Bytes from ``offset`` to the end of the stream (None if they are no longer kept)."""
+        ahead = self.read_bytes - offset
+        if ahead > len(self.kept):
+            return None
+        rest = [self.kept[len(self.kept) - ahead :] if ahead > 0 else b""]
+        while chunk := self.read(1 << 20):
+            if chunk.strip(b"\0"):  # damage: no need to read what follows
+                rest.append(chunk)
+                break
+            rest.append(chunk)
+        return b"".join(rest)
+
+
+def iter_stream_samples(stream: IO[bytes], url: str) -> Iterator[dict[str, Any]]:
+    """Samples of a shard read as a stream (no seeking), raw, checked as :func:`read_index`
+    checks a file: the last sample is yielded only once the end of the archive is seen whole."""
+    tail = _Tail(stream)
+    sample: dict[str, Any] | None = None
+    end, last = 0, None
+    try:
+        with tarfile.open(fileobj=tail, mode="r|") as tar:  # type: ignore[call-overload]
+            for info in tar:
+                if info.isfile():
+                    key, ext = _split_name(info.name)
+                    member = tar.extractfile(info)
+                    data = member.read() if member is not None else b""
+                    if len(data) != info.size:
+                        raise ShardTarError(
+                            f"{url}: member {info.name} (at byte {info.offset}) is cut short: "
+                            f"{len(data)} of {info.size} bytes"
+                        )
+                    if sample is None or sample["__key__"] != key:
+                        if sample is not None:
+                            yield sample
+                        sample = {"__key__": key}
+                    sample[ext] = data
+                end, last = info.offset_data + _padded(info.size), info.name
+    except tarfile.TarError as exc:
+        raise ShardTarError(f"{url}: {_tar_problem(exc)} {_after(last)}") from None
+    _check_tail(url, tail.rest(end), end, max(tail.read_bytes, end), last)
+    if sample is not None:
+        yield sample

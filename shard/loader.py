@@ -24,6 +24,16 @@ Decoded sample (and batch field, stacked):
 Decoders are explicit: ``cv2.imdecode`` for ``.jpg``, ``np.load(allow_pickle=False)`` for ``.npy``,
 ``json.loads`` for ``.json``; any other member is skipped undecoded, and a sample carrying a
 pickle-based member (``.pyd``, ``.pickle``, ``.pkl``, ``.pth``) raises :class:`UnsafeSampleError`.
+A member that does not decode (a JPEG cut short or that libjpeg gives up on, an image of another
+size, a ``.npy`` that is no plain array of the format's dtype and shape, JSON that does not parse)
+raises :class:`SampleDecodeError` naming the shard, the key and the member; with
+``bad_samples="skip"`` such a sample is left out instead, logged, and counted in
+``SampleDecoder.skipped``. (A bit flipped inside a JPEG's entropy data can decode to a wrong image
+without any error; only the shard's sha256, ``umi verify``, finds that.)
+
+Shards are read strictly (``schemas.shard_tar``): a tar that ends early or has a damaged header
+raises :class:`schemas.shard_tar.ShardTarError` naming the shard and member, in every mode (a
+resampled stream never loops on what was readable of a damaged shard).
 
 Node and worker splitting: each (node, DataLoader worker) resamples from its own share of a set's
 shards (``shards[i::n]``) when the set has at least as many shards as there are readers, else from
@@ -72,9 +82,9 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import mmap
 import random
-import tarfile
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -91,6 +101,7 @@ from torch.utils.data import Dataset, IterableDataset
 
 from schemas import shard_format as S
 from schemas.errors import UserError
+from schemas.shard_tar import ShardTarError, iter_stream_samples, read_index
 from shard.urls import (
     ShardNotFound,
     ShardReadError,
@@ -103,6 +114,8 @@ from shard.urls import (
 
 __all__ = [
     "UnsafeSampleError",
+    "SampleDecodeError",
+    "ShardTarError",
     "ShardReadError",
     "local_path",
     "check_url",
@@ -126,14 +139,18 @@ class UnsafeSampleError(UserError, ValueError):
     """A sample carries a pickle-based member; the message names the shard, the key and member."""
 
 
+class SampleDecodeError(UserError, ValueError):
+    """A member that does not decode as the format says; the message names shard, key and member."""
+
+
+BAD_SAMPLES = ("raise", "skip")
+log = logging.getLogger(__name__)
+JPEG_SOI, JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+
+
 def _seed(*parts: object) -> int:
     """A seed from parts, stable across processes (``hash`` of a str is salted per process)."""
     return int.from_bytes(hashlib.sha256(repr(parts).encode()).digest()[:8], "little")
-
-
-def _forbidden(ext: str) -> bool:
-    e = ext.lower()
-    return any(e == f[1:] or e.endswith(f) for f in S.FORBIDDEN_EXTENSIONS)
 
 
 class SampleDecoder:
@@ -144,10 +161,15 @@ class SampleDecoder:
         instructions: Sequence[tuple[dict, dict]] = (),
         augment_instructions: bool = False,
         seed: int | None = None,
+        bad_samples: str = "raise",
     ):
+        if bad_samples not in BAD_SAMPLES:
+            raise ValueError(f"bad_samples {bad_samples!r}: one of {', '.join(BAD_SAMPLES)}")
         self.instructions = list(instructions)
         self.augment = augment_instructions
         self.seed = seed
+        self.bad_samples = bad_samples
+        self.skipped = 0  # samples left out with bad_samples="skip" (in this process)
         self._rng: random.Random | None = None
 
     def _text(self, set_index: int, key: str) -> str | None:
@@ -163,33 +185,69 @@ class SampleDecoder:
             return self._rng.choice(aug[key])
         return plain.get(key)
 
-    def __call__(self, raw: dict) -> dict:
-        return self.add_text(self.decode(raw))
+    def __call__(self, raw: dict) -> dict | None:
+        out = self.decode(raw)
+        return None if out is None else self.add_text(out)
 
-    def decode(self, raw: dict) -> dict:
+    def decode(self, raw: dict) -> dict | None:
         """Everything but the instruction text: thread-safe, so :class:`ThreadedDecode` may run
-        it on several samples at once (OpenCV and numpy release the GIL)."""
+        it on several samples at once (OpenCV and numpy release the GIL). None: a bad sample
+        left out (``bad_samples="skip"``)."""
+        try:
+            return self._decode(raw)
+        except SampleDecodeError as exc:
+            if self.bad_samples == "raise":
+                raise
+            self.skipped += 1
+            log.warning("skipped a sample: %s", exc)
+            return None
+
+    def _decode(self, raw: dict) -> dict:
         key = raw.get("__key__")
         where = raw.get("__url__", "?")
         for ext in raw:
-            if not ext.startswith("__") and _forbidden(ext):
+            if not ext.startswith("__") and S.is_pickle_member(ext):
                 raise UnsafeSampleError(
                     f"{where}: sample {key}: member '{key}.{ext}' has a pickle-based extension; "
                     "refusing to load it (default decoders would unpickle it)"
                 )
+
+        def bad(ext: str, why: str) -> SampleDecodeError:
+            return SampleDecodeError(f"{where}: sample {key}: member '{key}.{ext}' {why}")
+
         out: dict = {"__key__": key, "__set__": raw.get("__set__", 0)}
         if S.IMAGE_EXT in raw:
-            bgr = cv2.imdecode(np.frombuffer(raw[S.IMAGE_EXT], np.uint8), cv2.IMREAD_COLOR)
+            data = raw[S.IMAGE_EXT]
+            if bytes(data[:2]) != JPEG_SOI or bytes(data[-2:]) != JPEG_EOI:
+                raise bad(S.IMAGE_EXT, "is not a whole JPEG (no start or end marker)")
+            bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
             if bgr is None:
-                raise ValueError(f"{where}: sample {key}: {S.IMAGE_EXT} does not decode")
+                raise bad(S.IMAGE_EXT, "does not decode as a JPEG")
+            if bgr.shape != S.IMAGE_SHAPE:
+                raise bad(S.IMAGE_EXT, f"decodes to {bgr.shape}, expected {S.IMAGE_SHAPE}")
             out["image"] = torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
         if S.ACTION_EXT in raw:
-            a = np.load(io.BytesIO(raw[S.ACTION_EXT]), allow_pickle=False)
+            a = _npy(raw[S.ACTION_EXT], bad, S.ACTION_EXT)
+            if a.shape != S.ACTION_SHAPE or a.dtype.kind != "f":
+                raise bad(
+                    S.ACTION_EXT, f"is {a.dtype} {a.shape}, expected float32 {S.ACTION_SHAPE}"
+                )
             out["action"] = torch.from_numpy(a.astype(np.float32, copy=False))
         if S.ACTION_TOKEN_EXT in raw:
-            t = np.load(io.BytesIO(raw[S.ACTION_TOKEN_EXT]), allow_pickle=False)
+            t = _npy(raw[S.ACTION_TOKEN_EXT], bad, S.ACTION_TOKEN_EXT)
+            if t.ndim != 1 or t.dtype.kind not in "iu":
+                raise bad(S.ACTION_TOKEN_EXT, f"is {t.dtype} {t.shape}, expected int16 (27,)")
             out["action_token"] = torch.from_numpy(t.astype(np.int64))
-        out["meta"] = json.loads(bytes(raw[S.META_EXT])) if S.META_EXT in raw else {}
+        if S.META_EXT in raw:
+            try:
+                meta = json.loads(bytes(raw[S.META_EXT]))
+            except ValueError as exc:
+                raise bad(S.META_EXT, f"is not JSON ({exc})") from None
+            if not isinstance(meta, dict):
+                raise bad(S.META_EXT, "is not a JSON object")
+            out["meta"] = meta
+        else:
+            out["meta"] = {}
         out["__url__"] = where
         return out
 
@@ -217,16 +275,26 @@ class ThreadedDecode:
 
     def __call__(self, src):
         if self.threads == 1:
-            yield from map(self.decoder, src)
+            yield from (s for s in map(self.decoder, src) if s is not None)
             return
         with ThreadPoolExecutor(self.threads, thread_name_prefix="decode") as pool:
             window: list[dict] = []
             for raw in src:
                 window.append(raw)
                 if len(window) == 4 * self.threads:
-                    yield from map(self.decoder.add_text, pool.map(self.decoder.decode, window))
+                    yield from self._texts(pool.map(self.decoder.decode, window))
                     window = []
-            yield from map(self.decoder.add_text, pool.map(self.decoder.decode, window))
+            yield from self._texts(pool.map(self.decoder.decode, window))
+
+    def _texts(self, decoded):
+        return (self.decoder.add_text(s) for s in decoded if s is not None)
+
+
+def _npy(data, bad, ext: str) -> np.ndarray:
+    try:
+        return np.load(io.BytesIO(data), allow_pickle=False)
+    except (ValueError, EOFError, OSError) as exc:
+        raise bad(ext, f"is not a plain .npy array ({exc})") from None
 
 
 def reader_info() -> tuple[int, int, int, int]:
@@ -282,15 +350,14 @@ class MappedTarSamples:
                     mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
             except FileNotFoundError as exn:
                 raise ShardNotFound(f"{url}: no such shard") from exn
-            samples: list[tuple[str, list[tuple[str, int, int]]]] = []
-            with tarfile.open(path, mode="r:") as tar:
-                for info in tar:
-                    if not info.isfile():
-                        continue
-                    key, _, ext = info.name.partition(".")
-                    if not samples or samples[-1][0] != key:
-                        samples.append((key, []))
-                    samples[-1][1].append((ext, info.offset_data, info.size))
+            try:
+                samples = [
+                    (s.key, [(ext, off, n) for ext, (off, n) in s.members.items()])
+                    for s in read_index(path)
+                ]
+            except BaseException:
+                mapped.close()
+                raise
             self._index[url] = (mapped, memoryview(mapped), samples)
             while len(self._index) > self.cache_size:
                 self._evict(*self._index.popitem(last=False)[1][:2])
@@ -314,20 +381,8 @@ class MappedTarSamples:
         stream = open_remote(url)
         done = False
         try:
-            sample: dict | None = None
-            with tarfile.open(fileobj=stream, mode="r|") as tar:
-                for info in tar:
-                    if not info.isfile():
-                        continue
-                    key, _, ext = info.name.partition(".")
-                    member = tar.extractfile(info)
-                    data = member.read() if member is not None else b""
-                    if sample is None or sample["__key__"] != key:
-                        if sample is not None:
-                            yield sample
-                        sample = {"__key__": key, "__url__": url}
-                    sample[ext] = data
-            if sample is not None:
+            for sample in iter_stream_samples(stream, url):
+                sample["__url__"] = url
                 yield sample
             done = True
         except UserError:
@@ -409,6 +464,7 @@ def make_train_dataset(
     decode_threads: int = 2,
     instructions: Sequence[str | PathLike | None] | None = None,
     index_cache_shards: int = INDEX_CACHE_SHARDS,
+    bad_samples: str = "raise",
 ) -> IterableDataset:
     """The training pipeline (module docstring) over one or several shard sets.
 
@@ -419,9 +475,12 @@ def make_train_dataset(
     once per reader (:class:`ThreadedDecode`). ``instructions``: per set, the folder (or URL) of its
     ``instructions.json``, None for the default (the set's folder, else beside its first shard).
     ``index_cache_shards``: local shards whose index and map each reader keeps (an LRU).
+    ``bad_samples``: ``"raise"`` (:class:`SampleDecodeError`) or ``"skip"`` a sample with a member
+    that does not decode (module docstring).
 
     A URL whose scheme nothing reads, or an ``s3://`` one without s3fs, raises here (a
-    :class:`UserError` naming it); a shard that cannot be read raises :class:`ShardReadError`.
+    :class:`UserError` naming it); a shard that cannot be read raises :class:`ShardReadError`, one
+    that is not a whole tar :class:`ShardTarError`.
     """
     if isinstance(sources, (str, PathLike)):
         sources = [sources]
@@ -468,7 +527,8 @@ def make_train_dataset(
     stages: list[Any] = [stream]
     if shuffle > 1:
         stages.append(wds.shuffle(shuffle, initial=min(shuffle, 256), seed=seed))
-    stages.append(ThreadedDecode(SampleDecoder(texts, augment_instructions, seed), decode_threads))
+    decoder = SampleDecoder(texts, augment_instructions, seed, bad_samples=bad_samples)
+    stages.append(ThreadedDecode(decoder, decode_threads))
     if batch_size:
         stages.append(wds.batched(batch_size, collation_fn=collate, partial=False))
     return wds.DataPipeline(*stages)
@@ -491,16 +551,7 @@ class ShardMapDataset(Dataset):
         self.decoder = SampleDecoder([load_instructions(folder)], augment_instructions, seed)
         self.index: list[tuple[int, str, dict[str, tuple[int, int]]]] = []
         for u, url in enumerate(self.urls):
-            with tarfile.open(url, mode="r:") as tar:
-                current: tuple[int, str, dict] | None = None
-                for info in tar:
-                    if not info.isfile():
-                        continue
-                    key, _, ext = info.name.partition(".")
-                    if current is None or current[1] != key:
-                        current = (u, key, {})
-                        self.index.append(current)
-                    current[2][ext] = (info.offset_data, info.size)
+            self.index += [(u, s.key, s.members) for s in read_index(url)]
 
     def __len__(self) -> int:
         return len(self.index)
@@ -517,4 +568,6 @@ class ShardMapDataset(Dataset):
     def __getitem__(self, i: int) -> dict:
         if not -len(self) <= i < len(self):
             raise IndexError(i)
-        return self.decoder(self.raw(i % len(self)))
+        sample = self.decoder(self.raw(i % len(self)))
+        assert sample is not None  # the decoder raises (bad_samples="raise")
+        return sample

@@ -7,11 +7,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from schemas.atomic import write_text_atomic
-from schemas.cli import console, fail, out, user_errors
+from schemas.cli import EXIT_FAILED, console, fail, out, user_errors
 from tokenizer.config import ConfigMismatchError, TrainConfig
 
 app = typer.Typer(
@@ -201,7 +202,11 @@ def encode(
     ] = None,
     name: Annotated[str | None, typer.Option(help="Tokenizer name for the manifest.")] = None,
 ) -> None:
-    """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent)."""
+    """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent).
+
+    A shard that cannot be read whole, does not match its manifest sha256 or carries a pickle
+    member is left untouched and listed; the others go on; exits 1 when any was left.
+    """
     from tokenizer.encode_shards import UNLIKE_TRAINING_FACTOR, encode_shards
 
     tokenizer = tokenizer or checkpoint
@@ -217,8 +222,13 @@ def encode(
         rep = encode_shards(shards_dir, tokenizer, progress=progress, name=name)
     out.print(
         f"{rep.shards} shard(s): {len(rep.written)} written, {len(rep.skipped)} already tokenized "
-        f"by this checkpoint; {rep.samples} samples; checkpoint {rep.checkpoint_sha256}"
+        f"by this checkpoint, {len(rep.failed)} failed; {rep.samples} samples; checkpoint "
+        f"{rep.checkpoint_sha256}"
     )
+    for f in rep.failed:
+        console.print(
+            f"[red]failed[/] {f.shard}: {escape(f.error)}", highlight=False, soft_wrap=True
+        )
     if rep.worst_pos_mm_p95 is not None:
         held = "" if rep.heldout_pos_mm_p95 is None else f" (held-out {rep.heldout_pos_mm_p95:.2f})"
         out.print(
@@ -232,6 +242,8 @@ def encode(
             "train it on such data (umi tokenizer train), see umi tokenizer eval",
             highlight=False,
         )
+    if not rep.ok:
+        raise typer.Exit(EXIT_FAILED)
 
 
 @app.command()

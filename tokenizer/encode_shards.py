@@ -14,6 +14,12 @@ atomically: that shard's ``bytes`` and ``sha256`` (``sha256:<hex>``) and
 the same checkpoint skips shards that record it and still match their manifest hash; a shard
 tokenized by another checkpoint is rewritten.
 
+A shard is rewritten only when it was read whole: one that is not a whole tar
+(``schemas.shard_tar.ShardTarError``), that no longer matches the sha256 its manifest entry
+records, that carries a pickle-based member, or whose actions do not load is left as it is (and so
+is its manifest entry); it is listed in ``EncodeReport.failed`` with the reason, the other shards go
+on, and the command exits 1.
+
 Every written shard's tokens are decoded again and compared with its actions: the manifest entry
 records ``round_trip_pos_mm`` (mean, p95, max over samples of each sample's mean position error,
 its worse arm), and the report compares the worst shard's p95 with the checkpoint's own held-out
@@ -32,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from schemas.atomic import open_atomic
+from schemas.errors import UserError
 from schemas.hashing import sha256_file
 from schemas.shard_format import (
     ACTION_DTYPE,
@@ -39,6 +46,7 @@ from schemas.shard_format import (
     ACTION_SHAPE,
     ACTION_TOKEN_EXT,
     SHARD_TMP_SUFFIX,
+    is_pickle_member,
 )
 from schemas.shard_manifest import (
     MANIFEST_FILE,
@@ -51,19 +59,27 @@ from schemas.shard_manifest import (
     split_of_shard,
     write_manifest,
 )
-from schemas.shard_tar import ShardTarWriter, iter_samples
+from schemas.shard_tar import ShardTarError, ShardTarWriter, iter_samples, read_index
 from tokenizer.api import Tokenizer
 from tokenizer.checkpoint import read_config
 from tokenizer.metrics import chunk_errors
 from tokenizer.sources import SourceError, find_shards
 
-__all__ = ["EncodeReport", "encode_shards", "rewrite_shard"]
+__all__ = ["EncodeReport", "ShardFailure", "encode_shards", "rewrite_shard"]
 
 ProgressFn = Callable[[str, int, int], None]
 
 
 # Shards whose round-trip p95 exceeds the checkpoint's held-out p95 by this factor are reported.
 UNLIKE_TRAINING_FACTOR = 3.0
+
+
+@dataclass(frozen=True)
+class ShardFailure:
+    """A shard left untouched, and why (the message names the shard and the member)."""
+
+    shard: str  # relative to the shard folder
+    error: str
 
 
 @dataclass
@@ -77,6 +93,11 @@ class EncodeReport:
     heldout_pos_mm_p95: float | None = None  # the checkpoint's own, from its training run
     # Shards whose round-trip p95 exceeds UNLIKE_TRAINING_FACTOR x the held-out p95.
     unlike_training: list[str] = field(default_factory=list)
+    failed: list[ShardFailure] = field(default_factory=list)  # left untouched
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -91,9 +112,15 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
     Returns each sample's round-trip position error (mm): the mean over steps, the worse arm.
     """
     samples = []
-    for sample in iter_samples(path):
+    for sample in iter_samples(path):  # raises before the first sample unless the tar is whole
         sample.pop(ACTION_TOKEN_EXT, None)  # replaced below
         key = sample["__key__"]
+        for ext in sample:
+            if is_pickle_member(ext):
+                raise SourceError(
+                    f"{path}: member {key}.{ext} is pickle-based (the shard format forbids "
+                    "pickle members: loaders would unpickle it); the shard is left as it is"
+                )
         if ACTION_EXT not in sample:
             raise SourceError(f"{path}: sample {key} has no {ACTION_EXT}")
         try:
@@ -121,6 +148,20 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
             writer.write({**sample, ACTION_TOKEN_EXT: _npy_bytes(t)})
         writer.close()
     return errors
+
+
+def _mismatch(path: Path, found: str, recorded: str) -> str:
+    """Why a shard that does not match its manifest hash is left alone: its tar damage if any."""
+    try:
+        read_index(path)
+        damage = ""
+    except ShardTarError as exc:
+        damage = f"{exc}; "
+    return (
+        f"{damage}{path}: does not match its {MANIFEST_FILE} entry (sha256 {found}, the manifest "
+        f"records {recorded}): damaged or changed since it was written; left as it is (umi verify "
+        "lists every damaged shard; umi shard writes them again)"
+    )
 
 
 def _read_manifest(path: Path) -> Manifest:
@@ -170,16 +211,20 @@ def encode_shards(
         entry = entries.get(rel)
         if progress:
             progress("tokenize", i, len(shards))
-        if (
-            entry is not None
-            and entry.tokenizer_checkpoint_sha256 == ck
-            and entry.sha256 == sha256_file(path)
-        ):
+        found = sha256_file(path)
+        if entry is not None and entry.sha256 != found:
+            report.failed.append(ShardFailure(rel, _mismatch(path, found, entry.sha256)))
+            continue
+        if entry is not None and entry.tokenizer_checkpoint_sha256 == ck:
             report.skipped.append(rel)
             report.samples += entry.samples
             _check_round_trip(report, rel, entry)
             continue
-        errors = rewrite_shard(path, tok)
+        try:
+            errors = rewrite_shard(path, tok)
+        except UserError as exc:  # the shard was not rewritten: nothing of it changed
+            report.failed.append(ShardFailure(rel, str(exc)))
+            continue
         n = len(errors)
         entry = ShardEntry(
             name=rel,
@@ -204,6 +249,10 @@ def encode_shards(
         report.written.append(rel)
         manifest = replace(manifest, shards=tuple(entries.values()))
         write_manifest(manifest_path, manifest)
+    if report.failed:  # the tokenizer entry says every shard holds its tokens: not so
+        if progress:
+            progress("tokenize", len(shards), len(shards))
+        return report
     manifest = replace(
         manifest,
         tokenizer=TokenizerInfo(

@@ -6,8 +6,9 @@ an account of what was read and dropped.
 
 - Shards (``schemas/shard_format_v1.md``): only the ``{key}.action.npy`` and ``{key}.meta.json``
   members are read (``np.load(allow_pickle=False)``, ``json.loads``; images are skipped), from every
-  ``shard-*.tar`` in the folder and in its split subfolders. ``stats.json`` of the folder is the
-  normaliser. The split is the shards' own, never computed again: ``manifest.json``'s ``splits``
+  ``shard-*.tar`` in the folder and in its split subfolders, each checked whole
+  (``schemas.shard_tar``: a shard cut short or with a damaged header raises ``ShardTarError``).
+  ``stats.json`` of the folder is the normaliser. The split is the shards' own, never computed again: ``manifest.json``'s ``splits``
   (``schemas.shard_manifest``) when there is one (an episode with samples that it does not list is
   an error), else the folders (``val/`` holds the held-out episodes).
 - Episodes: ``schemas.episode_read.read_episode`` then ``schemas.actions.action_chunks`` for every
@@ -22,7 +23,6 @@ from __future__ import annotations
 
 import io
 import json
-import tarfile
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -41,6 +41,7 @@ from schemas.shard_format import (
     SHARD_GLOB,
 )
 from schemas.shard_manifest import MANIFEST_FILE, ManifestError, read_manifest
+from schemas.shard_tar import iter_samples
 from schemas.split import TRAIN, assign_split
 from schemas.stats import STATS_FILE, StatsDocument, StatsError, read_stats
 
@@ -99,41 +100,29 @@ def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
     account: Counter = Counter()
     actions: dict[str, np.ndarray] = {}
     metas: dict[str, str] = {}
-    try:
-        with tarfile.open(path, "r:") as tar:
-            for member in tar:
-                if not member.isfile():
-                    continue
-                base = member.name.rsplit("/", 1)[-1]
-                key, _, ext = base.partition(".")
-                if ext not in (ACTION_EXT, META_EXT):
-                    continue
-                f = tar.extractfile(member)
-                assert f is not None  # a regular file (isfile above) always has data
-                data = f.read()
-                where = f"{path}: member {member.name}"
-                if ext == ACTION_EXT:
-                    try:
-                        a = np.load(io.BytesIO(data), allow_pickle=False)
-                    except ValueError as exc:
-                        raise SourceError(f"{where}: not a plain .npy array: {exc}") from None
-                    if a.dtype != ACTION_DTYPE or a.shape != ACTION_SHAPE:
-                        raise SourceError(
-                            f"{where}: action is {a.dtype} {a.shape}, expected float32 "
-                            f"{ACTION_SHAPE}"
-                        )
-                    if not np.isfinite(a).all():
-                        raise SourceError(f"{where}: action has non-finite values")
-                    actions[key] = a
-                else:
-                    try:
-                        metas[key] = str(json.loads(data.decode("utf-8"))["episode"])
-                    except (ValueError, KeyError, TypeError) as exc:
-                        raise SourceError(
-                            f"{where}: meta.json has no readable 'episode' ({exc})"
-                        ) from None
-    except tarfile.TarError as exc:
-        raise SourceError(f"{path}: not a readable tar file: {exc}") from None
+    # Strict: a shard cut short or with a damaged header raises ShardTarError, never reads short.
+    for sample in iter_samples(path, exts=(ACTION_EXT, META_EXT)):
+        key = sample["__key__"]
+        if ACTION_EXT in sample:
+            where = f"{path}: member {key}.{ACTION_EXT}"
+            try:
+                a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
+            except (ValueError, EOFError, OSError) as exc:
+                raise SourceError(f"{where}: not a plain .npy array: {exc}") from None
+            if a.dtype != ACTION_DTYPE or a.shape != ACTION_SHAPE:
+                raise SourceError(
+                    f"{where}: action is {a.dtype} {a.shape}, expected float32 {ACTION_SHAPE}"
+                )
+            if not np.isfinite(a).all():
+                raise SourceError(f"{where}: action has non-finite values")
+            actions[key] = a
+        if META_EXT in sample:
+            try:
+                metas[key] = str(json.loads(sample[META_EXT].decode("utf-8"))["episode"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise SourceError(
+                    f"{path}: member {key}.{META_EXT}: meta.json has no readable 'episode' ({exc})"
+                ) from None
     for key, a in actions.items():
         if key not in metas:
             raise SourceError(f"{path}: sample {key} has an action but no meta.json")

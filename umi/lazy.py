@@ -43,6 +43,10 @@ STAGES: dict[str, tuple[str, str]] = {
         "shard.cli:bounds_command",
         "Check that a tokenizer's training bounds cover shards.",
     ),
+    "verify": (
+        "umi.verify:verify_command",
+        "Verify shard folders and episode folders: hashes, whole files, counts as recorded.",
+    ),
     "tokenizer": (
         "tokenizer.cli:app",
         "Train, evaluate, encode and export the RVQ action tokenizer.",

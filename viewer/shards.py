@@ -15,7 +15,9 @@ order):
 
 Members are read raw from the tar (``schemas.shard_tar.iter_samples``) and decoded explicitly
 (``np.load(allow_pickle=False)``); samples that fail ``schemas.shard_format.validate_sample`` are
-not shown and are counted with the first problem as the reason.
+not shown and are counted with the first problem as the reason. A shard that is not a whole tar
+(cut short, a damaged header) is not shown at all, never its readable part: a note names the shard,
+the member and the byte offset.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ from schemas.shard_format import (
     SHARD_GLOB,
     validate_sample,
 )
-from schemas.shard_tar import iter_samples
+from schemas.shard_tar import ShardTarError, iter_samples
 from viewer.sink import BLUE, ORANGE, SAMPLE, Sink
 
 __all__ = ["log_shards", "ShardSamples", "read_shards"]
@@ -81,9 +83,9 @@ def read_shards(folder: Path, sink: Sink) -> ShardSamples:
                 tok = sample.get(ACTION_TOKEN_EXT)
                 out.tokens.append(None if tok is None else _npy(tok))
                 out.meta.append(json.loads(bytes(sample[META_EXT]).decode("utf-8")))
-        except (OSError, EOFError, ValueError) as exc:  # a damaged tar: keep what was read
-            sink.note(f"{shard}: unreadable after {len(out)} samples: {exc}")
-            sink.drop(f"shard {shard.name}", "tar unreadable (rest of the file)")
+        except ShardTarError as exc:  # checked whole before the first sample: none shown
+            sink.note(str(exc))
+            sink.drop(f"shard {shard.name}", "not a whole tar (none of its samples)")
     return out
 
 
