@@ -9,8 +9,9 @@ an account of what was read and dropped.
   ``shard-*.tar`` in the folder and in its split subfolders, each checked whole
   (``schemas.shard_tar``: a shard cut short or with a damaged header raises ``ShardTarError``).
   ``stats.json`` of the folder is the normaliser. The split is the shards' own, never computed
-  again: ``manifest.json``'s ``splits`` (``schemas.shard_manifest``) when there is one (an episode with samples that it does not list is
-  an error), else the folders (``val/`` holds the held-out episodes).
+  again: ``manifest.json``'s ``splits`` (``schemas.shard_manifest``) when there is one (an
+  episode with samples that it does not list is an error), else the folders
+  (``val/`` holds the held-out episodes).
 - Episodes: ``schemas.episode_read.read_episode`` then ``schemas.actions.action_chunks`` for every
   frame whose whole chunk (frames t..t+24) has valid poses and widths on every arm; the split is
   ``schemas.split.assign_split`` (the rule ``umi shard`` uses, so the same episodes, fraction and
