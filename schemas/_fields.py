@@ -28,6 +28,8 @@ def read_json_object(path: str | PathLike[str], error: type[Exception], what: st
         raise error(f"{p}: no {what}") from None
     except OSError as exc:
         raise error(f"{p}: cannot read {what}: {exc}") from None
+    except UnicodeDecodeError as exc:  # damaged, or not a text file at all
+        raise error(f"{p}: not UTF-8 text (byte {exc.start}), so no {what} JSON") from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:

@@ -36,8 +36,12 @@ __all__ = [
     "parse_where",
     "find_episodes",
     "matches",
+    "qc_errors",
     "select",
 ]
+
+
+QC_ERROR = F.SEVERITIES[0]  # "error": do not train on these frames
 
 
 class EpisodeInputError(UserError, ValueError):
@@ -68,15 +72,30 @@ def matches(
 ) -> str | None:
     """None when ``item`` passes ``where``, else why not (for the manifest's account). ``qc``
     caches each catalog folder's QC flags between calls."""
+    why = where.reasons(_qc_index(item.catalog_dir, qc).facts(item.row))
+    return "; ".join(why) if why else None
+
+
+def _qc_index(folder: Path, qc: dict[Path, F.QcIndex] | None) -> F.QcIndex:
     qc = {} if qc is None else qc
-    folder = item.catalog_dir
     if folder not in qc:
         try:
             qc[folder] = F.load_qc(folder)
         except Exception as exc:  # pyarrow raises several kinds for a bad file
             raise EpisodeInputError(f"{folder}: cannot read its QC flags ({exc})") from None
-    why = where.reasons(qc[folder].facts(item.row))
-    return "; ".join(why) if why else None
+    return qc[folder]
+
+
+def qc_errors(item: EpisodeInput, qc: dict[Path, F.QcIndex] | None = None) -> str | None:
+    """None when ``umi qc detect`` gave ``item`` no error-severity flag (or never ran), else the
+    flags, for an account ("swapped_grippers (frames 0..899): ..."). ``qc`` caches as in
+    :func:`matches`. Error severity means: do not train on these frames (``curate.flags``)."""
+    found = [
+        f"{f['detector']} (frames {f['frame_start']}..{int(f['frame_end']) - 1}): {f['reason']}"
+        for f in _qc_index(item.catalog_dir, qc).facts(item.row).flags
+        if f["severity"] == QC_ERROR
+    ]
+    return "; ".join(found) if found else None
 
 
 def _row_from_metadata(path: Path) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from schemas._fields import Fields, read_json_object
 from schemas.atomic import write_text_atomic
 from schemas.errors import UserError
 from schemas.split import SPLITS, TRAIN, VAL, EpisodeSplit
-from schemas.versioning import SHARD, SOFTWARE_NAME, SchemaVersionError, check_version
+from schemas.versioning import SHARD_MANIFEST, SOFTWARE_NAME, SchemaVersionError, check_version
 
 __all__ = [
     "MANIFEST_FILE",
@@ -221,7 +221,8 @@ class FailedEpisode:
 
 @dataclass(frozen=True)
 class FilteredEpisode:
-    """An episode that failed ``--where``; its frames count as ``filtered_out``."""
+    """An episode that failed ``--where`` (its frames count as ``filtered_out``), or that QC flagged
+    with error severity (in ``qc_excluded``; its frames count as ``qc_flagged``)."""
 
     episode: str
     file: str
@@ -323,7 +324,8 @@ class Manifest:
     filtered: tuple[FilteredEpisode, ...] = ()
     fingerprint: str | None = None  # hash of inputs, options and software version
     options: Mapping[str, object] | None = None  # what the output depends on besides inputs
-    schema_version: str = SHARD
+    qc_excluded: tuple[FilteredEpisode, ...] = ()  # error-severity QC flags (1.1)
+    schema_version: str = SHARD_MANIFEST
 
     @property
     def episode_split(self) -> EpisodeSplit:
@@ -344,6 +346,7 @@ class Manifest:
             "episodes": [e.to_json() for e in self.episodes],
             "failed": [e.to_json() for e in self.failed],
             "filtered": [e.to_json() for e in self.filtered],
+            "qc_excluded": [e.to_json() for e in self.qc_excluded],
             "dropped": dict(self.dropped),
             "image": self.image.to_json(),
             "action": self.action.to_json(),
@@ -362,7 +365,7 @@ class Manifest:
     def from_json(cls, doc: object, file: str | PathLike[str] = "") -> Manifest:
         f = Fields(doc, file, ManifestError)
         try:
-            check_version(f.get("schema_version", None), SHARD, file, MANIFEST_FILE)
+            check_version(f.get("schema_version", None), SHARD_MANIFEST, file, MANIFEST_FILE)
         except SchemaVersionError as exc:
             raise ManifestError(str(exc)) from None
         tok = f.get("tokenizer")
@@ -391,6 +394,7 @@ class Manifest:
             episodes=episodes,
             failed=tuple(FailedEpisode.from_fields(e) for e in f.objs("failed", [])),
             filtered=tuple(FilteredEpisode.from_fields(e) for e in f.objs("filtered", [])),
+            qc_excluded=tuple(FilteredEpisode.from_fields(e) for e in f.objs("qc_excluded", [])),
             dropped=f.counts("dropped"),
             image=ImageInfo.from_fields(f.obj("image")),
             action=ActionInfo.from_fields(f.obj("action")),

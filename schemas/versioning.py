@@ -17,6 +17,7 @@ __all__ = [
     "EPISODE_MCAP",
     "LABELS",
     "SHARD",
+    "SHARD_MANIFEST",
     "SOFTWARE_NAME",
     "UNKNOWN_SOFTWARE_VERSION",
     "SchemaVersionError",
@@ -30,7 +31,9 @@ __all__ = [
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.0"  # one episode as MCAP
 LABELS = "1.0"  # per-episode labels sidecar
-SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
+SHARD = "1.0"  # WebDataset training shards (meta.json, stats)
+# manifest.json of a shard folder; 1.1 added qc_excluded (episodes left out for QC error flags).
+SHARD_MANIFEST = "1.1"
 CATALOG = "1.2"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
 
 # What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).

@@ -33,6 +33,8 @@ from schemas.cli import (
     progress_bar,
     user_errors,
 )
+from schemas.shard_manifest import MANIFEST_FILE, read_manifest
+from schemas.verify import shard_mismatches
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
 
@@ -88,6 +90,8 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
         table.add_row(f"  dropped: {reason}", str(n))
     if account.filtered:
         table.add_row("episodes filtered out (--where)", str(len(account.filtered)))
+    if account.qc_excluded:
+        table.add_row("[yellow]episodes left out: QC error flags[/]", str(len(account.qc_excluded)))
     if account.failed:
         table.add_row("[red]episodes failed[/]", str(len(account.failed)))
     console_out.print(table)
@@ -98,6 +102,16 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
     for g in account.filtered:
         console_out.print(
             f"filtered {g.episode}: {escape(g.reason)}", highlight=False, soft_wrap=True
+        )
+    for g in account.qc_excluded:
+        console_out.print(
+            f"[yellow]left out[/] {g.episode}: {escape(g.reason)}", highlight=False, soft_wrap=True
+        )
+    for r in account.redone:
+        console_out.print(
+            f"[yellow]written again[/] {escape(r.file)}: {escape(r.reason)}",
+            highlight=False,
+            soft_wrap=True,
         )
     if account.up_to_date:
         console_out.print(
@@ -153,6 +167,14 @@ def make_shard_command(
                 help="RVQ tokenizer checkpoint: add action_token.npy to every sample.",
             ),
         ] = None,
+        include_flagged: Annotated[
+            bool,
+            typer.Option(
+                "--include-flagged",
+                help="Also shard episodes that `umi qc detect` flagged with error severity (left "
+                "out by default, counted in manifest.json qc_excluded).",
+            ),
+        ] = False,
         blur_faces: Annotated[
             bool,
             typer.Option(
@@ -180,6 +202,7 @@ def make_shard_command(
             labels_dir=labels_dir,
             jobs=jobs,
             image_transform=transform,
+            include_flagged=include_flagged,
         )
         after = None
         if tokenizer is not None:
@@ -223,10 +246,12 @@ def bounds_command(
 ) -> None:
     """Check that a tokenizer's training limits cover a shard set's position and gripper range.
 
-    Exits 0 when covered, 1 listing every dimension that is not, 2 when a file cannot be read.
+    Exits 0 when covered, 1 listing every dimension that is not, 2 when a file cannot be read or
+    a shard no longer matches the folder's manifest.json (damaged since its stats were written).
     """
     trained, trained_file = load_stats(tokenizer_or_stats)
     data, data_file = load_stats(shards_dir)
+    _check_shards_match(shards_dir)
     problems = bounds_cover(trained, data, tol=tol, file=str(data_file))
     if not problems:
         out.print(
@@ -240,6 +265,22 @@ def bounds_command(
     for p in problems:
         out.print(f"  - {p}", highlight=False, markup=False, soft_wrap=True)
     raise typer.Exit(EXIT_FAILED)
+
+
+def _check_shards_match(shards_dir: Path) -> None:
+    """stats.json speaks for the shards only while they are the ones it was computed with."""
+    manifest_path = shards_dir / MANIFEST_FILE
+    if not shards_dir.is_dir() or not manifest_path.is_file():
+        return
+    damaged = shard_mismatches(shards_dir, read_manifest(manifest_path))
+    if damaged:
+        listed = "; ".join(f"{f.file}: {f.reason}" for f in damaged[:3])
+        more = f" (and {len(damaged) - 3} more)" if len(damaged) > 3 else ""
+        raise InputError(
+            f"{shards_dir}: {len(damaged)} shard(s) do not match {MANIFEST_FILE}, so its stats "
+            f"no longer describe them: {listed}{more}; see umi verify, write them again with "
+            "umi shard"
+        )
 
 
 app = typer.Typer(name="shard", no_args_is_help=True, pretty_exceptions_enable=False)

@@ -4,7 +4,7 @@ exit code 2)."""
 
 from __future__ import annotations
 
-from schemas.episode_inputs import EpisodeInput, find_episodes, matches, parse_where
+from schemas.episode_inputs import EpisodeInput, find_episodes, matches, parse_where, qc_errors
 from schemas.episode_inputs import EpisodeInputError as InputError
 
-__all__ = ["EpisodeInput", "InputError", "parse_where", "find_episodes", "matches"]
+__all__ = ["EpisodeInput", "InputError", "parse_where", "find_episodes", "matches", "qc_errors"]

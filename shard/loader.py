@@ -346,18 +346,15 @@ class MappedTarSamples:
             self._index.move_to_end(url)
         else:
             try:
-                with open(path, "rb") as f:
-                    mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-            except FileNotFoundError as exn:
-                raise ShardNotFound(f"{url}: no such shard") from exn
-            try:
+                # Checked whole first: an empty or cut file never gets mapped or read short.
                 samples = [
                     (s.key, [(ext, off, n) for ext, (off, n) in s.members.items()])
                     for s in read_index(path)
                 ]
-            except BaseException:
-                mapped.close()
-                raise
+                with open(path, "rb") as f:
+                    mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+            except FileNotFoundError as exn:
+                raise ShardNotFound(f"{url}: no such shard") from exn
             self._index[url] = (mapped, memoryview(mapped), samples)
             while len(self._index) > self.cache_size:
                 self._evict(*self._index.popitem(last=False)[1][:2])

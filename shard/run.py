@@ -14,7 +14,9 @@ records every shard renamed into place and how many samples of each split they h
 the same inputs and options reads it, keeps those shards, skips what they hold (without encoding
 their images) and carries on, so an interrupted run ends with the same shards as an uninterrupted
 one. When everything is written, ``.work`` is removed; a re-run that finds a manifest with the
-same fingerprint and its shards is up to date and writes nothing.
+same fingerprint and its shards, each with the size and sha256 it records, is up to date and
+writes nothing. A shard that no longer matches (damaged since) makes the run write the folder
+again, and the account lists it (``ShardAccount.redone``).
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ from schemas.shard_manifest import (
 from schemas.shard_tar import iter_samples
 from schemas.split import SPLITS, EpisodeSplit, assign_split
 from schemas.stats import STATS_FILE
-from schemas.versioning import SHARD, software_version
+from schemas.verify import Failure, shard_mismatches
+from schemas.versioning import SHARD, SHARD_MANIFEST, software_version
 from shard.episode import (
     EpisodeJob,
     EpisodePlan,
@@ -66,7 +69,7 @@ from shard.episode import (
     save_account,
     spool_paths,
 )
-from shard.inputs import EpisodeInput, InputError, find_episodes, matches, parse_where
+from shard.inputs import EpisodeInput, InputError, find_episodes, matches, parse_where, qc_errors
 from shard.stats import action_stats, stats_document
 from shard.writer import RollingShards
 
@@ -89,6 +92,7 @@ class ShardOptions:
     labels_dir: Path | None = None  # sidecars as DIR/{episode_id}.labels.json; else beside
     jobs: int = 1
     image_transform: ImageTransform | None = None  # (side, rgb) -> rgb, before the resize
+    include_flagged: bool = False  # also episodes `umi qc detect` flagged with error severity
 
     def check(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -111,6 +115,7 @@ class ShardOptions:
             "jpeg_quality": self.jpeg_quality,
             "where": self.where or "",
             "image_transform": None if t is None else _transform_name(t),
+            "include_flagged": self.include_flagged,
         }
 
 
@@ -121,11 +126,14 @@ class ShardAccount:
     out_dir: Path
     manifest: Manifest
     up_to_date: bool = False
+    # Shards of an up-to-date folder that no longer matched its manifest: the run wrote them again.
+    redone: tuple[Failure, ...] = ()
 
     @property
     def frames_in(self) -> int:
         m = self.manifest
-        return sum(e.frames for e in m.episodes) + sum(f.frames for f in m.filtered)
+        left_out = (*m.filtered, *m.qc_excluded)
+        return sum(e.frames for e in m.episodes) + sum(f.frames for f in left_out)
 
     @property
     def samples(self) -> dict[str, int]:  # per split
@@ -144,6 +152,10 @@ class ShardAccount:
         return self.manifest.filtered
 
     @property
+    def qc_excluded(self) -> tuple[FilteredEpisode, ...]:
+        return self.manifest.qc_excluded
+
+    @property
     def failed(self) -> tuple[FailedEpisode, ...]:
         return self.manifest.failed
 
@@ -160,21 +172,17 @@ def _shard_files(out_dir: Path) -> list[Path]:
     return [p for s in SPLITS for p in sorted(_split_dir(out_dir, s).glob(S.SHARD_GLOB))]
 
 
-def _up_to_date(out_dir: Path, fingerprint: str) -> Manifest | None:
+def _up_to_date(out_dir: Path, fingerprint: str) -> tuple[Manifest | None, list[Failure]]:
+    """(the manifest, []) when the folder holds exactly what this run would write; else (None,
+    the shards that no longer match it: damaged since, so written again)."""
     try:
         manifest = read_manifest(out_dir / S.MANIFEST_FILE)
     except ManifestError:  # missing or damaged: written again
-        return None
+        return None, []
     if manifest.fingerprint != fingerprint:
-        return None
-    for shard in manifest.shards:
-        p = out_dir / shard.name
-        if not p.is_file() or p.stat().st_size != shard.bytes:
-            return None
-    listed = {s.name for s in manifest.shards}
-    if any(str(p.relative_to(out_dir)) not in listed for p in _shard_files(out_dir)):
-        return None
-    return manifest
+        return None, []
+    damaged = shard_mismatches(out_dir, manifest)  # sha256 of every shard, not just the size
+    return (None, damaged) if damaged else (manifest, [])
 
 
 def _prepare(out_dir: Path, fingerprint: str) -> dict:
@@ -302,21 +310,22 @@ def run_shard(
         raise InputError("no episodes given")
     selected: list[EpisodeInput] = []
     filtered: list[FilteredEpisode] = []
+    qc_excluded: list[FilteredEpisode] = []
     qc: dict = {}
     for item in inputs:
         why = matches(item, conditions, qc)
-        if why is None:
+        flagged = None if options.include_flagged or why else qc_errors(item, qc)
+        if why is None and flagged is None:
             selected.append(item)
-        else:
-            frames = item.row.get("frames")
-            filtered.append(
-                FilteredEpisode(
-                    episode=item.episode_id,
-                    file=item.path.name,
-                    frames=int(frames) if frames is not None else 0,
-                    reason=why,
-                )
-            )
+            continue
+        frames = item.row.get("frames")
+        left_out = FilteredEpisode(
+            episode=item.episode_id,
+            file=item.path.name,
+            frames=int(frames) if frames is not None else 0,
+            reason=why or f"QC error flags: {flagged} (--include-flagged shards it anyway)",
+        )
+        (filtered if why else qc_excluded).append(left_out)
     if options.labels_dir is not None and not Path(options.labels_dir).is_dir():
         raise InputError(f"--labels: {options.labels_dir} is not a folder")
 
@@ -342,6 +351,7 @@ def run_shard(
                     "options": options.key(),
                     "episodes": [[e, hashes[e], labels_hashes[e]] for e in sorted(by_id)],
                     "filtered": sorted(f.episode for f in filtered),
+                    "qc_excluded": sorted(f.episode for f in qc_excluded),
                 },
                 sort_keys=True,
             ).encode()
@@ -349,7 +359,7 @@ def run_shard(
     )
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    manifest = _up_to_date(out_dir, fingerprint)
+    manifest, damaged = _up_to_date(out_dir, fingerprint)
     if manifest is not None:
         if after_write is not None:
             after_write(out_dir)
@@ -435,17 +445,20 @@ def run_shard(
         manifest,
         fingerprint=fingerprint,
         filtered=tuple(filtered),
+        qc_excluded=tuple(qc_excluded),
         options=options.key(),
         image=replace(manifest.image, jpeg_quality=options.jpeg_quality),
     )
-    filtered_out = sum(f.frames for f in filtered)
-    if filtered_out:
-        manifest = replace(manifest, dropped={**manifest.dropped, "filtered_out": filtered_out})
+    dropped = dict(manifest.dropped)
+    for reason, out_of_split in (("filtered_out", filtered), ("qc_flagged", qc_excluded)):
+        if out_of_split:
+            dropped[reason] = sum(f.frames for f in out_of_split)
+    manifest = replace(manifest, dropped=dict(sorted(dropped.items())))
     write_manifest(out_dir / S.MANIFEST_FILE, manifest)
     shutil.rmtree(work)
     if after_write is not None:
         after_write(out_dir)
-    return _account(out_dir, manifest)
+    return replace(_account(out_dir, manifest), redone=tuple(damaged))
 
 
 def _write_instructions(out_dir: Path, results: dict[str, dict]) -> None:
@@ -526,7 +539,7 @@ def _manifest(journal, splits: EpisodeSplit, results, by_id, hashes, labels_hash
                 )
             )
     return Manifest(
-        schema_version=SHARD,
+        schema_version=SHARD_MANIFEST,
         software=Software(version=software_version()),
         created_at_utc=datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         num_samples=sum(s.samples for s in shards),

@@ -148,6 +148,10 @@ def read_config(ckpt_dir: str | Path) -> dict:
         ) from None
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{path}: line {exc.lineno}: not valid JSON: {exc.msg}") from None
+    except UnicodeDecodeError as exc:  # damaged, or not a text file at all
+        raise CheckpointError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    except OSError as exc:  # a folder where the file should be, unreadable
+        raise CheckpointError(f"{path}: cannot read: {exc}") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a {FORMAT} config (field 'format')")
     major = str(doc.get("format_version", "")).split(".")[0]

@@ -142,6 +142,8 @@ def train(
         f"listed in {out_dir / 'config.json'} (held_out_episodes)",
         highlight=False,
     )
+    for warning in result.warnings:
+        console.print(f"[bold yellow]warning:[/] {warning}", highlight=False)
     if result.val:
         out.print(_eval_table(result.val, f"round trip on {result.val['split']} chunks"))
         out.print(f"levels (utilisation/perplexity): {_levels_line(result.val)}")

@@ -61,6 +61,29 @@ class TrainResult:
     # Kept out of training (config.json "held_out_episodes"); a shard folder's validation split.
     held_out_episodes: list[str] = field(default_factory=list)
     split_from: str = ""  # where that split came from (the manifest, folders or assign_split)
+    warnings: list[str] = field(default_factory=list)  # for the user: figures that say little
+
+
+# Held-out figures from fewer chunks or episodes than this say little about unseen motion.
+MIN_EVAL_CHUNKS = 100
+MIN_EVAL_EPISODES = 2
+
+
+def eval_warnings(data: ChunkSet) -> list[str]:
+    """Why the round-trip figures of a run on ``data`` say little (empty when they are fine)."""
+    if not len(data.val):
+        return [
+            "no held-out chunks: the round-trip figures are on the training chunks, which says "
+            "nothing about unseen motion; train on more episodes"
+        ]
+    held = [e for e in data.val_episodes if len(data.select([e]))]
+    if len(data.val) < MIN_EVAL_CHUNKS or len(held) < MIN_EVAL_EPISODES:
+        return [
+            f"the held-out figures come from {len(data.val)} chunk(s) of {len(held)} episode(s) "
+            f"(under {MIN_EVAL_CHUNKS} chunks or {MIN_EVAL_EPISODES} episodes): they say little; "
+            "hold out more episodes (--val-fraction, or umi shard --split)"
+        ]
+    return []
 
 
 def resolve_device(name: str) -> str:
@@ -249,4 +272,5 @@ def train(
         data.account,
         held_out_episodes=sorted(data.val_episodes),
         split_from=data.split_from,
+        warnings=eval_warnings(data),
     )

@@ -82,17 +82,25 @@ def run_demo(
         + "".join(f"\n  failed {s['episode']}: {s['reason']}" for s in labels["failed"])
     )
 
-    console.print(f"[bold]4/{STAGES} shard[/] into RDT2-layout WebDataset shards")
+    console.print(
+        f"[bold]4/{STAGES} shard[/] into RDT2-layout WebDataset shards (after the QC detectors: "
+        "episodes they flag with error severity are left out)"
+    )
+    from curate.detect import detect
     from shard import shard_episodes
     from shard.cli import print_summary as print_shard_summary
 
+    detect([episodes_dir])
     account = shard_episodes(episodes_dir, labels_dir, shards_dir, seed=seed)
     print_shard_summary(account, out)
 
     n_samples = sum(account.samples.values())
     if not n_samples:
         raise SystemExit(
-            "the shards hold no sample (no labelled frame with a full action chunk): "
+            "the shards hold no sample: every episode was left out for QC error flags (listed "
+            "above; `umi shard --include-flagged` shards them anyway)"
+            if account.qc_excluded and not account.manifest.episodes
+            else "the shards hold no sample (no labelled frame with a full action chunk): "
             "simulate a longer session (--minutes)"
         )
 
@@ -105,12 +113,10 @@ def run_demo(
         )
     out.print(_tokenizer_line(tok))
 
-    console.print(f"[bold]6/{STAGES} qc[/]: detectors, catalog summary, HTML report")
+    console.print(f"[bold]6/{STAGES} qc[/]: catalog summary and HTML report (detectors ran at 4)")
     from curate.cli import print_summary as print_catalog_summary
     from curate.cli import write_qc_html
-    from curate.detect import detect
 
-    detect([episodes_dir])
     print_catalog_summary(episodes_dir, out)
     write_qc_html(episodes_dir, qc_html)
 
