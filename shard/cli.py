@@ -227,8 +227,11 @@ SHARD_HELP = """Write RDT2-layout WebDataset shards (image.jpg, action.npy, meta
 instructions.json, stats.json and manifest.json.
 
 One sample per labelled frame whose 24 future steps are valid for both arms; every other frame
-is counted by reason. Same inputs and seed give byte-identical shards; an interrupted run
-resumes where it stopped. Exits 1 when episodes failed or nothing was written, 2 on bad input.
+is counted by reason. Episodes that `umi qc detect` flagged with error severity are left out
+(manifest.json qc_excluded; --include-flagged keeps them). Same inputs and seed give byte-identical
+shards; an interrupted run resumes where it stopped; a re-run whose shards no longer match their
+manifest sha256 writes them again. Exits 1 when episodes failed or nothing was written, 2 on bad
+input.
 """
 
 # Without the stages it joins: what this package's own app and tests mount.

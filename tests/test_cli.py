@@ -17,8 +17,8 @@ from umi.cli import app
 # Wide, plain output so that what a user reads is what the assertions read.
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1", "TERM": "dumb"})
 STAGES = (
-    "simulate", "validate", "ingest", "calibrate", "annotate", "shard", "bounds", "tokenizer",
-    "catalog", "qc", "view", "export", "demo",
+    "simulate", "validate", "ingest", "calibrate", "annotate", "shard", "bounds", "verify",
+    "tokenizer", "catalog", "qc", "view", "export", "demo",
 )  # fmt: skip
 
 
@@ -46,7 +46,9 @@ def test_help_lists_stages_in_pipeline_order_without_importing_them():
     assert rows == sorted(rows)
 
 
-@pytest.mark.parametrize("stage", ["annotate", "shard", "bounds", "catalog", "qc", "export"])
+@pytest.mark.parametrize(
+    "stage", ["annotate", "shard", "bounds", "verify", "catalog", "qc", "export"]
+)
 def test_each_stage_explains_itself(stage):
     result = runner.invoke(app, [stage, "--help"])
     assert result.exit_code == 0, result.output
