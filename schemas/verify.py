@@ -31,11 +31,8 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
-from mcap.reader import make_reader
-
 from schemas import catalog
 from schemas import shard_format as S
-from schemas.episode_read import read_episode
 from schemas.errors import UserError
 from schemas.hashing import sha256_file
 from schemas.shard_manifest import Manifest, ManifestError, read_manifest
@@ -51,13 +48,15 @@ __all__ = [
     "verify_shards",
     "verify_episodes",
     "shard_mismatches",
+    "check_shard_hash",
 ]
 
 Progress = Callable[[str, int, int], None]
 
 
 class VerifyError(UserError, ValueError):
-    """A path that is neither a shard folder nor an episode folder."""
+    """A path that is neither a shard folder nor an episode folder, or a shard whose sha256 is
+    not the one its manifest records."""
 
 
 @dataclass(frozen=True)
@@ -130,6 +129,32 @@ def shard_mismatches(folder: str | PathLike[str], manifest: Manifest) -> list[Fa
         if p.relative_to(folder).as_posix() not in listed:
             out.append(Failure(str(p), "a shard manifest.json does not list"))
     return out
+
+
+def check_shard_hash(path: str | PathLike[str]) -> bool:
+    """Raise :class:`VerifyError` unless the shard has the sha256 that its folder's manifest
+    records (the manifest beside it, or one folder up for ``val/``). False when no manifest lists
+    it (nothing to check against), True when it matches."""
+    path = Path(path)
+    for folder in (path.parent, path.parent.parent):
+        if not (folder / S.MANIFEST_FILE).is_file():
+            continue
+        try:
+            manifest = read_manifest(folder / S.MANIFEST_FILE)
+        except ManifestError as exc:
+            raise VerifyError(f"{path}: cannot check it: {exc}") from None
+        name = path.relative_to(folder).as_posix()
+        entry = next((e for e in manifest.shards if e.name == name), None)
+        if entry is None:
+            return False
+        found = sha256_file(path)
+        if found != entry.sha256:
+            raise VerifyError(
+                f"{path}: sha256 {found}, but {folder / S.MANIFEST_FILE} records {entry.sha256}: "
+                "damaged or changed since it was written (umi verify; umi shard writes it again)"
+            )
+        return True
+    return False
 
 
 def _check_json_files(folder: Path, report: VerifyReport) -> None:
@@ -252,6 +277,11 @@ def verify_episodes(folder: str | PathLike[str], progress: Progress | None = Non
 
 def _check_episode(path: Path, report: VerifyReport) -> int | None:
     """The episode's frame count, or None after recording why it cannot be read whole."""
+    # Here, not at the top: the training loader imports this module for its hash check.
+    from mcap.reader import make_reader
+
+    from schemas.episode_read import read_episode
+
     try:
         with path.open("rb") as f:
             reader = make_reader(f, validate_crcs=True)

@@ -29,7 +29,8 @@ size, a ``.npy`` that is no plain array of the format's dtype and shape, JSON th
 raises :class:`SampleDecodeError` naming the shard, the key and the member; with
 ``bad_samples="skip"`` such a sample is left out instead, logged, and counted in
 ``SampleDecoder.skipped``. (A bit flipped inside a JPEG's entropy data can decode to a wrong image
-without any error; only the shard's sha256, ``umi verify``, finds that.)
+without any error; only the shard's sha256 finds that: ``umi verify``, or the loader with
+``verify_hashes=True``.)
 
 Shards are read strictly (``schemas.shard_tar``): a tar that ends early or has a damaged header
 raises :class:`schemas.shard_tar.ShardTarError` naming the shard and member, in every mode (a
@@ -84,6 +85,7 @@ import io
 import json
 import logging
 import mmap
+import os
 import random
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -102,6 +104,7 @@ from torch.utils.data import Dataset, IterableDataset
 from schemas import shard_format as S
 from schemas.errors import UserError
 from schemas.shard_tar import ShardTarError, iter_stream_samples, read_index
+from schemas.verify import VerifyError, check_shard_hash
 from shard.urls import (
     ShardNotFound,
     ShardReadError,
@@ -116,6 +119,7 @@ __all__ = [
     "UnsafeSampleError",
     "SampleDecodeError",
     "ShardTarError",
+    "VerifyError",
     "ShardReadError",
     "local_path",
     "check_url",
@@ -335,10 +339,12 @@ class MappedTarSamples:
     the last of them is dropped.
     """
 
-    def __init__(self, cache_size: int = INDEX_CACHE_SHARDS):
+    def __init__(self, cache_size: int = INDEX_CACHE_SHARDS, verify_hashes: bool = False):
         if cache_size < 1:
             raise ValueError(f"cache_size {cache_size}: at least 1")
         self.cache_size = cache_size
+        self.verify_hashes = verify_hashes
+        self._hashed: set[tuple[str, int, int]] = set()  # (path, size, mtime) checked already
         self._index: OrderedDict[str, tuple[mmap.mmap, memoryview, list]] = OrderedDict()
 
     def _shard(self, url: str, path: str) -> tuple[memoryview, list]:
@@ -346,6 +352,8 @@ class MappedTarSamples:
             self._index.move_to_end(url)
         else:
             try:
+                if self.verify_hashes:
+                    self._check_hash(path)
                 # Checked whole first: an empty or cut file never gets mapped or read short.
                 samples = [
                     (s.key, [(ext, off, n) for ext, (off, n) in s.members.items()])
@@ -360,6 +368,14 @@ class MappedTarSamples:
                 self._evict(*self._index.popitem(last=False)[1][:2])
         _, view, samples = self._index[url]
         return view, samples
+
+    def _check_hash(self, path: str) -> None:
+        """The shard's sha256 against its manifest, once per file version in this process."""
+        st = os.stat(path)
+        version = (path, st.st_size, st.st_mtime_ns)
+        if version not in self._hashed:
+            check_shard_hash(path)
+            self._hashed.add(version)
 
     @staticmethod
     def _evict(mapped: mmap.mmap, view: memoryview) -> None:
@@ -408,7 +424,12 @@ class MappedTarSamples:
                 yield sample
 
     def __getstate__(self):  # DataLoader workers map the shards themselves
-        return {"cache_size": self.cache_size, "_index": OrderedDict()}
+        return {
+            "cache_size": self.cache_size,
+            "verify_hashes": self.verify_hashes,
+            "_hashed": set(),
+            "_index": OrderedDict(),
+        }
 
 
 class _Tagged(IterableDataset):
@@ -462,6 +483,7 @@ def make_train_dataset(
     instructions: Sequence[str | PathLike | None] | None = None,
     index_cache_shards: int = INDEX_CACHE_SHARDS,
     bad_samples: str = "raise",
+    verify_hashes: bool = False,
 ) -> IterableDataset:
     """The training pipeline (module docstring) over one or several shard sets.
 
@@ -473,7 +495,9 @@ def make_train_dataset(
     ``instructions.json``, None for the default (the set's folder, else beside its first shard).
     ``index_cache_shards``: local shards whose index and map each reader keeps (an LRU).
     ``bad_samples``: ``"raise"`` (:class:`SampleDecodeError`) or ``"skip"`` a sample with a member
-    that does not decode (module docstring).
+    that does not decode (module docstring). ``verify_hashes``: check each local shard's sha256
+    against its folder's ``manifest.json`` when a reader first opens it (one extra read of the
+    file per process; raises ``schemas.verify.VerifyError`` naming the shard on a mismatch).
 
     A URL whose scheme nothing reads, or an ``s3://`` one without s3fs, raises here (a
     :class:`UserError` naming it); a shard that cannot be read raises :class:`ShardReadError`, one
@@ -518,7 +542,7 @@ def make_train_dataset(
             shards = wds.DataPipeline(
                 wds.SimpleShardList(urls), wds.split_by_node, wds.split_by_worker
             )
-        raw = wds.DataPipeline(shards, MappedTarSamples(index_cache_shards))
+        raw = wds.DataPipeline(shards, MappedTarSamples(index_cache_shards, verify_hashes))
         sets.append(_Tagged(raw, i))
     stream = sets[0] if len(sets) == 1 else _Mix(sets, weights, seed)
     stages: list[Any] = [stream]

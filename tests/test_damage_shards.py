@@ -28,7 +28,7 @@ from schemas import catalog
 from schemas.hashing import sha256_file
 from schemas.shard_manifest import read_manifest, write_manifest
 from schemas.shard_tar import ShardTarError, ShardTarWriter, iter_stream_samples, read_index
-from schemas.verify import verify_episodes, verify_shards
+from schemas.verify import VerifyError, verify_episodes, verify_shards
 from shard.loader import SampleDecodeError, ShardMapDataset, make_train_dataset
 from tokenizer.config import TrainConfig
 from tokenizer.train import train
@@ -385,3 +385,22 @@ def test_loader_npy_and_json_members_that_do_not_decode(clean, tmp_path):
             data[index]
         found.append(key)
     assert found == ["ep-a_000050", "ep-a_000051"]
+
+
+def test_a_jpeg_damaged_inside_is_caught_by_its_shard_hash(clean, tmp_path):
+    shards, _, _ = clean
+    folder = copy(shards, tmp_path / "s")
+    index = read_index(folder / SHARD)
+    offset, size = index[5].members["image.jpg"]
+    data = bytearray((folder / SHARD).read_bytes())
+    data[offset + size // 2 : offset + size // 2 + 50] = bytes(50)  # libjpeg: "Corrupt JPEG data"
+    (folder / SHARD).write_bytes(bytes(data))
+    # A whole tar and a JPEG that still decodes: only the hash can tell.
+    assert len(list(make_train_dataset(folder, batch_size=None, shuffle=0, resampled=False))) == 90
+    checked = make_train_dataset(
+        folder, batch_size=None, shuffle=0, resampled=False, verify_hashes=True
+    )
+    with pytest.raises(VerifyError, match=rf"{SHARD}: sha256 .* records"):
+        list(checked)
+    r = cli("verify", folder, "--quick")
+    assert r.exit_code == 1 and f"{SHARD}: sha256" in r.output
