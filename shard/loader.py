@@ -392,12 +392,15 @@ class MappedTarSamples:
 
     def _streamed(self, url: str) -> Iterator[dict]:
         stream = open_remote(url)
-        done = False
+        done = short = False
         try:
             for sample in iter_stream_samples(stream, url):
                 sample["__url__"] = url
                 yield sample
             done = True
+        except ShardTarError:
+            short = True  # maybe because the command or download failed: its close says so
+            raise
         except UserError:
             raise
         except Exception as exn:
@@ -406,7 +409,7 @@ class MappedTarSamples:
             try:
                 stream.close()  # a pipe's close checks its command's exit status
             except Exception as exn:
-                if done:
+                if done or short:
                     raise ShardReadError(f"{url}: cannot read the shard: {exn}") from exn
 
     def __call__(self, src):
