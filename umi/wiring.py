@@ -17,9 +17,15 @@ from pathlib import Path
 
 
 def _tokenize(ckpt: Path, shards_dir: Path) -> None:
+    from schemas.errors import UserError
     from tokenizer.encode_shards import encode_shards
 
-    encode_shards(shards_dir, ckpt)
+    report = encode_shards(shards_dir, ckpt)
+    if report.failed:  # shards left without tokens: not a silent success
+        raise UserError(
+            f"--tokenizer: {len(report.failed)} shard(s) not tokenized: "
+            + "; ".join(f.error for f in report.failed)
+        )
 
 
 def _load_decoder(ckpt: Path):
