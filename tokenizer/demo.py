@@ -50,6 +50,7 @@ def demo_tokenizer(
             "skipped": rep.skipped,
             "samples": rep.samples,
             "checkpoint_sha256": rep.checkpoint_sha256,
+            "failed": [{"shard": f.shard, "error": f.error} for f in rep.failed],
         }
     write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary

@@ -216,4 +216,5 @@ def _tokenizer_line(summary: dict) -> str:
     return (
         f"tokenizer: {summary['steps']} steps; {figures}; "
         f"encoded {encode.get('samples', 0)} samples in {encode.get('shards', 0)} shard(s)"
+        + "".join(f"\n  failed {f['shard']}: {f['error']}" for f in encode.get("failed", []))
     )
