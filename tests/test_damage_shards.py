@@ -217,8 +217,9 @@ def test_every_reader_of_a_damaged_shard_says_which(clean, tmp_path, how):
     ):
         r = cli(*args)
         assert r.exit_code == 2 and SHARD in r.output, (args, r.output)
-    r = cli("view", folder, "-o", tmp_path / "v.rrd")
-    assert r.exit_code == 0 and f"{SHARD}: not a whole tar" in r.output and "50 samples" in r.output
+    r = cli("view", folder, "-o", tmp_path / "v.rrd")  # the other shards are shown
+    assert r.exit_code == 1 and f"{SHARD}: not a whole tar" in r.output and "50 samples" in r.output
+    assert f"failed {folder / SHARD}" in r.output
     r = cli("verify", folder, "--json")
     assert r.exit_code == 1
     report = json.loads(r.stdout)[0]

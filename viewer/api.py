@@ -73,6 +73,7 @@ class ViewSummary:
     notes: list[str] = field(default_factory=list)
     frames: int = 0  # episode frames / camera frames / samples / MCAP messages shown
     channels: list[dict] = field(default_factory=list)  # a foreign MCAP's channels
+    failed: list[str] = field(default_factory=list)  # inputs (shards) that could not be read
 
     @property
     def entities(self) -> list[str]:
@@ -89,6 +90,7 @@ class ViewSummary:
             "rows_by_entity": dict(sorted(self.rows.items())),
             "dropped": dict(self.dropped),
             "notes": list(self.notes),
+            "failed": list(self.failed),
             **({"channels": list(self.channels)} if self.kind == "mcap" else {}),
         }
 
@@ -203,7 +205,15 @@ def log_source(
     rows.update(sink.rows)
     channels = [c.as_dict() for c in foreign.channels] if foreign is not None else []
     return ViewSummary(
-        source.kind, source.path, None, rows, dict(sink.dropped), sink.notes, frames, channels
+        source.kind,
+        source.path,
+        None,
+        rows,
+        dict(sink.dropped),
+        sink.notes,
+        frames,
+        channels,
+        failed=list(sink.failed),
     )
 
 

@@ -22,7 +22,7 @@ import rerun as rr
 import typer
 from rich.markup import escape
 
-from schemas.cli import console, fail, user_errors
+from schemas.cli import EXIT_FAILED, console, fail, user_errors
 from viewer.api import (
     DecodeTokens,
     ViewSummary,
@@ -46,6 +46,8 @@ HELP = "\n\n".join(
         "Without -o/--out or --web: opens the native viewer when a display exists (DISPLAY or "
         "WAYLAND_DISPLAY), else writes PATH's .rrd beside it (or in the current folder) and "
         "says where; open it later with `rerun FILE.rrd`.",
+        "Exits 1 when a shard of a shard folder could not be read whole (it is listed and not "
+        "shown; the other shards are), 2 when PATH cannot be viewed.",
     ]
 )
 
@@ -89,6 +91,14 @@ def _report(summary: ViewSummary, json_out: bool = False) -> None:
         console.print(f"  [yellow]not shown[/] {n} x {what}")
     for note in summary.notes:
         console.print(f"  [yellow]note[/] {note}")
+    for failed in summary.failed:
+        console.print(f"  [red]failed[/] {escape(failed)}", highlight=False, soft_wrap=True)
+
+
+def _exit(summary: ViewSummary) -> None:
+    """Exit 1 when an input (a shard) could not be read at all: shown, but not all of it."""
+    if summary.failed:
+        raise typer.Exit(EXIT_FAILED)
 
 
 def serve(
@@ -205,7 +215,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             summary = log_source(rec, source, decode_tokens)
             rec.flush()
             _report(summary, json_out)
-            return
+            _exit(summary)
         out = save if save is not None else default_rrd_path(path)
         with console.status(f"logging {path} ..."):
             summary = save_rrd(
@@ -214,6 +224,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
         _report(summary, json_out)
         if save is None:
             console.print(f"no display: saved [bold]{out}[/]; open it with `rerun {out}`")
+        _exit(summary)
 
     view_command.__doc__ = HELP  # typer shows the docstring as the command's help
     return view_command

@@ -16,8 +16,8 @@ order):
 Members are read raw from the tar (``schemas.shard_tar.iter_samples``) and decoded explicitly
 (``np.load(allow_pickle=False)``); samples that fail ``schemas.shard_format.validate_sample`` are
 not shown and are counted with the first problem as the reason. A shard that is not a whole tar
-(cut short, a damaged header) is not shown at all, never its readable part: a note names the shard,
-the member and the byte offset.
+(cut short, a damaged header) is not shown at all, never its readable part: it is listed as failed
+(the shard, the member and the byte offset; ``umi view`` exits 1), and the other shards are shown.
 """
 
 from __future__ import annotations
@@ -84,7 +84,7 @@ def read_shards(folder: Path, sink: Sink) -> ShardSamples:
                 out.tokens.append(None if tok is None else _npy(tok))
                 out.meta.append(json.loads(bytes(sample[META_EXT]).decode("utf-8")))
         except ShardTarError as exc:  # checked whole before the first sample: none shown
-            sink.note(str(exc))
+            sink.fail(str(exc))
             sink.drop(f"shard {shard.name}", "not a whole tar (none of its samples)")
     return out
 

@@ -45,6 +45,7 @@ class Sink:
         self.static_entities: set[str] = set()
         self.dropped: Counter[str] = Counter()  # "what: reason" -> count
         self.notes: list[str] = []
+        self.failed: list[str] = []  # inputs not shown at all, each with why
 
     # --- indexes --------------------------------------------------------------------------
 
@@ -77,3 +78,7 @@ class Sink:
 
     def note(self, text: str) -> None:
         self.notes.append(text)
+
+    def fail(self, reason: str) -> None:
+        """A whole input (a shard) that could not be read: shown as failed, exit code 1."""
+        self.failed.append(reason)
