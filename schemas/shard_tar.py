@@ -149,9 +149,11 @@ def _padded(n: int) -> int:
 
 
 def _split_name(name: str) -> tuple[str, str]:
-    """(key, extension) of a member, as webdataset splits it: at the first dot of the base name."""
-    key, _, ext = name.rsplit("/", 1)[-1].partition(".")
-    return key, ext
+    """(key, extension) of a member, as webdataset splits it: at the first dot of the base name
+    (a folder in the name stays in the key)."""
+    folder, slash, base = name.rpartition("/")
+    key, _, ext = base.partition(".")
+    return folder + slash + key, ext
 
 
 def _after(last: str | None) -> str:
