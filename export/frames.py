@@ -226,7 +226,7 @@ def iter_video_packets(path: Path, side: str, t_ns: np.ndarray) -> Iterator[Vide
     from mcap_protobuf.decoder import DecoderFactory
 
     topic = M.topic(side, "video")
-    with path.open("rb") as f:
+    with M.episode_damage(path), path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, _, message, msg in reader.iter_decoded_messages(topics=[topic]):
             k = int(np.searchsorted(t_ns, message.log_time))

@@ -50,6 +50,9 @@ class EpisodeInput:
     episode_id: str
     row: dict[str, Any]  # catalog columns; values may be None when unknown
     catalog_dir: Path = field(compare=False)  # where its QC flags are kept
+    # Why its MCAP could not be read (no catalog row to stand in): the command that reads it
+    # records it as that episode's failure; a filter never drops it silently.
+    unreadable: str = ""
 
 
 _NUMERIC = F.NUMERIC_COLUMNS
@@ -69,6 +72,8 @@ def matches(
     """None when ``item`` passes ``where``, else why not (for the manifest's account). ``qc``
     caches each catalog folder's QC flags between calls."""
     qc = {} if qc is None else qc
+    if item.unreadable:
+        return None
     folder = item.catalog_dir
     if folder not in qc:
         try:
@@ -132,8 +137,10 @@ def _mcap_input(path: Path, beside: dict[Path, dict[str, dict[str, Any]]]) -> Ep
     if row is None:
         try:
             row = _row_from_metadata(path)
-        except Exception as exc:
-            raise EpisodeInputError(f"{path}: not a readable episode MCAP ({exc})") from None
+        except (UserError, ValueError) as exc:  # damaged: EpisodeReadError, bad metadata
+            row = {name: None for name in catalog.EPISODE_COLUMNS.names}
+            row.update(episode_id=path.stem, path=path.name)
+            return EpisodeInput(path, path.stem, row, folder, unreadable=str(exc))
     return EpisodeInput(path, row.get("episode_id") or path.stem, row, folder)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 from collections import deque
 from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -25,7 +26,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import mcap_format as M
-from schemas.errors import UserError
+from schemas.mcap_format import EpisodeReadError, episode_damage
 from schemas.poses import T_from_pos_quat_xyzw
 
 __all__ = [
@@ -37,10 +38,6 @@ __all__ = [
     "read_session_doc",
     "EpisodeReadError",
 ]
-
-
-class EpisodeReadError(UserError, ValueError):
-    """An episode file that cannot be read as format v1; the message names the file and topic."""
 
 
 @dataclass
@@ -97,8 +94,9 @@ def _frame_index(t_ns: np.ndarray, log_time: int, path: Path, topic: str) -> int
 def read_episode(path: str | PathLike[str]) -> Episode:
     """Per-frame poses, widths and validity of every arm, the metadata and the log of one episode.
 
-    Refuses another major schema version (via :func:`mcap_format.read_episode_info`). Reads every
-    message but the video ones; images come from :func:`iter_camera_frames`.
+    Refuses another major schema version (via :func:`mcap_format.read_episode_info`) and a
+    truncated, empty or damaged file (:class:`EpisodeReadError`, naming it). Reads every message but
+    the video ones; images come from :func:`iter_camera_frames`.
     """
     path = Path(path)
     info = M.read_episode_info(path)
@@ -114,7 +112,7 @@ def read_episode(path: str | PathLike[str]) -> Episode:
     quals: dict[str, list[Any]] = {s: [] for s in sides}
     logs: list[tuple[int, str]] = []
     topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC]
-    with path.open("rb") as f:
+    with episode_damage(path), path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
             t, topic = message.log_time, channel.topic
@@ -182,7 +180,8 @@ def iter_camera_frames(
 
     ``t_ns``: the episode's frame times (``Episode.t_ns``), which tell frames from decode-only
     messages. ``color``: ``"rgb"`` (H, W, 3) uint8 or ``"gray"`` (H, W) uint8. H.264 is decoded in
-    stream order (every message must be decoded, wanted or not); JPEG only where wanted.
+    stream order (every message must be decoded, wanted or not); JPEG only where wanted. A damaged
+    file or video stream raises :class:`EpisodeReadError` naming the file.
     """
     path = Path(path)
     wanted = None if frames is None else set(int(k) for k in frames)
@@ -200,7 +199,7 @@ def iter_camera_frames(
             if k is not None and (wanted is None or k in wanted):
                 yield k, frame.to_ndarray(format=fmt)
 
-    with path.open("rb") as f:
+    with _video_damage(path), path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, msg in reader.iter_decoded_messages(
             topics=[video_topic, image_topic]
@@ -226,9 +225,19 @@ def iter_camera_frames(
             yield from frames_out(codec.decode(None))
 
 
+@contextmanager
+def _video_damage(path: Path) -> Iterator[None]:
+    """:func:`episode_damage`, and a video stream the H.264 decoder refuses."""
+    with episode_damage(path):
+        try:
+            yield
+        except av.FFmpegError as exc:
+            raise EpisodeReadError(f"{path}: video stream does not decode: {exc}") from None
+
+
 def read_attachment(path: str | PathLike[str], name: str) -> bytes | None:
     """The bytes of the episode's attachment called ``name`` (e.g. ``session.json``), or None."""
-    with Path(path).open("rb") as f:
+    with episode_damage(path), Path(path).open("rb") as f:
         for att in make_reader(f).iter_attachments():
             if att.name == name:
                 return bytes(att.data)

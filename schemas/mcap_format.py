@@ -19,7 +19,9 @@ protoc versions. The ``.proto`` files stay the human-readable source; a test kee
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping
+import struct
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -27,9 +29,12 @@ from typing import Any
 
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, timestamp_pb2
+from google.protobuf.message import DecodeError
 from google.protobuf.message_factory import GetMessageClass
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
+from schemas.errors import UserError
 from schemas.versioning import EPISODE_MCAP, SOFTWARE_NAME, SchemaVersionError, check_version
 
 __all__ = [
@@ -63,6 +68,8 @@ __all__ = [
     "metadata_strings",
     "metadata_matrix",
     "EpisodeInfo",
+    "EpisodeReadError",
+    "episode_damage",
     "read_episode_info",
 ]
 
@@ -280,6 +287,75 @@ def metadata_matrix(values: Mapping[str, str], key: str) -> np.ndarray | None:
     return T if T.shape == (4, 4) and np.isfinite(T).all() else None
 
 
+class EpisodeReadError(UserError, ValueError):
+    """An episode file that cannot be read as format v1 (truncated, empty, damaged, not an MCAP);
+    the message names the file and what is wrong."""
+
+
+def _compression_errors() -> tuple[type[BaseException], ...]:
+    # The mcap reader decompresses chunks with these; a flipped bit surfaces as their error.
+    found: list[type[BaseException]] = []
+    try:
+        import zstandard
+
+        found.append(zstandard.ZstdError)
+    except ImportError:  # pragma: no cover - an mcap install without zstd support
+        pass
+    return tuple(found)
+
+
+# What the mcap library, protobuf and the decompressors raise for a damaged file. KeyError and
+# IndexError: a flipped bit in an index or a message's channel id names a record that is not there.
+_DAMAGE: tuple[type[BaseException], ...] = (
+    McapError,
+    EOFError,
+    struct.error,
+    DecodeError,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+    ValueError,
+    RuntimeError,  # lz4's frame decoder
+    OSError,
+    *_compression_errors(),
+)
+
+
+def _what_is_wrong(exc: BaseException) -> str:
+    if isinstance(exc, EOFError) or type(exc).__name__ == "EndOfFile":
+        return "truncated: the file ends inside a record"
+    text = str(exc).strip()
+    name = type(exc).__name__
+    if name == "InvalidMagic":
+        return "not an MCAP file (it does not start with the MCAP magic bytes)"
+    if isinstance(exc, McapError):
+        return (
+            f"damaged or truncated ({name}: {text})" if text else f"damaged or truncated ({name})"
+        )
+    return f"{name}: {text}" if text else name
+
+
+@contextmanager
+def episode_damage(path: str | PathLike[str]) -> Iterator[None]:
+    """Inside it, whatever a damaged episode file makes its readers raise becomes one
+    :class:`EpisodeReadError` naming ``path`` (project errors pass through as they are)."""
+    try:
+        yield
+    except UserError:
+        raise
+    except _DAMAGE as exc:
+        size = _size(path)
+        what = "empty (0 bytes)" if size == 0 else _what_is_wrong(exc)
+        raise EpisodeReadError(f"{path}: not a readable episode MCAP: {what}") from None
+
+
+def _size(path: str | PathLike[str]) -> int | None:
+    try:
+        return Path(path).stat().st_size
+    except OSError:
+        return None
+
+
 @dataclass(frozen=True)
 class EpisodeInfo:
     """What :func:`read_episode_info` finds in an episode's header, metadata and summary."""
@@ -299,11 +375,11 @@ def read_episode_info(path: str | PathLike[str]) -> EpisodeInfo:
     """Open an episode MCAP and check that this reader understands it.
 
     Refuses (:class:`~schemas.versioning.SchemaVersionError`, naming the file and both versions) a
-    file without ``umi.software`` metadata or of another major ``schema_version``. Reads the summary
-    only, not the messages.
+    file without ``umi.software`` metadata or of another major ``schema_version``, and a damaged
+    one (:class:`EpisodeReadError`). Reads the summary only, not the messages.
     """
     file = str(path)
-    with Path(path).open("rb") as f:
+    with episode_damage(path), Path(path).open("rb") as f:
         reader = make_reader(f)
         header = reader.get_header()
         metadata = {m.name: dict(m.metadata) for m in reader.iter_metadata()}

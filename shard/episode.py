@@ -160,7 +160,7 @@ def _plan(job: EpisodeJob):
     try:
         ep = read_episode(job.path)
     except (EpisodeReadError, SchemaVersionError, OSError, ValueError) as exc:
-        return _fail(job, f"{job.path}: cannot read the episode: {exc}")
+        return _fail(job, str(exc) if str(job.path) in str(exc) else f"{job.path}: {exc}")
     n = ep.n_frames
     labels: LabelsDocument | None = None
     if job.labels_path is not None:

@@ -93,7 +93,7 @@ def read_extras(ep: Episode) -> EpisodeExtras:
         )
         for s in ep.arms
     }
-    with ep.path.open("rb") as f:
+    with M.episode_damage(ep.path), ep.path.open("rb") as f:
         reader = make_reader(f)
         for _, channel, message in reader.iter_messages(topics=[*cam_topics, *qual_topics]):
             topic = channel.topic
