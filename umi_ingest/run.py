@@ -8,6 +8,7 @@ reason. The catalogs are written by this process only, after each session, atomi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import traceback
@@ -46,6 +47,9 @@ class SessionOutcome:
     rows: tuple[catalog.EpisodeRow, ...] = ()  # episodes.parquet rows of an ingested session
     input_hash: str = ""
     clock: dict = field(default_factory=dict)
+    # The other source that holds this session id (in this run, or in the output folder): this
+    # outcome is then a clash, recorded beside that session's rows and never over them.
+    clashes_with: str = ""
 
     def __post_init__(self) -> None:
         if self.status not in STATUSES:
@@ -105,6 +109,44 @@ def _session_id(source: Path) -> str:
         return source.name
 
 
+def _same_source(a: str, b: Path) -> bool:
+    """Whether catalog source ``a`` (as it was given) names folder ``b``."""
+    if a == str(b):
+        return True
+    try:
+        return Path(a).resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _clash(source: Path, sid: str, holder: str, where: str, notes=()) -> SessionOutcome:
+    return SessionOutcome(
+        str(source),
+        sid,
+        "quarantined",
+        f"session id {sid} is already taken by {holder} ({where}): not ingested, so that "
+        "session's episodes stay as they are; give this session its own session_id in its "
+        "session.json, or ingest it into another folder",
+        notes=list(notes),
+        clashes_with=holder,
+    )
+
+
+def split_clashes(sources: list[Path]) -> tuple[list[Path], list[SessionOutcome]]:
+    """(sources to ingest, clash outcomes): of several sources with one session id in this run
+    the first is ingested, every later one is a clash."""
+    first: dict[str, Path] = {}
+    keep, clashes = [], []
+    for source in map(Path, sources):
+        sid = _session_id(source)
+        holder = first.setdefault(sid, source)
+        if _same_source(str(holder), source):  # the same folder twice: skipped the second time
+            keep.append(source)
+        else:
+            clashes.append(_clash(source, sid, str(holder), "an earlier folder of this run"))
+    return keep, clashes
+
+
 def _whole(path: Path) -> bool:
     try:
         read_episode_info(path)
@@ -128,6 +170,8 @@ def ingest_one(
         sid = inputs.session_id
         digest = input_hash(inputs, options.key() + software_version())
         before = _previous(out_dir, sid)
+        if before and not _same_source(before["source"], source) and before["input_hash"] != digest:
+            return _clash(source, sid, before["source"], f"in {out_dir / catalog.SESSIONS_FILE}")
         if (
             before
             and before["status"] == "ingested"
@@ -176,10 +220,23 @@ def ingest_one(
     )
 
 
+def _source_tag(source: str) -> str:
+    return hashlib.sha256(str(Path(source).resolve()).encode()).hexdigest()[:8]
+
+
 def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
     """Catalog rows, stale files and quarantine records for one finished session; the outcome
     as recorded (a quarantined session keeps the episodes of its last good ingest)."""
     if outcome.status == "skipped":
+        return outcome
+    tag = _source_tag(outcome.source)
+    if outcome.clashes_with:
+        # Its own record, named by its folder too: the rows and the quarantine record under this
+        # session id belong to the session that holds it.
+        record_path = out_dir / "quarantine" / f"{outcome.session_id}.clash-{tag}.json"
+        record_path.parent.mkdir(exist_ok=True)
+        doc = {**outcome.quarantine_json(), "clashes_with": outcome.clashes_with}
+        write_text_atomic(record_path, json.dumps(doc, indent=2))
         return outcome
     quarantine = out_dir / "quarantine" / f"{outcome.session_id}.json"
     before = _previous(out_dir, outcome.session_id)
@@ -189,6 +246,9 @@ def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
         write_text_atomic(quarantine, json.dumps(outcome.quarantine_json(), indent=2))
     elif quarantine.exists():
         quarantine.unlink()
+    if outcome.status == "ingested":  # a clash of this folder, since given its own session id
+        for old_clash in (out_dir / "quarantine").glob(f"*.clash-{tag}.json"):
+            old_clash.unlink()
     if outcome.status == "quarantined":
         # Whole episodes of an earlier good ingest stay: they were made from data that was fine.
         outcome = replace(outcome, episodes=sorted(old_episodes))
@@ -236,6 +296,7 @@ def ingest_many(
     except OSError as exc:
         raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
     outcomes = []
+    sources, clashes = split_clashes(list(sources))
 
     def finish(outcome: SessionOutcome) -> None:
         try:
@@ -246,6 +307,8 @@ def ingest_many(
         if on_done:
             on_done(outcome)
 
+    for clash in clashes:
+        finish(clash)
     if jobs <= 1 or len(sources) <= 1:
         for s in sources:
             cb = (lambda n, d, t, s=s: progress(str(s), n, d, t)) if progress else None
