@@ -67,6 +67,7 @@ from schemas.raw_logs_write import (
     write_timestamps_csv,
     write_tracker_log,
 )
+from schemas.timestamp_rows import check_rows
 
 __all__ = [
     "TrackingResult",
@@ -115,8 +116,11 @@ class CameraTimestamps:
     frame_index: np.ndarray  # int64 (N,), video frame of each row
     line: np.ndarray  # int64 (N,), 1-based file line of each row
     not_increasing: np.ndarray  # bool (N,)
-    n_data_rows: int  # data rows in the file, dropped ones included (= frames in the video)
+    n_data_rows: int  # data rows that are frames, unparsable ones included (= frames in the video)
     problems: list[Problem] = field(default_factory=list)
+    # bool (N,): a frame whose counter its neighbours and its device time contradict
+    # (schemas.timestamp_rows); None: none known (an instance built by hand).
+    bad_counter: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.line)
@@ -125,8 +129,18 @@ class CameraTimestamps:
     def n_lost_frames(self) -> int:
         """Frames lost before reaching the host: counter steps not matched by video frames."""
         # frame_index, not row order: a dropped (unparsable) row is still a frame of the video.
-        d = np.diff(self.frame_counter) - np.diff(self.frame_index)
+        # A bad counter is no evidence of anything: its neighbours' steps span it.
+        ok = slice(None) if self.bad_counter is None else ~self.bad_counter
+        d = np.diff(self.frame_counter[ok]) - np.diff(self.frame_index[ok])
         return int(np.sum(d[d > 0]))
+
+    def bad_counter_frames(self, n_frames: int) -> np.ndarray:
+        """bool (n_frames,): video frames whose row has a bad counter."""
+        bad = np.zeros(n_frames, dtype=bool)
+        if self.bad_counter is not None:
+            flagged = self.frame_index[self.bad_counter]
+            bad[flagged[flagged < n_frames]] = True
+        return bad
 
     def out_of_order_frames(self, n_frames: int) -> np.ndarray:
         """bool (n_frames,): video frames whose time cannot be trusted because of row order.
@@ -235,28 +249,51 @@ def read_timestamps_csv(path: str | os.PathLike[str]) -> CameraTimestamps:
             problems=report.problems(),
         )
     values, kept = _parse_rows(raw, index, dict.fromkeys(TIMESTAMPS_COLUMNS, _INT), report)
-    line = raw.linenos[kept]
-    not_increasing = np.zeros(len(kept), dtype=bool)
+    rows = check_rows(values["frame_counter"], values["device_time_ns"], kept, len(raw.lines))
+    for p in rows.inserted:
+        report.add(
+            int(raw.linenos[p]),
+            "frame_counter",
+            "not a frame: the rows before and after it are consecutive frames (counter and "
+            "device clock), so this row was inserted; ignored",
+        )
+    frame = ~np.isin(kept, rows.inserted)
+    values = {c: v[frame] for c, v in values.items()}
+    bad_counter = rows.bad_counter[frame]
+    # Inserted rows are no frame: the rows after one map to the frame before their position.
+    frame_index = (kept[frame] - np.searchsorted(rows.inserted, kept[frame])).astype(np.int64)
+    line = raw.linenos[kept[frame]]
+    for i in np.flatnonzero(bad_counter):
+        report.add(
+            int(line[i]),
+            "frame_counter",
+            f"frame_counter {values['frame_counter'][i]} disagrees with the rows around it and "
+            "with its device time: a bad counter, not lost frames; the frame is dropped",
+        )
+    not_increasing = np.zeros(len(line), dtype=bool)
     for c in ("frame_counter", "device_time_ns"):
-        v = values[c]
-        bad = np.flatnonzero(np.diff(v) <= 0) + 1
-        for i in bad:
+        # A bad counter is reported once, above; its neighbours are compared past it.
+        idx = np.flatnonzero(~bad_counter) if c == "frame_counter" else np.arange(len(line))
+        v = values[c][idx]
+        for j in np.flatnonzero(np.diff(v) <= 0) + 1:
+            i, h = idx[j], idx[j - 1]
             report.add(
                 int(line[i]),
                 c,
-                f"{c} must strictly increase: {v[i]} follows {v[i - 1]} (line {line[i - 1]})",
+                f"{c} must strictly increase: {v[j]} follows {v[j - 1]} (line {line[h]})",
             )
-        not_increasing[bad] = True
+            not_increasing[i] = True
     return CameraTimestamps(
         file=str(path),
         frame_counter=values["frame_counter"],
         device_time_ns=values["device_time_ns"],
         host_time_ns=values["host_time_ns"],
-        frame_index=kept.astype(np.int64),
+        frame_index=frame_index,
         line=line,
         not_increasing=not_increasing,
-        n_data_rows=len(raw.lines),
+        n_data_rows=len(raw.lines) - len(rows.inserted),
         problems=report.problems(),
+        bad_counter=bad_counter,
     )
 
 

@@ -1,8 +1,11 @@
 """Which video frames have a trustworthy time, and which frames of two cameras belong together.
 
 Every frame a camera exposed is counted once: lost on the rig (frame-counter gaps), in the video
-without a timestamp row, a timestamp row without a video frame, a timestamp that goes back in time,
-or usable. The usable ones carry their exposure time on the host clock.
+without a timestamp row, a timestamp row without a video frame, a row whose frame counter its
+neighbours and its device time contradict (``bad_counter``: one frame, not a counter jump's worth
+of lost ones), a timestamp that goes back in time, or usable. A row inserted between two
+consecutive frames is no frame at all (``schemas.timestamp_rows``) and is only reported.
+The usable ones carry their exposure time on the host clock.
 """
 
 from __future__ import annotations
@@ -35,12 +38,14 @@ def usable_frames(ts: CameraTimestamps, clock: ClockAlignment, n_video: int) -> 
     has_row[clock.frame_index] = True
     has_video = np.arange(n) < n_video
     bad = ts.out_of_order_frames(n)
+    bad_counter = ts.bad_counter_frames(n)
     drops: Counter[str] = Counter()
     drops["lost_on_rig"] = ts.n_lost_frames
     drops["no_timestamp_row"] = int(np.sum(has_video & ~has_row))
     drops["no_video_frame"] = int(np.sum(~has_video))
-    ok = has_video & has_row & ~bad
-    drops["timestamp_out_of_order"] = int(np.sum(has_video & has_row & bad))
+    drops["bad_counter"] = int(np.sum(has_video & has_row & bad_counter))
+    ok = has_video & has_row & ~bad & ~bad_counter
+    drops["timestamp_out_of_order"] = int(np.sum(has_video & has_row & bad & ~bad_counter))
     idx = np.flatnonzero(ok)
     t = t_of[idx]
     # Exposure times must rise; anything else is a bad stamp the flags above did not catch.

@@ -336,8 +336,11 @@ def _write(ctx: _EpisodeContext, ep) -> EpisodeRow:
         ts = inputs.timestamps[s]
         counter_of = np.full(int(ts.frame_index.max()) + 1, -1, dtype=np.int64)
         counter_of[ts.frame_index] = ts.frame_counter
-        gaps = np.diff(counter_of[np.minimum(video_index[s][sl], len(counter_of) - 1)])
-        lost += int(np.sum(gaps[gaps > 1] - 1))
+        frames = video_index[s][sl]
+        # Counter steps beyond the frames' own steps: a frame dropped here for another reason
+        # (a bad stamp) is no frame lost on the rig.
+        gaps = np.diff(counter_of[np.minimum(frames, len(counter_of) - 1)]) - np.diff(frames)
+        lost += int(np.sum(gaps[gaps > 0]))
     metadata = {
         M.META_CLOCK: clock_meta,
         M.META_QC: {
