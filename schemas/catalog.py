@@ -84,6 +84,9 @@ SESSION_COLUMNS = pa.schema(
         ("drops_json", pa.string()),  # {"reason": frames}
         ("raw_used_fraction", pa.float64()),
         ("software_version", pa.string()),
+        # Catalog 1.3: every note of the session (each a problem, "file: line N, field 'f':
+        # message"), or the quarantine's details; null in rows written before 1.3.
+        ("notes", pa.list_(pa.string())),
     ]
 )
 
@@ -280,6 +283,7 @@ class SessionRow(_Row):
     drops_json: str
     raw_used_fraction: float
     software_version: str
+    notes: tuple[str, ...] = ()  # catalog 1.3
 
     @property
     def drops(self) -> dict[str, int]:
@@ -288,7 +292,8 @@ class SessionRow(_Row):
 
     @classmethod
     def from_dict(cls, values: Mapping[str, Any], where: str = "session row") -> SessionRow:
-        return _from_dict(cls, values, where)
+        # A row from before catalog 1.3 has no notes (or null ones).
+        return _from_dict(cls, {**values, "notes": values.get("notes") or ()}, where)
 
 
 @dataclass(frozen=True)

@@ -145,8 +145,10 @@ def validate_session_dir(session_dir: str | Path) -> list[Problem]:
     Cross-file checks: cameras must have frames; non-spare trackers must have rows, and gripper
     and reference trackers at least one trustworthy (valid, connected, Running_OK) row; tracker
     and encoder logs must overlap their camera's host time span; encoder widths must stay within
-    the gripper's range (+-1 cm); events must alternate START then STOP / ABORT in time order.
-    Video files are only checked for existence. Never raises on bad input.
+    the gripper's range (+-1 cm); events must alternate START then STOP / ABORT in time order;
+    each video must open, be whole (its packets read, not decoded: ``schemas.video_probe``) and
+    have as many frames as its timestamps file has rows; every ``trackers/*.csv`` must be a
+    tracker session.json names. Never raises on bad input.
     """
     session_dir = Path(session_dir)
     if not session_dir.is_dir():

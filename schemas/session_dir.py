@@ -13,9 +13,39 @@ import numpy as np
 from schemas import raw_logs
 from schemas.problems import Problem
 from schemas.session_checks import _GRIPPER_ROLE_SIDE, _is_num, _is_safe_relpath, _items, _str
+from schemas.video_probe import probe_video
 
 # Encoder widths beyond the mechanical range by more than this are a unit or scale error.
 ENCODER_RANGE_SLACK_M = 0.01
+
+
+def pose_log_unusable(log: raw_logs.TrackerLog, role: str | None) -> str:
+    """Why a gripper or reference tracker's pose log cannot place it ("" when it can): no rows,
+    or not one trustworthy row. ``umi validate`` reports it; ingest quarantines a gripper's."""
+    if len(log) == 0:
+        return f"no pose rows for the {role} tracker"
+    if not log.trustworthy.any():
+        return (
+            f"no trustworthy pose (pose_valid=1, connected=1, tracking_result=200) "
+            f"in {len(log)} rows of the {role} tracker"
+        )
+    return ""
+
+
+def unlisted_pose_logs(doc: dict[str, Any], session_dir: Path) -> list[Path]:
+    """``trackers/*.csv`` files that no tracker of session.json names (their data would be lost)."""
+    folder = session_dir / "trackers"
+    if not folder.is_dir():
+        return []
+    listed = {
+        (session_dir / tr["pose_log"]).resolve()
+        for _, tr in _items(doc, "trackers")
+        if isinstance(tr.get("pose_log"), str)
+    }
+    return [p for p in sorted(folder.glob("*.csv")) if p.resolve() not in listed]
+
+
+UNLISTED_POSE_LOG = "pose log of a tracker session.json does not list: ignored"
 
 
 class _CsvChecks:
@@ -35,6 +65,8 @@ class _CsvChecks:
     def run(self) -> list[Problem]:
         self.cameras()
         self.trackers()
+        for extra in unlisted_pose_logs(self.doc, self.dir):
+            self.add(extra, UNLISTED_POSE_LOG)
         self.encoders()
         self.events()
         return self.problems
@@ -61,10 +93,29 @@ class _CsvChecks:
             self.problems += ts.problems
             if ts.n_data_rows == 0 and not ts.problems:
                 self.add(path, "no frames")
+            self.video(cam, ts)
             side = _str(cam, "side")
             if len(ts) and side is not None:
                 t = ts.host_time_ns
                 self.camera_span[side] = (str(cam.get("name")), int(t.min()), int(t.max()))
+
+    def video(self, cam: dict[str, Any], ts: raw_logs.CameraTimestamps) -> None:
+        """The MP4 opens, is whole, and has a frame for every timestamp row (and a row for every
+        frame): what ingest would otherwise find out, quarantining or dropping frames."""
+        path = self.path(cam.get("video_file"))
+        if path is None:
+            return
+        probe = probe_video(path)
+        if probe.problem:
+            self.add(path, probe.problem)
+        elif ts.n_data_rows and probe.n_frames != ts.n_data_rows:
+            fewer = probe.n_frames < ts.n_data_rows
+            self.add(
+                path,
+                f"{probe.n_frames} video frames but {ts.n_data_rows} timestamp rows in "
+                f"{ts.file}: {abs(ts.n_data_rows - probe.n_frames)} "
+                + ("rows have no frame" if fewer else "frames have no timestamp row"),
+            )
 
     def trackers(self) -> None:
         for _, tr in _items(self.doc, "trackers"):
@@ -78,14 +129,9 @@ class _CsvChecks:
             unusable = log.pose_format is None or (log.problems and len(log) == 0)
             if role == "spare" or unusable:
                 continue
-            if len(log) == 0:
-                self.add(path, f"no pose rows for the {role} tracker")
-            elif not log.trustworthy.any():
-                self.add(
-                    path,
-                    f"no trustworthy pose (pose_valid=1, connected=1, tracking_result=200) "
-                    f"in {len(log)} rows of the {role} tracker",
-                )
+            why = pose_log_unusable(log, role)
+            if why:
+                self.add(path, why)
             side = None if role is None else _GRIPPER_ROLE_SIDE.get(role)
             self.overlap(path, log.host_time_ns, side, "pose log")
 

@@ -31,7 +31,7 @@ SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.0"  # one episode as MCAP
 LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
-CATALOG = "1.2"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
+CATALOG = "1.3"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
 
 # What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).
 SOFTWARE_NAME = "umi-pipeline"

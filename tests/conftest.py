@@ -3,13 +3,16 @@
 The session: two cameras (right, left), 2 s at 30 Hz; four trackers (right gripper in openvr_3x4,
 left gripper in pos_quat wxyz, a static reference, a spare in pos_quat xyzw), 2 s at 200 Hz; the
 right gripper measures width with finger tags, the left with an encoder; one START/STOP episode.
-The videos are placeholders: nothing here decodes them.
+The videos are real but tiny (64x48, one frame per timestamp row, grey): ``umi validate`` opens
+them and counts their packets; nothing here looks at their pixels.
 """
 
 from __future__ import annotations
 
 import copy
+import functools
 import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -136,13 +139,26 @@ def make_session_doc() -> dict:
     }
 
 
+@functools.cache
+def tiny_mp4(n_frames: int) -> bytes:
+    """An H.264 MP4 of ``n_frames`` grey 64x48 frames (encoded once per size)."""
+    from umi_sim.camera import H264Writer
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "v.mp4"
+        with H264Writer(path, 64, 48) as writer:
+            for _ in range(n_frames):
+                writer.write(np.full((48, 64, 3), 128, np.uint8))
+        return path.read_bytes()
+
+
 def write_session_files(session_dir: Path, doc: dict) -> None:
     """Write session.json and every file ``doc`` names (valid contents) into ``session_dir``."""
     session_dir.mkdir(parents=True, exist_ok=True)
     (session_dir / "session.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
     n_frames = 60
     for k, cam in enumerate(doc["cameras"]):
-        (session_dir / cam["video_file"]).write_bytes(b"placeholder, not a video")
+        (session_dir / cam["video_file"]).write_bytes(tiny_mp4(n_frames))
         frame = np.arange(n_frames, dtype=np.int64)
         frame[30:] += 1  # one frame lost before reaching the host
         counter = frame + 1000 * k

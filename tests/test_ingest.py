@@ -237,8 +237,10 @@ def test_out_of_order_and_extra_timestamps(tmp_path):
 
 def test_trackers_that_fail(tmp_path):
     _, never = _ingest_fault(tmp_path / "a", "tracker_never_valid")
-    assert never.status == "ingested" and never.episodes == []
-    assert never.drops["invalid_pose_or_width"] > 0
+    # No valid pose at all: no episode could come of it, so it is quarantined with the reason.
+    assert never.status == "quarantined" and never.episodes == []
+    assert "LHR-" in never.reason and "no trustworthy pose" in never.reason
+    assert (tmp_path / "a" / "out" / "quarantine" / f"{never.session_id}.json").is_file()
     session, unplugged = _ingest_fault(tmp_path / "b", "tracker_unplugged", minutes=0.4)
     t_unplug = next(f for f in _truth(session)["faults"] if f["name"] == "tracker_unplugged")
     cut_ns = _truth(session)["host_epoch_ns"] + t_unplug["t_start_s"] * 1e9

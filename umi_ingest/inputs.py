@@ -1,6 +1,7 @@
 """Everything ingest reads from a raw session folder, read once, validated, and hashed.
 
-Fatal problems (no readable session.json, a missing video, no usable camera) raise
+Fatal problems (no readable session.json, a missing video, no usable camera, a gripper tracker
+without one trustworthy pose) raise
 :class:`IngestError`, which the runner turns into a quarantine record; row-level problems in the
 CSV files are kept as notes (the rows are dropped and counted) so one bad line never costs a session.
 """
@@ -22,6 +23,7 @@ from schemas.raw_logs import (
     read_tracker_log,
 )
 from schemas.session import load_session
+from schemas.session_dir import UNLISTED_POSE_LOG, pose_log_unusable, unlisted_pose_logs
 from schemas.versioning import SchemaVersionError
 
 
@@ -88,15 +90,13 @@ def read_inputs(root: Path) -> SessionInputs:
     for role, entry in trackers.items():
         log = read_tracker_log(root / entry["pose_log"], entry["pose_format"])
         notes += log.problems
+        arm = role.removesuffix("_gripper") if role.endswith("_gripper") else ""
+        why = pose_log_unusable(log, role) if arm in cameras else ""
+        if why:  # its arm can have no valid frame: no episode could come of the session
+            raise IngestError(f"{root / entry['pose_log']}: {why}", notes)
         logs[role] = log
-    listed = {(root / t["pose_log"]).resolve() for t in doc["trackers"]}
-    for extra in sorted((root / "trackers").glob("*.csv")) if (root / "trackers").is_dir() else []:
-        if extra.resolve() not in listed:
-            notes.append(
-                Problem(
-                    str(extra), "", "", "pose log of a tracker session.json does not list: ignored"
-                )
-            )
+    for extra in unlisted_pose_logs(doc, root):
+        notes.append(Problem(str(extra), "", "", UNLISTED_POSE_LOG))
     events = None
     if doc.get("events_file"):
         events = read_events_csv(root / doc["events_file"])

@@ -23,7 +23,10 @@ def print_outcome(console: Console, o) -> None:
     for note in o.notes[:5]:
         console.print(f"    note: {note}", highlight=False, markup=False)
     if len(o.notes) > 5:
-        console.print(f"    ... and {len(o.notes) - 5} more notes", highlight=False)
+        console.print(
+            f"    ... and {len(o.notes) - 5} more notes (all of them in sessions.parquet's notes)",
+            highlight=False,
+        )
 
 
 def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:

@@ -84,6 +84,7 @@ class SessionOutcome:
             drops_json=json.dumps(self.drops, sort_keys=True),
             raw_used_fraction=self.raw_used_fraction,
             software_version=version,
+            notes=tuple(self.notes),
         )
 
 
