@@ -22,7 +22,7 @@ from annotate.review import export_review, import_review
 from annotate.sidecar import episode_paths, labels_target
 from annotate.textsim import NEAR_THRESHOLD, SEMANTIC_THRESHOLD, get_matcher
 from annotate.vlm import config_from_env
-from schemas.atomic import write_text_atomic
+from schemas.atomic import writable_dir, writable_file, write_text_atomic
 from schemas.cli import EXIT_FAILED, EXIT_USAGE, console, fail, user_errors
 from schemas.episode_read import EpisodeReadError, read_episode
 from schemas.problems import ValidationError
@@ -83,10 +83,12 @@ def _finish(acc: Account, what: str) -> None:
         raise typer.Exit(EXIT_FAILED)
 
 
-def _check_exist(paths: list[Path]) -> None:
+def _check_exist(paths: list[Path], labels_dir: Path | None = None) -> None:
     missing = [str(p) for p in paths if not p.exists()]
     if missing:
         fail(f"not found: {', '.join(missing)}")
+    if labels_dir is not None:  # once, before any episode, not as every episode's failure
+        writable_dir(labels_dir, "labels folder")
 
 
 @app.command()
@@ -96,7 +98,7 @@ def tasks(
 ):
     """Stage 1: task-level clips (frame range, task id, instruction) from operator events,
     still periods and tracking gaps."""
-    _check_exist(episodes)
+    _check_exist(episodes, labels_dir)
     with _Bar() as bar:
         acc = run_tasks(episodes, labels_dir, force, progress=bar)
     _finish(acc, "tasks")
@@ -120,7 +122,7 @@ def steps(
 ):
     """Stage 2: fine-grained steps (primitive, hand, object, sentence) inside each clip, on the
     existing sidecar (stage 1 runs first where there is none)."""
-    _check_exist(episodes)
+    _check_exist(episodes, labels_dir)
     if backend == "rule":
         labeler: RuleLabeler | VLMLabeler = RuleLabeler()
     elif backend == "vlm":
@@ -161,7 +163,7 @@ def augment(
     """Per step label, ~16 rewrites and ~3 simplified variants (no exact or near duplicates),
     from a grammar over its primitive, object and hand, or (--backend llm) from an LLM, every
     reply checked and short ones filled from the grammar; stored in steps[].variants."""
-    _check_exist(paths)
+    _check_exist(paths, labels_dir)
     paraphraser = None
     if backend == "llm":
         cfg = _llm_config(llm_base_url, llm_model, llm_api_key)
@@ -208,6 +210,8 @@ def export_cmd(
     """Write a review file per episode (labels with frame numbers, one record per line) and
     keyframe thumbnails, for a person to check and correct; then `import` it."""
     _check_exist(episodes)
+    if out is not None:
+        writable_dir(out, "review folder")
     failed = 0
     eps = episode_paths(episodes)
     for ep in eps:
@@ -268,12 +272,15 @@ def dedup_cmd(
     ),
     explain: bool = typer.Option(False, "--explain", help="Also print near misses."),
 ):
-    """Remove evaluation instructions that duplicate training ones (exact after normalisation,
-    or near: lexical, similarity >= threshold with words only added or dropped; or semantic, the
-    same actions and objects and embedding similarity >= threshold), and repeats within the
-    test set. Files: labels sidecars, {key: text} JSON, TSV with a 'language' column, or text
-    with one instruction per line."""
+    """Report the evaluation instructions that duplicate training ones (exact after
+    normalisation, or near: lexical, similarity >= threshold with words only added or dropped; or
+    semantic, the same actions and objects and embedding similarity >= threshold), and repeats
+    within the test set: each one that should be removed, and why. The files are not changed;
+    -o writes the report (JSON). Files: labels sidecars, {key: text} JSON, TSV with a 'language'
+    column, or text with one instruction per line."""
     _check_exist([*train, *test])
+    if out:
+        writable_file(out, "dedup report")
     try:
         matcher, notice = get_matcher(method, threshold)
     except (ValueError, SemanticUnavailable) as exc:
@@ -292,7 +299,7 @@ def dedup_cmd(
     for r in result.removed:
         score = "" if r.reason.startswith("exact") else f" (score {r.score:.3f})"
         console.print(
-            f"removed {r.item.where} {r.item.text!r}: {r.reason}{score} of "
+            f"would remove {r.item.where} {r.item.text!r}: {r.reason}{score} of "
             f"{r.match.where} {r.match.text!r}"
         )
     for m in result.near_misses:
@@ -302,7 +309,7 @@ def dedup_cmd(
         )
     console.print(
         f"dedup ({result.method}): {len(te)} test in, {len(result.kept)} kept, {len(result.removed)} "
-        f"removed {report['removed_by_reason']}; {len(tr)} train"
+        f"reported to remove {report['removed_by_reason']} (no file changed); {len(tr)} train"
     )
     if out:
         write_text_atomic(out, json.dumps(report, indent=2, ensure_ascii=False) + "\n")

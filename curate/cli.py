@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from curate.catalog_query import Filter, filter_episodes, load_catalog, summarize
+from schemas.atomic import writable_file
 from schemas.catalog_filter import FilterError
 from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, user_errors
 
@@ -126,11 +127,15 @@ def filter_cmd(
     ] = None,
     max_jitter_mm: Annotated[float | None, typer.Option(help="Most pose jitter (mm RMS).")] = None,
     max_pose_gap_ms: Annotated[float | None, typer.Option(help="Longest pose gap (ms).")] = None,
+    # One spelling each: a flag named no-... has no useful negation (--no-no-...).
     no_ingest_flags: Annotated[
-        bool, typer.Option(help="Drop episodes with ingest QC flags.")
+        bool, typer.Option("--no-ingest-flags", help="Drop episodes with ingest QC flags.")
     ] = False,
     no_qc_errors: Annotated[
-        bool, typer.Option(help="Drop episodes with an error flag from `umi qc detect`.")
+        bool,
+        typer.Option(
+            "--no-qc-errors", help="Drop episodes with an error flag from `umi qc detect`."
+        ),
     ] = False,
     exclude_detector: Annotated[
         list[str] | None, typer.Option(help="Drop episodes this detector flagged.")
@@ -247,5 +252,6 @@ def report_cmd(
     """Self-contained HTML: timelines, distributions and thumbnails of flagged frames."""
     if not path.exists():
         fail(f"{path}: no such file or folder")
+    writable_file(out_file, "HTML report")  # before the report is built
     write_qc_html(path, out_file)
     console.print(f"wrote {out_file}")

@@ -130,6 +130,8 @@ def detect(
     if unknown:
         raise UserError(f"unknown detector(s) {unknown}; known: {', '.join(DETECTOR_NAMES)}")
     found = find_episodes(paths)
+    if not found:
+        raise UserError(f"no episode .mcap files in {', '.join(map(str, paths))}")
     report = DetectReport()
     by_dir: dict[Path, list[tuple[EpisodeResult, object]]] = {}
     for i, (folder, path) in enumerate(found):

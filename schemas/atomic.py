@@ -15,6 +15,12 @@ Three shapes, for three kinds of writer:
   Rerun). :class:`AtomicFile` is the same thing for a writer that stays open across calls
   (a rolling shard, an episode MCAP): ``commit()`` or ``abort()``.
 - :func:`atomic_directory`: a whole folder built under a temporary sibling name, then renamed.
+
+Before any work starts, a command checks where it will write with :func:`writable_dir` (an output
+folder: created if need be, a file there refused, a probe file written and removed) or
+:func:`writable_file` (an output file: not a folder, its folder writable), which raise
+:class:`OutputPathError` naming the path and what is wrong, so that a long run never ends on a
+traceback from its last write. URLs (``scheme://``) are left to the storage layer that opens them.
 """
 
 from __future__ import annotations
@@ -28,7 +34,12 @@ from os import PathLike
 from pathlib import Path
 from typing import IO
 
+from schemas.errors import UserError
+
 __all__ = [
+    "OutputPathError",
+    "writable_dir",
+    "writable_file",
     "AtomicFile",
     "atomic_directory",
     "atomic_path",
@@ -39,6 +50,55 @@ __all__ = [
 ]
 
 StrPath = str | PathLike[str]
+
+
+class OutputPathError(UserError, OSError):
+    """An output path that cannot be written: a file where a folder is wanted (or the reverse),
+    a folder that cannot be created, no permission, a read-only or full disk."""
+
+
+def _is_url(path: StrPath) -> bool:
+    return "://" in str(path)
+
+
+def writable_dir(path: StrPath, what: str = "output folder") -> Path:
+    """``path`` as a folder this process can write into (created with its parents if missing)."""
+    path = Path(path)
+    if _is_url(path):
+        return path
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{path}: cannot write the {what}: it is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path, prefix=".write-test-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise OutputPathError(
+            f"{path}: cannot write the {what}: {exc.strerror or exc}" + _blocker(path)
+        ) from None
+    return path
+
+
+def writable_file(path: StrPath, what: str = "output file") -> Path:
+    """``path`` as a file this process can create or replace (its folder created if missing)."""
+    path = Path(path)
+    if _is_url(path):
+        return path
+    if path.is_dir():
+        raise OutputPathError(f"{path}: cannot write the {what}: it is a folder; give a file name")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise OutputPathError(f"{path}: cannot write the {what}: permission denied")
+    writable_dir(path.parent, f"folder of the {what}")
+    return path
+
+
+def _blocker(path: Path) -> str:
+    """Which parent of ``path`` is a file, when one is (what ENOTDIR / EEXIST mean)."""
+    for parent in path.parents:
+        if parent.exists():
+            return "" if parent.is_dir() else f" ({parent} is a file, not a folder)"
+    return ""
 
 
 def fsync_dir(directory: StrPath) -> None:

@@ -23,6 +23,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
+from schemas.atomic import writable_dir
 from schemas.cli import (
     EXIT_FAILED,
     EXIT_OK,
@@ -83,7 +84,8 @@ def print_summary(account: ShardAccount, console_out: Console = out) -> None:
             f"{split}: samples in {v.shards} shard(s), {len(v.episodes)} episode(s)",
             str(v.samples),
         )
-    table.add_row("frames in", str(account.frames_in))
+    # Episode frames: one per time step, all cameras together (ingest counts camera frames).
+    table.add_row("episode frames in (time steps)", str(account.frames_in))
     for reason, n in sorted(account.dropped.items()):
         table.add_row(f"  dropped: {reason}", str(n))
     if account.filtered:
@@ -191,6 +193,7 @@ def make_shard_command(
             def after(shards_dir: Path) -> None:
                 tokenize(tokenizer, shards_dir)
 
+        writable_dir(out_dir, "shards folder")  # before the work, not at its first write
         with progress_bar(console) as progress:
             account = run_shard(episodes, out_dir, options, progress=progress, after_write=after)
         print_summary(account)

@@ -10,7 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from schemas.atomic import write_text_atomic
+from schemas.atomic import writable_dir, write_text_atomic
 from schemas.cli import console, fail, out, user_errors
 from tokenizer.config import ConfigMismatchError, TrainConfig
 
@@ -120,6 +120,7 @@ def train(
     )
     if not Path(source).exists():  # before the progress bar, which would sit above the error
         fail(f"{source}: no such file or folder")
+    writable_dir(out_dir, "checkpoint folder")  # before training, not after it
     with _bar() as bar:
         task = bar.add_task("train", total=steps, info="")
 

@@ -31,7 +31,9 @@ def print_outcome(console: Console, o) -> None:
 
 def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     table = Table(title=f"umi ingest -> {out_dir}")
-    for col in ("session", "status", "episodes", "frames in", "written", "dropped", "% used"):
+    # Camera frames (every camera's own), where ``umi shard`` counts episode frames (time steps).
+    cols = ("session", "status", "episodes", "camera frames in", "written", "dropped", "% used")
+    for col in cols:
         table.add_column(col, justify="left" if col in ("session", "status") else "right")
     drops: Counter[str] = Counter()
     for o in outcomes:
@@ -49,7 +51,7 @@ def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     if drops:
         reasons = Table(title="frames dropped, by reason")
         reasons.add_column("reason")
-        reasons.add_column("frames", justify="right")
+        reasons.add_column("camera frames", justify="right")
         for reason, n in drops.most_common():
             reasons.add_row(reason, str(n))
         out_console.print(reasons)
@@ -57,6 +59,6 @@ def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     total_out = sum(o.frames_written for o in outcomes)
     if total_in:
         out_console.print(
-            f"{total_out} of {total_in} frames written ({100 * total_out / total_in:.1f} % of raw "
+            f"{total_out} of {total_in} camera frames written ({100 * total_out / total_in:.1f} % of raw "
             f"data used); catalog: {Path(out_dir) / 'episodes.parquet'}"
         )

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -20,7 +19,7 @@ from pathlib import Path
 from typing import Literal
 
 from schemas import catalog
-from schemas.atomic import write_text_atomic
+from schemas.atomic import OutputPathError, writable_dir, write_text_atomic
 from schemas.mcap_format import read_episode_info
 from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
@@ -290,12 +289,9 @@ def ingest_many(
 ) -> list[SessionOutcome]:
     out_dir = Path(out_dir)
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
+        writable_dir(out_dir)
+    except OutputPathError as exc:
+        raise OutputError(str(exc)) from None
     outcomes = []
     sources, clashes = split_clashes(list(sources))
 

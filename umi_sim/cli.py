@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from schemas.atomic import writable_dir
 from schemas.cli import EXIT_OK, console, fail, out, progress_bar, user_errors
 
 
@@ -77,6 +78,7 @@ def simulate_command(
     out_dir = out_dir or out_old
     if out_dir is None:
         fail("Missing option '-o' / '--out': the folder to write the session into")
+    writable_dir(out_dir, "session folder")
     if task is not None and task not in BRIEFS:
         fail(f"unknown task {task!r}; known: {', '.join(sorted(BRIEFS))}")
     if calibration:

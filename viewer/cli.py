@@ -22,6 +22,7 @@ import rerun as rr
 import typer
 from rich.markup import escape
 
+from schemas.atomic import writable_file
 from schemas.cli import console, fail, user_errors
 from viewer.api import (
     DecodeTokens,
@@ -180,6 +181,8 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
     ) -> None:
         decode_tokens = None
         save = save or save_old
+        if save is not None:
+            writable_file(save, "recording (.rrd)")
         source = open_source(path, labels, session)
         if tokenizer is not None:
             if load_decoder is None:
@@ -206,7 +209,7 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             rec.flush()
             _report(summary, json_out)
             return
-        out = save if save is not None else default_rrd_path(path)
+        out = save if save is not None else writable_file(default_rrd_path(path), "recording")
         with console.status(f"logging {path} ..."):
             summary = save_rrd(
                 path, out, labels=labels, decode_tokens=decode_tokens, session=session
