@@ -588,11 +588,17 @@ def validate_labels(doc: object, file: str | PathLike[str]) -> list[Problem]:
 def load_labels(path: str | PathLike[str]) -> LabelsDocument:
     """Read and validate a sidecar; raises :class:`ValidationError` listing every problem."""
     file = str(path)
-    text = Path(path).read_text(encoding="utf-8")
+    data = Path(path).read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:  # a bit flip, or not a sidecar at all
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise ValidationError([Problem(file, f"line {line}", "", "not valid UTF-8")]) from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise ValidationError([Problem(file, f"line {exc.lineno}", "", exc.msg)]) from None
+        message = "empty file" if not text.strip() else exc.msg
+        raise ValidationError([Problem(file, f"line {exc.lineno}", "", message)]) from None
     return LabelsDocument.from_json(doc, file)
 
 
