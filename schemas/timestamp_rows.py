@@ -6,8 +6,8 @@ period per frame, lost frames included):
 
 - *Inserted row* (not a frame): across it, the rows before and after step the counter by exactly
   1 and the device clock by one period, so no frame is missing between them for it to be; and its
-  own counter repeats a neighbour's or lies outside the counters around it (a junk or duplicated
-  line, parsed or not). Counting it as a frame would shift every later row onto the wrong frame.
+  own counter repeats the previous row's or lies outside the counters around it (a duplicated or
+  junk line, parsed or not). Counting it as a frame would shift every later row onto the wrong frame.
 - *Bad counter* (a frame, its counter wrong): the rows around it agree with each other (counter
   step = device-clock step in periods) and it agrees with neither. Its counter jump is not lost
   frames; the frame is dropped once, as ``bad_counter``.
@@ -63,20 +63,19 @@ def check_rows(counter: np.ndarray, device: np.ndarray, pos: np.ndarray, n_rows:
     bad = np.zeros(len(pos), bool)
     bad[me[judged & (step > 1) & (counter[me] - counter[a] != own)]] = True
     candidates = agree & (step == 1)
-    inserted = [
-        int(q)
-        for q, m in zip(p[candidates], me[candidates], strict=True)
-        if m < 0 or _stray(counter, at, int(q), int(m))
-    ]
+    inserted: list[int] = []
+    for q, m in zip(p[candidates].tolist(), me[candidates].tolist(), strict=True):
+        # One row of a pair judged by each other is enough (the neighbours of the second
+        # included the first).
+        if (not inserted or inserted[-1] != q - 1) and (m < 0 or _stray(counter, at, q, m)):
+            inserted.append(q)
     return RowCheck(np.asarray(inserted, np.int64), bad)
 
 
 def _stray(counter: np.ndarray, at: np.ndarray, p: int, me: int) -> bool:
-    """Whether row ``p``'s counter repeats a neighbour's or lies outside the ones around it
-    (a swapped row's counter lies inside: it fills the gap its partner left)."""
+    """Whether row ``p``'s counter repeats the previous row's (a duplicated line) or lies outside
+    the ones around it (a swapped row's counter lies inside: it fills the gap its partner left)."""
     c = int(counter[me])
     near = at[max(p - _WINDOW, 0) : p + _WINDOW + 1]
     around = counter[near[(near >= 0) & (near != me)]]
-    return c in (int(counter[at[p - 1]]), int(counter[at[p + 1]])) or not (
-        around.min() <= c <= around.max()
-    )
+    return c == int(counter[at[p - 1]]) or not (around.min() <= c <= around.max())

@@ -449,3 +449,56 @@ def test_100k_rows_write_and_read(tmp_path):
     log = read_tracker_log(path, "openvr_3x4")
     assert len(log) == n and log.problems == []
     np.testing.assert_array_equal(log.host_time_ns, t)
+
+
+def _regular_rows(n: int = 30, lost_after: int = 20) -> list[list[int]]:
+    """``n`` frames at 30 Hz on the device clock; two frames lost on the rig after ``lost_after``."""
+    rows, counter = [], 500
+    for i in range(n):
+        counter += 1 if i else 0
+        if i == lost_after + 1:
+            counter += 2
+        device = 7_000_000 + (counter - 500) * 33_333_333
+        rows.append([counter, device, device + 1_000_000_000])
+    return rows
+
+
+def _write_rows(path, rows) -> None:
+    lines = ["frame_counter,device_time_ns,host_time_ns"]
+    lines += [r if isinstance(r, str) else ",".join(map(str, r)) for r in rows]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def test_a_counter_its_neighbours_and_device_clock_contradict_is_one_bad_row(tmp_path):
+    rows = _regular_rows()
+    rows[10][0] -= 400  # line 12
+    _write_rows(tmp_path / "ts.csv", rows)
+    ts = read_timestamps_csv(tmp_path / "ts.csv")
+    assert ts.n_lost_frames == 2  # the real gap only, not 400 more
+    assert ts.bad_counter is not None and np.flatnonzero(ts.bad_counter).tolist() == [10]
+    (p,) = ts.problems
+    assert p.where == "line 12" and "bad counter" in p.message
+    assert not ts.not_increasing.any() and ts.bad_counter_frames(30)[10]
+
+
+@pytest.mark.parametrize(
+    "junk", ["garbage,not,numbers", "999999,1,2", "DUPLICATE"], ids=["unparsable", "wild", "dup"]
+)
+def test_a_row_inserted_between_consecutive_frames_is_no_frame(tmp_path, junk):
+    rows = _regular_rows()
+    inserted = ",".join(map(str, rows[9])) if junk == "DUPLICATE" else junk
+    _write_rows(tmp_path / "ts.csv", rows[:10] + [inserted] + rows[10:])  # line 12
+    ts = read_timestamps_csv(tmp_path / "ts.csv")
+    assert ts.n_data_rows == 30 and len(ts) == 30 and ts.n_lost_frames == 2
+    np.testing.assert_array_equal(ts.frame_index, np.arange(30))  # no row shifted onto a frame
+    np.testing.assert_array_equal(ts.frame_counter, [r[0] for r in rows])
+    assert any(p.where == "line 12" and "not a frame" in p.message for p in ts.problems)
+
+
+def test_two_swapped_rows_stay_frames(tmp_path):
+    rows = _regular_rows()
+    rows[10], rows[11] = rows[11], rows[10]
+    _write_rows(tmp_path / "ts.csv", rows)
+    ts = read_timestamps_csv(tmp_path / "ts.csv")
+    assert ts.n_data_rows == 30 and not ts.bad_counter.any()
+    assert ts.not_increasing[11] and not any("not a frame" in p.message for p in ts.problems)
