@@ -119,7 +119,7 @@ def _same_source(a: str, b: Path) -> bool:
         return False
 
 
-def _clash(source: Path, sid: str, holder: str, where: str, notes=()) -> SessionOutcome:
+def _clash(source: Path, sid: str, holder: str, where: str) -> SessionOutcome:
     return SessionOutcome(
         str(source),
         sid,
@@ -127,7 +127,6 @@ def _clash(source: Path, sid: str, holder: str, where: str, notes=()) -> Session
         f"session id {sid} is already taken by {holder} ({where}): not ingested, so that "
         "session's episodes stay as they are; give this session its own session_id in its "
         "session.json, or ingest it into another folder",
-        notes=list(notes),
         clashes_with=holder,
     )
 
