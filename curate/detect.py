@@ -161,6 +161,8 @@ def detect(
     if unknown:
         raise UserError(f"unknown detector(s) {unknown}; known: {', '.join(DETECTOR_NAMES)}")
     found = find_episodes(paths)
+    if not found:
+        raise UserError(f"no episode .mcap files in {', '.join(map(str, paths))}")
     rows = {
         folder: {r["path"]: r for r in catalog.read_rows(folder / catalog.EPISODES_FILE)}
         for folder in dict.fromkeys(folder for folder, _ in found)

@@ -54,6 +54,9 @@ class EpisodeInput:
     episode_id: str
     row: dict[str, Any]  # catalog columns; values may be None when unknown
     catalog_dir: Path = field(compare=False)  # where its QC flags are kept
+    # Why its MCAP could not be read (no catalog row to stand in): the command that reads it
+    # records it as that episode's failure; a filter never drops it silently.
+    unreadable: str = ""
 
 
 _NUMERIC = F.NUMERIC_COLUMNS
@@ -72,6 +75,8 @@ def matches(
 ) -> str | None:
     """None when ``item`` passes ``where``, else why not (for the manifest's account). ``qc``
     caches each catalog folder's QC flags between calls."""
+    if item.unreadable:
+        return None
     why = where.reasons(_qc_index(item.catalog_dir, qc).facts(item.row))
     return "; ".join(why) if why else None
 
@@ -90,6 +95,8 @@ def qc_errors(item: EpisodeInput, qc: dict[Path, F.QcIndex] | None = None) -> st
     """None when ``umi qc detect`` gave ``item`` no error-severity flag (or never ran), else the
     flags, for an account ("swapped_grippers (frames 0..899): ..."). ``qc`` caches as in
     :func:`matches`. Error severity means: do not train on these frames (``curate.flags``)."""
+    if item.unreadable:
+        return None  # it fails later with its own reason
     found = [
         f"{f['detector']} (frames {f['frame_start']}..{int(f['frame_end']) - 1}): {f['reason']}"
         for f in _qc_index(item.catalog_dir, qc).facts(item.row).flags
@@ -151,8 +158,10 @@ def _mcap_input(path: Path, beside: dict[Path, dict[str, dict[str, Any]]]) -> Ep
     if row is None:
         try:
             row = _row_from_metadata(path)
-        except Exception as exc:
-            raise EpisodeInputError(f"{path}: not a readable episode MCAP ({exc})") from None
+        except (UserError, ValueError) as exc:  # damaged: EpisodeReadError, bad metadata
+            row = {name: None for name in catalog.EPISODE_COLUMNS.names}
+            row.update(episode_id=path.stem, path=path.name)
+            return EpisodeInput(path, path.stem, row, folder, unreadable=str(exc))
     return EpisodeInput(path, row.get("episode_id") or path.stem, row, folder)
 
 

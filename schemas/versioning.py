@@ -34,7 +34,7 @@ LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, stats)
 # manifest.json of a shard folder; 1.1 added qc_excluded (episodes left out for QC error flags).
 SHARD_MANIFEST = "1.1"
-CATALOG = "1.2"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
+CATALOG = "1.3"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
 
 # What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).
 SOFTWARE_NAME = "umi-pipeline"

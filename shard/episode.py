@@ -165,7 +165,10 @@ def _plan(job: EpisodeJob):
     try:
         ep = read_episode(job.path)
     except (EpisodeReadError, SchemaVersionError, OSError, ValueError) as exc:
-        return failed_account(job, f"{job.path}: cannot read the episode: {exc}")
+        why = (
+            str(exc) if str(job.path) in str(exc) else f"{job.path}: cannot read the episode: {exc}"
+        )
+        return failed_account(job, why)
     n = ep.n_frames
     labels: LabelsDocument | None = None
     if job.labels_path is not None:
