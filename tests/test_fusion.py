@@ -22,6 +22,7 @@ from schemas.poses import invert_T, make_T
 from schemas.raw_logs import TrackerLog, TrackingResult, read_tracker_log
 from umi_ingest.fusion.baselines import interpolate_poses, kf_forward
 from umi_ingest.fusion.chain import initial_cov, predict_cov, update_cov
+from umi_ingest.fusion.clean import SAME_STAMP_NS
 from umi_ingest.fusion.fuse import (
     FusionConfig,
     Reject,
@@ -281,7 +282,7 @@ def test_duplicated_and_out_of_order_rows_are_settled():
     rows[[100, 101]] = rows[[101, 100]]  # logged out of order
     rows = np.insert(rows, [200, 300], [200, 300])  # identical repeats
     t_log, T_log = t_ns[rows].copy(), T[rows].copy()
-    # A conflicting duplicate: the same stamp, a pose 1 cm off, both trusted -> both dropped.
+    # Two readings on one stamp, 1 cm apart, both trusted: both kept, 1 ns apart in arrival order.
     conflicting = T_log[400].copy()
     conflicting[:3, 3] += 0.01
     t_log = np.insert(t_log, 400, t_log[400])
@@ -291,18 +292,26 @@ def test_duplicated_and_out_of_order_rows_are_settled():
     assert (np.diff(t) > 0).all()
     assert report.n_out_of_order == 1
     assert report.n_duplicate_identical == 2
-    assert report.n_duplicate_conflicting == 2
-    assert len(t) == n - 1 and trusted.all()
-    np.testing.assert_array_equal(t, np.delete(t_ns, 398))
-    np.testing.assert_array_equal(t_log[report.source_row], t)
+    assert report.n_duplicate_conflicting == 0 and report.n_duplicate_kept == 1
+    assert len(t) == n + 1 and trusted.all()
+    np.testing.assert_array_equal(np.delete(t, 399), t_ns)
+    assert t[399] == t[398] + SAME_STAMP_NS
+    np.testing.assert_allclose(T_clean[398], conflicting)  # arrival order: the inserted row first
     with pytest.raises(ValueError, match="clean_samples"):
         fuse_tracker(t_log, T_log, np.ones(len(t_log), bool), frames(t_ns))
     q = frames(t_ns)
     a = fuse_tracker(t, T_clean, trusted, q)
     b = fuse_tracker(t_ns, T, np.ones(n, bool), q)
-    # The same track, but for the one sample dropped (worth up to ~0.1 deg next to it).
-    assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 3e-4
+    assert a.accepted.all() and a.report.n_same_stamp_kept == 2
+    # The same track: the pair weighs as one reading whose noise is the pair's spread.
+    assert np.abs(a.T[:, :3, 3] - b.T[:, :3, 3]).max() < 2e-3
     assert angle_deg(a.T[:, :3, :3], b.T[:, :3, :3]).max() < 0.25
+    # Ten centimetres apart is no noise: the group contradicts itself and both are rejected.
+    T_far = T_clean.copy()
+    T_far[398, :3, 3] += 0.1
+    c = fuse_tracker(t, T_far, trusted, q)
+    assert (c.reason[[398, 399]] == Reject.DUPLICATE_CONFLICT).all()
+    assert c.accepted.sum() == len(t) - 2
 
 
 def test_clean_keeps_the_trusted_one_of_a_conflicting_pair():
@@ -313,7 +322,7 @@ def test_clean_keeps_the_trusted_one_of_a_conflicting_pair():
     trusted[50] = False
     t, _, ok, report = clean_samples(tracker_log(t_log, T_log, trusted))
     np.testing.assert_array_equal(t, t_ns)
-    assert ok.all() and report.n_duplicate_conflicting == 1
+    assert ok.all() and report.n_duplicate_conflicting == 1 and report.n_duplicate_kept == 0
 
 
 # --------------------------------------------------------------------------------------------
@@ -571,8 +580,10 @@ def test_real_still_tracker_is_one_quiet_track():
     needs_fixture(path)
     log = read_libsurvive(path)["replay_T20"]
     t, T, trusted, report = clean_samples(log)
-    assert report.n_duplicate_identical + report.n_duplicate_conflicting > 0
+    # Its equal stamps are kept as readings of one instant, and none contradicts its partner.
+    assert report.n_duplicate_kept > 0 and report.n_duplicate_conflicting == 0
     f = fuse_tracker(t, T, trusted, frames(t))
+    assert f.report.n_same_stamp_kept == 2 * report.n_duplicate_kept
     assert f.report.n_tracks == 1 and f.rejected.mean() < 0.01
     assert f.valid.all()
 

@@ -13,10 +13,14 @@ import numpy as np
 from schemas.poses import is_rotation
 from schemas.raw_logs import TrackerLog
 
-__all__ = ["CleanReport", "clean_samples"]
+__all__ = ["CleanReport", "clean_samples", "SAME_STAMP_NS"]
 
 # Logs print floats with 9 significant digits: rows equal to that are the same reading.
 _SAME_ROW_ATOL = 1e-9
+# Distinct trusted rows that share a stamp are kept this far apart, in arrival order: the fusion
+# (fuse._same_stamp_noise) takes samples this close as readings of one instant. No clock that
+# stamps poses resolves a nanosecond, so a real interval is never this short.
+SAME_STAMP_NS = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,6 +33,7 @@ class CleanReport:
     n_out_of_order: int  # rows whose stamp is below the previous row's (the sort fixes them)
     n_duplicate_identical: int  # repeated rows (same stamp, same content) dropped
     n_duplicate_conflicting: int  # rows dropped because other, different rows had their stamp
+    n_duplicate_kept: int  # distinct trusted rows sharing a stamp, kept SAME_STAMP_NS apart
     source_row: np.ndarray  # (n_samples,) row of the log behind each sample
 
     def as_dict(self) -> dict:
@@ -45,9 +50,10 @@ def clean_samples(log: TrackerLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
 
     - Sorted by ``host_time_ns``, stable, so rows logged out of order take their place by stamp.
     - Rows sharing a stamp: exact repeats collapse to one (a pose read twice). If the rest
-      disagree and only one of them is trusted, that one is kept; if several trusted rows disagree,
-      all are dropped: nothing says which pose the stamp belongs to, and one sample of ~200 per
-      second is cheap to lose.
+      disagree, the untrusted ones are dropped (unless none is trusted: then the first is kept);
+      several trusted rows are all kept, in arrival order, ``SAME_STAMP_NS`` apart: at kHz rates
+      a coarse clock gives 5 % of rows a neighbour's stamp, too much to lose. The fusion weighs
+      them as readings of one instant and rejects a group that contradicts itself.
     - ``trusted`` = Running_OK and pose_valid and connected and a finite rigid transform.
     """
     n = len(log)
@@ -62,6 +68,7 @@ def clean_samples(log: TrackerLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
     ends = np.r_[starts[1:], n]
     keep = np.ones(n, dtype=bool)  # over sorted positions
     n_identical = n_conflicting = 0
+    spaced = np.zeros(n, dtype=np.int64)  # over sorted positions: ns added to the stamp
     shared = ends - starts > 1
     for s, e in zip(starts[shared].tolist(), ends[shared].tolist(), strict=True):
         distinct: list[int] = []  # sorted positions of the group's distinct rows
@@ -74,12 +81,16 @@ def clean_samples(log: TrackerLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         if len(distinct) < 2:
             continue
         good = [p for p in distinct if trusted_rows[order[p]]]
-        chosen = good if len(good) == 1 else [] if good else distinct[:1]
+        chosen = good if good else distinct[:1]
+        spaced[chosen] = np.arange(len(chosen)) * SAME_STAMP_NS
         for p in distinct:
             if p not in chosen:
                 keep[p] = False
                 n_conflicting += 1
     source = order[keep]
+    t_ns = log.host_time_ns[source] + spaced[keep]
+    if len(t_ns) > 1 and not (np.diff(t_ns) > 0).all():
+        raise ValueError(f"{log.file}: stamps {SAME_STAMP_NS} ns apart collide with a spaced group")
     report = CleanReport(
         n_rows=n,
         n_samples=len(source),
@@ -87,6 +98,7 @@ def clean_samples(log: TrackerLog) -> tuple[np.ndarray, np.ndarray, np.ndarray, 
         n_out_of_order=int(log.n_out_of_order),
         n_duplicate_identical=n_identical,
         n_duplicate_conflicting=n_conflicting,
+        n_duplicate_kept=int((spaced[keep] > 0).sum()),
         source_row=source,
     )
-    return log.host_time_ns[source], log.T[source], trusted_rows[source], report
+    return t_ns, log.T[source], trusted_rows[source], report

@@ -26,6 +26,8 @@ class Reject(IntFlag):
     POSITION_GATE = 2  # its position is too far from the prediction (Mahalanobis gate)
     ORIENTATION_GATE = 4  # its orientation is too far from the prediction (flips, jumps)
     SHORT_TRACK = 8  # part of a track too short to trust: unconfirmed, or a brief solver jump
+    SPIN = 16  # the orientation steps by a constant angle per update, whatever the interval
+    DUPLICATE_CONFLICT = 32  # rows sharing a stamp that contradict each other beyond any noise
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,40 @@ class FusionConfig:
     # converge to a wrong solution for up to ~0.4 s at start-up (fixtures/vive_libsurvive).
     min_track_s: float = 0.5
 
+    # Adaptive measurement noise. The gate's R is the larger of the nominal noise above and what
+    # the innovations of the last ``noise_window`` trusted samples say (their median, so bursts of
+    # glitches shorter than half the window do not count), capped at these: a libsurvive correction
+    # sawtooth (drift of up to 0.6 m/s snapped back by 5-11 mm every 8-20 ms) is ~3 mm RMS per
+    # axis, mocap-derived jitter ~1 deg in all; VIVE glitches are centimetres and tens of degrees, and the
+    # cap keeps them far outside the widest gate (3 mm * 4.6 ~ 14 mm, 1 deg * 4.6 ~ 5 deg).
+    max_pos_noise_m: float = 0.003
+    max_rot_noise_rad: float = math.radians(1.0)
+    noise_window: int = 48
+
+    # What no hand-held gripper does: the fastest wrist motions measured on people (throwing,
+    # racket sports) reach ~2000-3000 deg/s for a few tens of milliseconds, manipulation stays
+    # under ~1000 deg/s and ~3 m/s (the real handheld tracker of fixtures/vive_libsurvive peaks at
+    # 2.1 m/s and 270 deg/s); fused rates above these are a filter extrapolating through missing
+    # support, and the span is invalid rather than smoothed through. Accelerations bound how far
+    # the motion can leave the interpolation between two accepted samples (the support variance):
+    # the real tracker's p99 is ~12 m/s^2 and ~70 rad/s^2, its fastest moments twice that.
+    max_speed_mps: float = 10.0
+    max_ang_speed_radps: float = math.radians(3000.0)
+    max_accel_mps2: float = 25.0
+    max_ang_accel_radps2: float = 150.0
+
+    # Solver spins (libsurvive): the orientation steps by a near-constant angle per update about a
+    # fixed axis for 0.5-1 s, whatever the 2-14 ms interval. A real rotation's step scales with
+    # the interval. Over ``spin_window`` consecutive steps of at least ``spin_min_step_rad`` each
+    # (steps of a degree or more per update at 200-1000 Hz mean > ~200 deg/s), a spin is when a
+    # constant step fits the steps ``spin_fit_ratio`` times better than a step proportional to
+    # the interval, or when the window turns about one axis by more than a wrist can (a full
+    # turn).
+    spin_window: int = 12
+    spin_min_step_rad: float = math.radians(2.0)
+    spin_fit_ratio: float = 4.0
+    spin_max_turn_rad: float = 2.0 * math.pi
+
     def __post_init__(self) -> None:
         if self.confirm_samples < 2:
             raise ValueError("confirm_samples must be >= 2: a track is smoothed between samples")
@@ -104,3 +140,11 @@ class FusionConfig:
     @cached_property
     def r_rot(self) -> float:
         return self.rot_noise_rad**2
+
+    @cached_property
+    def r_pos_max(self) -> float:
+        return self.max_pos_noise_m**2
+
+    @cached_property
+    def r_rot_max(self) -> float:
+        return self.max_rot_noise_rad**2

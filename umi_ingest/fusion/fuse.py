@@ -31,12 +31,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import is_rotation, make_T
-from umi_ingest.fusion.clean import CleanReport, clean_samples
+from umi_ingest.fusion.clean import SAME_STAMP_NS, CleanReport, clean_samples
 from umi_ingest.fusion.config import FusionConfig, Reject
 from umi_ingest.fusion.extrinsics import GripperPoses, apply_extrinsics, gripper_poses
 from umi_ingest.fusion.gate import GateResult, gate_samples
 from umi_ingest.fusion.reference import ReferenceReport, WorldFrame, world_from_reference
 from umi_ingest.fusion.smooth import SmoothedTrack, smooth_track
+from umi_ingest.fusion.spin import spin_samples
+from umi_ingest.fusion.support import support
 
 __all__ = [
     "FusionConfig",
@@ -69,6 +71,8 @@ class FusionReport:
     tracks: list[dict] = field(default_factory=list)  # t_start_ns, t_end_ns, n_samples, start, end
     n_queries: int = 0
     n_valid: int = 0
+    n_unsupported: int = 0  # queries inside a track that its samples do not support (invented)
+    n_same_stamp_kept: int = 0  # samples that shared a stamp, kept with inflated noise
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -81,10 +85,12 @@ class FusedTrack:
     Per query (``M``): ``T`` the tracker's pose (NaN where not valid), ``valid``, ``pos_cov`` /
     ``rot_cov`` ``(M, 3, 3)`` (m^2, rad^2; NaN where not valid), ``gap_ms`` (length of the interval
     between the accepted samples that bracket the query: 0 on a sample, inf with none on one side),
-    ``track`` (index into ``report.tracks``, -1 where not valid).
+    ``track`` (index into ``report.tracks``, -1 where not valid), ``unsupported`` (inside a
+    track, but in a span its samples do not support: :mod:`umi_ingest.fusion.support`).
     Per input sample (``N``): ``reason`` (:class:`Reject` flags, 0 = accepted).
-    A query is valid iff it lies inside a track; tracks never span more than ``max_gap_s``
-    without an accepted sample, nor a jump of the tracker.
+    A query is valid iff it lies inside a track and is supported; tracks never span more than
+    ``max_gap_s`` without an accepted sample, nor a jump of the tracker. The covariances include
+    the gap to the accepted samples on both sides and the noise the gate adapted to.
     """
 
     query_t_ns: np.ndarray
@@ -96,6 +102,7 @@ class FusedTrack:
     track: np.ndarray
     reason: np.ndarray
     report: FusionReport
+    unsupported: np.ndarray
 
     @property
     def accepted(self) -> np.ndarray:
@@ -171,9 +178,60 @@ def fuse_samples(
     if trusted.any():
         quat[trusted] = Rotation.from_matrix(T[trusted, :3, :3]).as_quat()
     pos = np.where(trusted[:, None], T[:, :3, 3], 0.0)
-    gate = gate_samples(t, pos, quat, trusted, max_gap_s, config)
+    scale, conflict = _same_stamp_noise(t_ns, pos, quat, trusted, config)
+    spin = spin_samples(t, quat, trusted & ~conflict, config)
+    gate = gate_samples(t, pos, quat, trusted & ~conflict & ~spin, max_gap_s, config, scale)
+    gate.reason[conflict] = np.uint8(Reject.DUPLICATE_CONFLICT)
+    gate.reason[spin] = np.uint8(Reject.SPIN)
     smoothed = [smooth_track(tr, config.q_pos, config.q_rot) for tr in gate.tracks]
-    return FusedSamples(t_ns=t_ns, t0_ns=t0, trusted=trusted, gate=gate, smoothed=smoothed)
+    return FusedSamples(
+        t_ns=t_ns,
+        t0_ns=t0,
+        trusted=trusted,
+        gate=gate,
+        smoothed=smoothed,
+        config=config,
+        n_same_stamp=int(((scale > 1.0) & ~conflict).sum()),
+    )
+
+
+def _same_stamp_noise(t_ns, pos, quat, trusted, cfg: FusionConfig):
+    """Rows that shared a stamp (:func:`clean_samples` spaces them ``SAME_STAMP_NS`` apart, in
+    arrival order): ``(noise_scale (N,), conflict (N,))``.
+
+    The rows of a group are measurements of one instant: each counts for ``1/k`` of a sample (its
+    variance times ``k``) and, where they disagree by more than the nominal noise, their spread
+    is the noise. A group whose rows contradict each other beyond the gate even at the largest
+    noise VIVE produces holds a wrong solution, and which row is it nothing says: all rejected.
+    """
+    n = len(t_ns)
+    scale = np.ones(n)
+    conflict = np.zeros(n, dtype=bool)
+    if n < 2:
+        return scale, conflict
+    close = np.diff(t_ns) <= SAME_STAMP_NS * 2
+    if not close.any():
+        return scale, conflict
+    starts = np.flatnonzero(np.r_[True, ~close])
+    ends = np.r_[starts[1:], n]
+    for a, b in zip(starts.tolist(), ends.tolist(), strict=True):
+        members = np.arange(a, b)[trusted[a:b]]
+        if len(members) < 2:
+            continue
+        k = len(members)
+        dp = pos[members] - pos[members].mean(axis=0)
+        R = Rotation.from_quat(quat[members])
+        dr = (R * R.mean().inv()).as_rotvec()
+        # Per-axis spread of k readings of one value; the widest pair for the contradiction.
+        var_p = float((dp**2).sum()) / (3 * max(k - 1, 1))
+        var_r = float((dr**2).sum()) / (3 * max(k - 1, 1))
+        wide_p = float(np.ptp(pos[members], axis=0) @ np.ptp(pos[members], axis=0))
+        wide_r = float(((R[1:] * R[0].inv()).magnitude() ** 2).max())
+        if wide_p > 2 * cfg.r_pos_max * cfg.gate or wide_r > 2 * cfg.r_rot_max * cfg.gate:
+            conflict[members] = True
+            continue
+        scale[members] = k * max(1.0, var_p / cfg.r_pos, var_r / cfg.r_rot)
+    return scale, conflict
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,6 +243,8 @@ class FusedSamples:
     trusted: np.ndarray
     gate: GateResult
     smoothed: list[SmoothedTrack]
+    config: FusionConfig = FusionConfig()
+    n_same_stamp: int = 0
 
     def at(self, query_t_ns: np.ndarray) -> FusedTrack:
         """The fused pose at ``query_t_ns`` (any order); see :class:`FusedTrack`."""
@@ -195,17 +255,24 @@ class FusedSamples:
         pos_cov = np.full((m, 3, 3), np.nan)
         rot_cov = np.full((m, 3, 3), np.nan)
         track_of = np.full(m, -1, dtype=np.int64)
+        unsupported = np.zeros(m, dtype=bool)
         tq = (query_t_ns - self.t0_ns) * 1e-9
         tracks = []
         for k, (tr, smoothed) in enumerate(zip(gate.tracks, self.smoothed, strict=True)):
             t_start, t_end = t_ns[tr.index[0]], t_ns[tr.index[-1]]
             inside = np.flatnonzero((query_t_ns >= t_start) & (query_t_ns <= t_end))
             if len(inside):
-                p, R, var_p, var_r = smoothed.at(tq[inside])
-                out_T[inside] = make_T(R.as_matrix(), p)
-                pos_cov[inside] = var_p[:, None, None] * np.eye(3)
-                rot_cov[inside] = var_r[:, None, None] * np.eye(3)
-                track_of[inside] = k
+                p, R, var_p, var_r, rates = smoothed.at(tq[inside], with_rates=True)
+                sup = support(tr, smoothed, tq[inside], p, R, var_p, var_r, rates, self.config)
+                var_p = var_p + sup.extra_pos_var
+                var_r = var_r + sup.extra_rot_var
+                ok = inside[~sup.unsupported]
+                unsupported[inside[sup.unsupported]] = True
+                keep = ~sup.unsupported
+                out_T[ok] = make_T(R[keep].as_matrix(), p[keep])
+                pos_cov[ok] = var_p[keep, None, None] * np.eye(3)
+                rot_cov[ok] = var_r[keep, None, None] * np.eye(3)
+                track_of[ok] = k
             tracks.append(
                 {
                     "t_start_ns": int(t_start),
@@ -228,6 +295,8 @@ class FusedSamples:
             tracks=tracks,
             n_queries=m,
             n_valid=int(valid.sum()),
+            n_unsupported=int(unsupported.sum()),
+            n_same_stamp_kept=self.n_same_stamp,
         )
         return FusedTrack(
             query_t_ns=query_t_ns,
@@ -239,4 +308,5 @@ class FusedSamples:
             track=track_of,
             reason=gate.reason,
             report=report,
+            unsupported=unsupported,
         )

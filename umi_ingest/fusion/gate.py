@@ -34,6 +34,7 @@ Times are float seconds from the first sample; positions metres; quaternions sca
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,6 +71,8 @@ class Track:
     quat: list[float] = field(default_factory=list)
     rates: list[float] = field(default_factory=list)
     rot_cov: list[float] = field(default_factory=list)
+    r_pos: list[float] = field(default_factory=list)  # measurement variance used, per axis
+    r_rot: list[float] = field(default_factory=list)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -91,20 +94,65 @@ class GateResult:
     n_dropped_tracks: int  # confirmed tracks dropped by rule 5
 
 
+class _Noise:
+    """The measurement noise of one tracker's stream, from its recent innovations (adaptive R).
+
+    Each accepted sample's innovation ``y`` against the track's prediction says
+    ``E|y|^2 = 3 (P_pred + R)``; R is the mean of ``|y|^2 / 3 - P_pred`` over the last
+    ``noise_window`` samples, each ``|y|^2`` capped at ``(3 sigma_max)^2`` per axis, and R kept
+    between the nominal noise and its cap (config). A mean, not a median: a correction sawtooth
+    is mostly smooth drift that the filter follows, its error shows in the
+    one snap in ten. Only accepted samples count (snaps and jitter within the caps are accepted,
+    down-weighted: :func:`_within_noise_cap`), so glitches never widen the gate. The estimate
+    belongs to the stream, not to a track: a new track keeps it.
+    """
+
+    __slots__ = ("cfg", "yp", "yr", "sp", "sr", "cap_p", "cap_r", "r_pos", "r_rot")
+
+    def __init__(self, cfg: FusionConfig):
+        self.cfg = cfg
+        self.yp: deque[float] = deque()
+        self.yr: deque[float] = deque()
+        self.sp = self.sr = 0.0
+        self.cap_p, self.cap_r = 27.0 * cfg.r_pos_max, 27.0 * cfg.r_rot_max
+        self.r_pos, self.r_rot = cfg.r_pos, cfg.r_rot
+
+    def add(self, prediction) -> None:
+        _, _, _, P, y, _, Pr, e, _, _ = prediction
+        cfg = self.cfg
+        vp = min(y[0] * y[0] + y[1] * y[1] + y[2] * y[2], self.cap_p) / 3.0 - P[0]
+        vr = min(e[0] * e[0] + e[1] * e[1] + e[2] * e[2], self.cap_r) / 3.0 - Pr[0]
+        self.yp.append(vp)
+        self.yr.append(vr)
+        self.sp += vp
+        self.sr += vr
+        if len(self.yp) > cfg.noise_window:
+            self.sp -= self.yp.popleft()
+            self.sr -= self.yr.popleft()
+        if len(self.yp) >= cfg.noise_window // 2:
+            k = len(self.yp)
+            self.r_pos = min(max(self.sp / k, cfg.r_pos), cfg.r_pos_max)
+            self.r_rot = min(max(self.sr / k, cfg.r_rot), cfg.r_rot_max)
+
+
 class _Filter:
     """The pose filter of one track, on Python floats (see :mod:`umi_ingest.fusion.chain` for why)."""
 
-    __slots__ = ("cfg", "track", "t", "x", "P", "q", "w", "Pr")
+    __slots__ = ("cfg", "noise", "track", "t", "x", "P", "q", "w", "Pr", "rp", "rr")
 
-    def __init__(self, cfg: FusionConfig, track: Track, i: int, t: float, p, q: Quat):
+    def __init__(
+        self, cfg: FusionConfig, noise: _Noise, track: Track, i: int, t: float, p, q: Quat, s=1.0
+    ):
         self.cfg = cfg
+        self.noise = noise
+        self.rp, self.rr = noise.r_pos * s, noise.r_rot * s
         self.track = track
         self.t = t
         self.x = (p[0], p[1], p[2], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.P = initial_cov(cfg.r_pos, cfg.init_speed_mps, cfg.init_accel_mps2)
+        self.P = initial_cov(self.rp, cfg.init_speed_mps, cfg.init_accel_mps2)
         self.q = q
         self.w = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        self.Pr = initial_cov(cfg.r_rot, cfg.init_ang_speed_radps, cfg.init_ang_accel_radps2)
+        self.Pr = initial_cov(self.rr, cfg.init_ang_speed_radps, cfg.init_ang_accel_radps2)
         self._record(i)
 
     def copy(self) -> _Filter:
@@ -124,29 +172,33 @@ class _Filter:
         tr.quat.extend(self.q)
         tr.rates.extend(self.w)
         tr.rot_cov.extend(self.Pr)
+        tr.r_pos.append(self.rp)
+        tr.r_rot.append(self.rr)
 
-    def innovation(self, t: float, p, q: Quat):
-        """Prediction to ``t`` and the innovations of a measurement there, with their squared
-        Mahalanobis distances ``(d2_pos, d2_rot, prediction)``."""
+    def innovation(self, t: float, p, q: Quat, s: float = 1.0):
+        """Prediction to ``t`` and the innovations of a measurement there (its noise scaled by
+        ``s``), with their squared Mahalanobis distances ``(d2_pos, d2_rot, prediction)``."""
         cfg = self.cfg
+        rp, rr = self.noise.r_pos * s, self.noise.r_rot * s
         h = t - self.t
         hh = 0.5 * h * h
         x0, x1, x2, v0, v1, v2, a0, a1, a2 = self.x
         px = (x0 + h * v0 + hh * a0, x1 + h * v1 + hh * a1, x2 + h * v2 + hh * a2)
         P = predict_cov(self.P, h, cfg.q_pos)
         y = (p[0] - px[0], p[1] - px[1], p[2] - px[2])
-        d2p = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) / (P[0] + cfg.r_pos)
+        d2p = (y[0] * y[0] + y[1] * y[1] + y[2] * y[2]) / (P[0] + rp)
         w0, w1, w2, b0, b1, b2 = self.w
         q_pred = qmul(qexp(w0 * h + b0 * hh, w1 * h + b1 * hh, w2 * h + b2 * hh), self.q)
         Pr = predict_cov(self.Pr, h, cfg.q_rot)
         e = qlog(qmul(q, qconj(q_pred)))
-        d2r = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / (Pr[0] + cfg.r_rot)
-        return d2p, d2r, (t, h, px, P, y, q_pred, Pr, e)
+        d2r = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / (Pr[0] + rr)
+        return d2p, d2r, (t, h, px, P, y, q_pred, Pr, e, rp, rr)
 
     def update(self, i: int, prediction) -> None:
-        t, h, px, P, y, q_pred, Pr, e = prediction
+        t, h, px, P, y, q_pred, Pr, e, rp, rr = prediction
+        self.rp, self.rr = rp, rr
         x0, x1, x2, v0, v1, v2, a0, a1, a2 = self.x
-        self.P, k0, k1, k2 = update_cov(P, self.cfg.r_pos)
+        self.P, k0, k1, k2 = update_cov(P, rp)
         self.x = (
             px[0] + k0 * y[0],
             px[1] + k0 * y[1],
@@ -159,7 +211,7 @@ class _Filter:
             a2 + k2 * y[2],
         )
         w0, w1, w2, b0, b1, b2 = self.w
-        self.Pr, k0, k1, k2 = update_cov(Pr, self.cfg.r_rot)
+        self.Pr, k0, k1, k2 = update_cov(Pr, rr)
         self.q = qnormalize(qmul(qexp(k0 * e[0], k0 * e[1], k0 * e[2]), q_pred))
         self.w = (
             w0 + h * b0 + k1 * e[0],
@@ -173,10 +225,26 @@ class _Filter:
         self._record(i)
 
 
-def _score(d2p: float, d2r: float, prediction, cfg: FusionConfig) -> float:
+def _score(d2p: float, d2r: float, prediction) -> float:
     """Negative log-likelihood of a sample under a filter's prediction (up to a constant)."""
-    P, Pr = prediction[3], prediction[6]
-    return d2p + d2r + 3.0 * (math.log(P[0] + cfg.r_pos) + math.log(Pr[0] + cfg.r_rot))
+    P, Pr, rp, rr = prediction[3], prediction[6], prediction[8], prediction[9]
+    return d2p + d2r + 3.0 * (math.log(P[0] + rp) + math.log(Pr[0] + rr))
+
+
+def _within_noise_cap(prediction, s: float, cfg: FusionConfig):
+    """A sample off the prediction by more than the noise now allows, but by no more than the
+    largest noise VIVE's corrections produce (the caps of config): the prediction with the noise
+    inflated until the innovation lies on the gate (a Huber-like down-weighting), else ``None``.
+    A correction sawtooth's snaps are such samples: noise to weigh less, not a jump to stop at."""
+    t, h, px, P, y, q_pred, Pr, e, rp, rr = prediction
+    yy = y[0] * y[0] + y[1] * y[1] + y[2] * y[2]
+    ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
+    gate = cfg.gate
+    if yy > gate * (P[0] + cfg.r_pos_max * s) or ee > gate * (Pr[0] + cfg.r_rot_max * s):
+        return None
+    rp = max(rp, yy / gate - P[0])
+    rr = max(rr, ee / gate - Pr[0])
+    return (t, h, px, P, y, q_pred, Pr, e, rp, rr)
 
 
 def gate_samples(
@@ -186,17 +254,21 @@ def gate_samples(
     trusted: np.ndarray,
     max_gap_s: float,
     cfg: FusionConfig,
+    noise_scale: np.ndarray | None = None,
 ) -> GateResult:
     """Run the forward pass over samples sorted by time (``t`` strictly increasing, seconds).
 
     ``pos`` ``(N, 3)`` metres, ``quat`` ``(N, 4)`` scalar-last, ``trusted`` ``(N,)``: untrusted
-    samples are skipped (``Reject.UNTRUSTED``).
+    samples are skipped (``Reject.UNTRUSTED``). ``noise_scale`` ``(N,)`` multiplies a sample's
+    measurement variance (rows that shared a stamp: :mod:`umi_ingest.fusion.clean`).
     """
     n = len(t)
     reason = np.zeros(n, dtype=np.uint8)
     reason[~trusted] = np.uint8(Reject.UNTRUSTED)
     order = np.flatnonzero(trusted).tolist()
     ts, ps, qs = t.tolist(), pos.tolist(), quat.tolist()
+    ss = [1.0] * n if noise_scale is None else np.asarray(noise_scale, dtype=np.float64).tolist()
+    noise = _Noise(cfg)
     gate, k_confirm = cfg.gate, cfg.confirm_samples
     kept: list[Track] = []
     n_switches = 0
@@ -210,14 +282,18 @@ def gate_samples(
 
     def assign(f: _Filter, b: _Filter | None, j: int):
         """Which filter sample ``j`` belongs to: ``(to_track, to_burst, d2p, d2r, pf, pb)``."""
-        d2p, d2r, pf = f.innovation(ts[j], ps[j], qs[j])
+        d2p, d2r, pf = f.innovation(ts[j], ps[j], qs[j], ss[j])
         ok_f = d2p <= gate and d2r <= gate
-        if b is None:
-            return ok_f, False, d2p, d2r, pf, None
-        e2p, e2r, pb = b.innovation(ts[j], ps[j], qs[j])
-        ok_b = e2p <= gate and e2r <= gate
-        if ok_f and ok_b and _score(e2p, e2r, pb, cfg) < _score(d2p, d2r, pf, cfg):
+        ok_b, e2p, e2r, pb = False, 0.0, 0.0, None
+        if b is not None:
+            e2p, e2r, pb = b.innovation(ts[j], ps[j], qs[j], ss[j])
+            ok_b = e2p <= gate and e2r <= gate
+        if ok_f and ok_b and _score(e2p, e2r, pb) < _score(d2p, d2r, pf):
             ok_f = False
+        elif not ok_f and not ok_b:
+            widened = _within_noise_cap(pf, ss[j], cfg)
+            if widened is not None:
+                ok_f, pf = True, widened
         return ok_f, ok_b and not ok_f, d2p, d2r, pf, pb
 
     def resumes(f: _Filter, b: _Filter, m: int) -> bool:
@@ -242,10 +318,11 @@ def gate_samples(
             finish(f, GAP)
             f = b = None
         if f is None:
-            f = _Filter(cfg, Track(GAP), i, ti, ps[i], qs[i])
+            f = _Filter(cfg, noise, Track(GAP), i, ti, ps[i], qs[i], ss[i])
             continue
         to_track, to_burst, d2p, d2r, pf, pb = assign(f, b, i)
         if to_track:
+            noise.add(pf)
             f.update(i, pf)
             b = None
             continue
@@ -253,13 +330,13 @@ def gate_samples(
             # Rule 4. A track that follows a switch passes that mark on until one confirms.
             start = SWITCH if f.track.start == SWITCH else GAP
             finish(f, SWITCH)
-            f, b = _Filter(cfg, Track(start), i, ti, ps[i], qs[i]), None
+            f, b = _Filter(cfg, noise, Track(start), i, ti, ps[i], qs[i], ss[i]), None
             continue
         if to_burst:
             assert b is not None  # assign() sends a pose to the burst only when there is one
             b.update(i, pb)
         else:
-            b = _Filter(cfg, Track(SWITCH), i, ti, ps[i], qs[i])
+            b = _Filter(cfg, noise, Track(SWITCH), i, ti, ps[i], qs[i], ss[i])
             # It failed the track's gates (else it would be the track's or the burst's).
             burst_flags = np.uint8(
                 (_POS_GATE if d2p > gate else 0) | (_ROT_GATE if d2r > gate else 0)

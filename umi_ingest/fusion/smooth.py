@@ -115,9 +115,15 @@ class SmoothedTrack:
         """Smoothed rotations at the track's samples."""
         return Rotation.from_rotvec(self.rot.Xs[:, 0, :]) * self.quat_f
 
-    def at(self, tq: np.ndarray):
+    @property
+    def velocity(self) -> np.ndarray:
+        """Smoothed velocities (m/s) and angular velocities (rad/s) at the samples, ``(n, 2, 3)``."""
+        return np.stack([self.pos.Xs[:, 1, :], self.rot.Xs[:, 1, :]], axis=1)
+
+    def at(self, tq: np.ndarray, with_rates: bool = False):
         """Smoothed ``(position (M, 3), Rotation (M,), pos_var (M,), rot_var (M,))`` at times
-        ``tq`` inside ``[t[0], t[-1]]``; variances are per axis (the covariance is isotropic)."""
+        ``tq`` inside ``[t[0], t[-1]]``; variances are per axis (the covariance is isotropic).
+        With ``with_rates``, also the velocity and angular velocity, ``(M, 2, 3)``."""
         tq = np.asarray(tq, dtype=np.float64)
         k = np.clip(np.searchsorted(self.t, tq, side="right") - 1, 0, len(self.t) - 2)
         tau = tq - self.t[k]
@@ -127,6 +133,8 @@ class SmoothedTrack:
         rates = self.rot.Xf[k]
         phi = rates[:, 1] * tau[:, None] + 0.5 * rates[:, 2] * (tau * tau)[:, None]
         R = Rotation.from_rotvec(Xr[:, 0, :]) * Rotation.from_rotvec(phi) * self.quat_f[k]
+        if with_rates:
+            return Xp[:, 0, :], R, Pp[:, 0, 0], Pr[:, 0, 0], np.stack([Xp[:, 1], Xr[:, 1]], axis=1)
         return Xp[:, 0, :], R, Pp[:, 0, 0], Pr[:, 0, 0]
 
 
