@@ -125,7 +125,7 @@ def sparse_support(seed: int = 0, duration_s: float = 6.0) -> FailureCase:
     burst = (t > 2.0) & (t < 3.45)
     keep_every = np.zeros(len(t), dtype=bool)
     idx = np.flatnonzero(burst)
-    next_keep = t[idx[0]] + 0.095
+    next_keep = t[idx[0]] + 0.06
     for i in idx:
         if t[i] >= next_keep:
             keep_every[i] = True

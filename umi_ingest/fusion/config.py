@@ -93,6 +93,9 @@ class FusionConfig:
     max_ang_speed_radps: float = math.radians(3000.0)
     max_accel_mps2: float = 25.0
     max_ang_accel_radps2: float = 150.0
+    # An accepted sample this far from both neighbours is lone: six VIVE intervals at 200 Hz, when
+    # the gate has widened to centimetres and degrees and a wrong solution can pass it.
+    sparse_gap_s: float = 0.03
 
     # Solver spins (libsurvive): the orientation steps by a near-constant angle per update about a
     # fixed axis for 0.5-1 s, whatever the 2-14 ms interval. A real rotation's step scales with

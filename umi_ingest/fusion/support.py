@@ -15,6 +15,9 @@ samples ``k`` and ``k+1`` of a track (``tau`` after ``k``, ``rest`` before ``k+1
 - **Noise floor.** Measurement noise the gate found beyond the nominal (adaptive R) is taken as
   correlated (VIVE's correction sawtooth is): averaging samples does not shrink it, so the
   variance is at least that excess.
+- **Lone samples.** A sample ``sparse_gap_s`` or more from both neighbours must lie on their
+  chord within the support bound, or both its intervals are unsupported; one at a track's end
+  after a switch, with nobody to agree, supports nothing (:func:`_lone_samples`).
 - **Unsupported spans.** An interval is invalid when the fused path leaves the chord between its
   smoothed ends (linear in position, geodesic in rotation) by more than the support bound plus
   four standard deviations of its own, or when a fused speed there (at the samples, the queries,
@@ -49,6 +52,46 @@ def _too_fast(rates: np.ndarray, cfg: FusionConfig) -> np.ndarray:
     v = np.linalg.norm(rates[:, 0], axis=1)
     w = np.linalg.norm(rates[:, 1], axis=1)
     return (v > cfg.max_speed_mps) | (w > cfg.max_ang_speed_radps)
+
+
+def _lone_samples(track: Track, sm: SmoothedTrack, cfg: FusionConfig) -> np.ndarray:
+    """Intervals next to a lone accepted sample (``sparse_gap_s`` or more from both neighbours)
+    that its neighbours contradict: ``(n-1,)`` bool.
+
+    After a long prediction the gate is wide (tens of degrees after 70 ms), and a wrong solution
+    can pass it; when it is the only sample for a while, nothing else says so. It must lie on the
+    chord of its neighbours within the support bound; at a track's end after a switch (the
+    tracker jumped: maybe at this very sample) it has no neighbour to agree, and is not support.
+    """
+    t, ps, Rs = sm.t, sm.position, sm.rotation
+    n = len(t)
+    bad = np.zeros(n - 1, dtype=bool)
+    if n < 2:
+        return bad
+    h = np.diff(t)
+    long_ = h >= cfg.sparse_gap_s
+    lone = np.flatnonzero(long_[:-1] & long_[1:]) + 1  # interior samples, long on both sides
+    if len(lone):
+        a, b = h[lone - 1], h[lone]
+        u = a / (a + b)
+        p_chord = ps[lone - 1] + u[:, None] * (ps[lone + 1] - ps[lone - 1])
+        d_R = (Rs[lone + 1] * Rs[lone - 1].inv()).as_rotvec()
+        R_chord = Rotation.from_rotvec(u[:, None] * d_R) * Rs[lone - 1]
+        chord = 0.5 * a * b
+        off_p = np.linalg.norm(ps[lone] - p_chord, axis=1)
+        off_r = (Rs[lone] * R_chord.inv()).magnitude()
+        noise_p = 4.0 * np.sqrt(3.0 * cfg.r_pos_max)
+        noise_r = 4.0 * np.sqrt(3.0 * cfg.r_rot_max)
+        wrong = (off_p > cfg.max_accel_mps2 * chord + noise_p) | (
+            off_r > cfg.max_ang_accel_radps2 * chord + noise_r
+        )
+        bad[lone[wrong] - 1] = True
+        bad[lone[wrong]] = True
+    if track.end == "switch" and long_[-1]:
+        bad[-1] = True
+    if track.start == "switch" and long_[0]:
+        bad[0] = True
+    return bad
 
 
 def support(
@@ -106,6 +149,7 @@ def support(
         chord_v = np.linalg.norm(np.diff(ps, axis=0), axis=1) / hh
         chord_w = np.linalg.norm((Rs[1:] * Rs[:-1].inv()).as_rotvec(), axis=1) / hh
     bad_int |= (hh > 0) & ((chord_v > cfg.max_speed_mps) | (chord_w > cfg.max_ang_speed_radps))
+    bad_int |= _lone_samples(track, sm, cfg)
     # A query on a sample belongs to both intervals around it: valid if either is.
     on_left = (tau == 0) & (k > 0)
     unsupported = bad_int[k] & ~(on_left & ~bad_int[np.maximum(k - 1, 0)])
