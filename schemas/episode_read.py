@@ -26,10 +26,12 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import mcap_format as M
 from schemas.errors import UserError
+from schemas.fusion_decisions import decisions
 from schemas.poses import T_from_pos_quat_xyzw
 
 __all__ = [
     "ArmTrack",
+    "FusionRecord",
     "Episode",
     "read_episode",
     "iter_camera_frames",
@@ -55,12 +57,66 @@ class ArmTrack:
     # finger tags seen); NaN where no gripper message. Added in reader 1.1; None if not read.
     width_gap_ms: np.ndarray | None = None
     pose_gap_ms: np.ndarray | None = None  # (n,) float64 ms, the tracker interpolation gap
+    # What fusion decided about each raw sample (format 1.1); None for 1.0 episodes.
+    fusion: FusionRecord | None = None
 
     @property
     def valid(self) -> np.ndarray:
         """Frames whose pose and width are both valid: the ones an action may use."""
         valid: np.ndarray = self.pose_valid & self.width_valid
         return valid
+
+
+@dataclass(frozen=True, eq=False)
+class FusionRecord:
+    """One arm's ``/{side}_tracker/fusion`` messages, concatenated (``mcap_episode_v1.md``):
+    every raw sample over the episode with the fusion's verdict, and per frame the universe."""
+
+    sample_t_ns: np.ndarray  # (N,) int64
+    sample_frame: np.ndarray  # (N,) the frame whose message holds the sample
+    reason: np.ndarray  # (N,) Reject flags (schemas.fusion_decisions)
+    position: np.ndarray  # (N, 3) world, metres (NaN where the row held no pose)
+    orientation: np.ndarray  # (N, 4) world, x y z w
+    T_universe_world: np.ndarray  # (n, 4, 4) per frame
+    unsupported: np.ndarray  # (n,) bool per frame
+
+    @property
+    def decision(self) -> np.ndarray:
+        """Per sample, its :class:`schemas.fusion_decisions.Decision`."""
+        return decisions(self.reason)
+
+
+def _fusion_record(msgs: list[tuple[int, Any]], t_ns: np.ndarray, path: Path, topic: str):
+    n = t_ns.size
+    T_uw = np.tile(np.eye(4), (n, 1, 1))
+    unsupported = np.zeros(n, dtype=bool)
+    t_s: list[int] = []
+    frame: list[int] = []
+    reason: list[int] = []
+    pos: list[float] = []
+    quat: list[float] = []
+    for t, msg in msgs:
+        k = _frame_index(t_ns, t, path, topic)
+        m = len(msg.sample_time_ns)
+        if len(msg.reason) != m or len(msg.position) != 3 * m or len(msg.orientation) != 4 * m:
+            raise EpisodeReadError(f"{path}: {topic} at frame {k}: per-sample fields disagree")
+        t_s.extend(msg.sample_time_ns)
+        frame.extend([k] * m)
+        reason.extend(msg.reason)
+        pos.extend(msg.position)
+        quat.extend(msg.orientation)
+        if len(msg.universe_to_world) == 16:
+            T_uw[k] = np.asarray(msg.universe_to_world, dtype=np.float64).reshape(4, 4)
+        unsupported[k] = msg.unsupported
+    return FusionRecord(
+        sample_t_ns=np.asarray(t_s, dtype=np.int64),
+        sample_frame=np.asarray(frame, dtype=np.int64),
+        reason=np.asarray(reason, dtype=np.int64),
+        position=np.asarray(pos, dtype=np.float64).reshape(-1, 3),
+        orientation=np.asarray(quat, dtype=np.float64).reshape(-1, 4),
+        T_universe_world=T_uw,
+        unsupported=unsupported,
+    )
 
 
 @dataclass
@@ -109,11 +165,15 @@ def read_episode(path: str | PathLike[str]) -> Episode:
     pose_topics = {M.topic(s, "tcp_pose"): s for s in sides}
     grip_topics = {M.topic(s, "gripper"): s for s in sides}
     qual_topics = {M.topic(s, "tracking"): s for s in sides}
+    fusion_topics = {
+        M.topic(s, "fusion"): s for s in sides if M.topic(s, "fusion") in info.channels
+    }
+    fusions: dict[str, list[Any]] = {s: [] for s in fusion_topics.values()}
     poses: dict[str, list[Any]] = {s: [] for s in sides}
     grips: dict[str, list[Any]] = {s: [] for s in sides}
     quals: dict[str, list[Any]] = {s: [] for s in sides}
     logs: list[tuple[int, str]] = []
-    topics = [*pose_topics, *grip_topics, *qual_topics, M.LOG_TOPIC]
+    topics = [*pose_topics, *grip_topics, *qual_topics, *fusion_topics, M.LOG_TOPIC]
     with path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
@@ -125,6 +185,8 @@ def read_episode(path: str | PathLike[str]) -> Episode:
                 grips[grip_topics[topic]].append((t, msg.width_m, msg.valid, msg.gap_ms))
             elif topic in qual_topics:
                 quals[qual_topics[topic]].append((t, msg.valid, msg.gap_ms))
+            elif topic in fusion_topics:
+                fusions[fusion_topics[topic]].append((t, msg))
             else:
                 logs.append((t, msg.message))
     if not sides or not poses[sides[0]]:
@@ -151,7 +213,10 @@ def read_episode(path: str | PathLike[str]) -> Episode:
             pose_ok[k] = bool(ok)
             pose_gap[k] = gap
         pose_ok &= np.isfinite(T).all(axis=(1, 2))
-        arms[s] = ArmTrack(T, pose_ok, width, width_ok, width_gap, pose_gap)
+        fusion = None
+        if s in fusions:
+            fusion = _fusion_record(fusions[s], t_ns, path, M.topic(s, "fusion"))
+        arms[s] = ArmTrack(T, pose_ok, width, width_ok, width_gap, pose_gap, fusion)
     session_md = info.metadata.get(M.META_SESSION, {})
     cameras = {}
     for s in M.SIDES:

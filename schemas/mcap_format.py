@@ -1,9 +1,11 @@
-"""MCAP episode format v1 (``schemas/mcap_episode_v1.md``): names, custom messages, a reader check.
+"""MCAP episode format v1 (``schemas/mcap_episode_v1.md``, now 1.1): names, custom messages, a reader
+check.
 
 Conventions, stated once:
 
 - Profile ``""``, message encoding ``protobuf``, Foxglove well-known schemas plus
-  ``umi.GripperState`` and ``umi.TrackingQuality`` (sources in ``schemas/proto/umi/*.proto``).
+  ``umi.GripperState``, ``umi.TrackingQuality`` and (1.1) ``umi.FusionDecisions`` (sources in
+  ``schemas/proto/umi/*.proto``).
 - ``log_time == publish_time ==`` the frame's exposure time on the host clock, int64 ns
   (``t_exposure_host_ns = host_time_ns - offset_ns``, ``raw_session_v1.md``); a message's own
   ``timestamp`` field holds the same instant. Messages are written in ``log_time`` order.
@@ -58,6 +60,7 @@ __all__ = [
     "SOFTWARE_NAME",
     "GripperState",
     "TrackingQuality",
+    "FusionDecisions",
     "FILE_DESCRIPTORS",
     "episode_id",
     "metadata_strings",
@@ -105,6 +108,8 @@ TOPIC_KINDS = {
     "tcp_pose": ("/{side}_tcp/pose", "foxglove.PoseInFrame"),
     "gripper": ("/{side}_gripper/state", "umi.GripperState"),
     "tracking": ("/{side}_tracker/quality", "umi.TrackingQuality"),
+    # Format 1.1: the fusion's decision on every raw sample; absent from 1.0 episodes.
+    "fusion": ("/{side}_tracker/fusion", "umi.FusionDecisions"),
 }
 
 
@@ -228,7 +233,24 @@ def _tracking_quality_file() -> descriptor_pb2.FileDescriptorProto:
     return _file("umi/tracking_quality.proto", msg)
 
 
-FILE_DESCRIPTORS = (_gripper_state_file(), _tracking_quality_file())
+def _fusion_decisions_file() -> descriptor_pb2.FileDescriptorProto:
+    msg = descriptor_pb2.DescriptorProto(name="FusionDecisions")
+    msg.field.extend(
+        [
+            _field("timestamp", 1, _F.TYPE_MESSAGE, _TIMESTAMP),
+            _field("frame_id", 2, _F.TYPE_STRING),
+            _field("sample_time_ns", 3, _F.TYPE_INT64, repeated=True),
+            _field("reason", 4, _F.TYPE_UINT32, repeated=True),
+            _field("position", 5, _F.TYPE_DOUBLE, repeated=True),
+            _field("orientation", 6, _F.TYPE_DOUBLE, repeated=True),
+            _field("universe_to_world", 7, _F.TYPE_DOUBLE, repeated=True),
+            _field("unsupported", 8, _F.TYPE_BOOL),
+        ]
+    )
+    return _file("umi/fusion_decisions.proto", msg)
+
+
+FILE_DESCRIPTORS = (_gripper_state_file(), _tracking_quality_file(), _fusion_decisions_file())
 
 
 def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> Any:
@@ -245,6 +267,7 @@ def _message_class(fdp: descriptor_pb2.FileDescriptorProto, full_name: str) -> A
 
 GripperState = _message_class(FILE_DESCRIPTORS[0], "umi.GripperState")
 TrackingQuality = _message_class(FILE_DESCRIPTORS[1], "umi.TrackingQuality")
+FusionDecisions = _message_class(FILE_DESCRIPTORS[2], "umi.FusionDecisions")
 
 # --- helpers ------------------------------------------------------------------------------------
 

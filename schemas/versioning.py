@@ -28,7 +28,7 @@ __all__ = [
 
 # One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
-EPISODE_MCAP = "1.0"  # one episode as MCAP
+EPISODE_MCAP = "1.1"  # one episode as MCAP (1.1: /{side}_tracker/fusion, the fusion decisions)
 LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
 CATALOG = "1.2"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata

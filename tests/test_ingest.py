@@ -18,8 +18,11 @@ from typer.testing import CliRunner
 
 from schemas import catalog
 from schemas import mcap_format as M
+from schemas.episode_read import read_episode
+from schemas.fusion_decisions import Decision, Reject
 from schemas.mcap_format import read_episode_info
 from schemas.privacy import pseudonym
+from schemas.versioning import EPISODE_MCAP
 from umi.cli import app
 from umi_ingest.inputs import read_inputs
 from umi_ingest.privacy import WITHHELD, scrub_collector
@@ -107,8 +110,42 @@ def test_clean_session_gives_checked_episodes_and_a_balanced_account(clean):
         check = subprocess.run([RERUN, "mcap", "check", str(path)], capture_output=True, text=True)
         assert check.returncode == 0, check.stdout + check.stderr
         info = read_episode_info(path)
-        assert info.schema_version == "1.0"
+        assert info.schema_version == EPISODE_MCAP
         assert row["frames"] >= 24
+
+
+def test_episodes_record_the_fusion_decision_on_every_raw_sample(clean):
+    session, out, (outcome,) = clean
+    truth_uw = np.asarray(_truth(session)["T_universe_world"])
+    for episode in outcome.episodes:
+        path = out / f"{episode}.mcap"
+        ep = read_episode(path)
+        msgs = _messages(path)
+        for side, arm in ep.arms.items():
+            rec = arm.fusion
+            assert rec is not None
+            # Every raw sample once, each in the message of the first frame at or after it.
+            assert (np.diff(rec.sample_t_ns) > 0).all()
+            k = rec.sample_frame
+            assert (rec.sample_t_ns <= ep.t_ns[k]).all()
+            assert (rec.sample_t_ns[k > 0] > ep.t_ns[k[k > 0] - 1]).all()
+            assert not (rec.reason & ~np.int64(sum(Reject))).any()
+            # The per-frame rejection count of /tracker/quality is the same fusion's.
+            rejected = np.bincount(k[rec.decision == Decision.REJECTED], minlength=ep.n_frames)
+            quality = [q.rejected_outliers for _, q in msgs[M.topic(side, "tracking")]]
+            np.testing.assert_array_equal(rejected[1:], quality[1:])
+            # The universe as the static reference gives it (the simulator's truth).
+            d = np.linalg.inv(truth_uw) @ rec.T_universe_world
+            assert np.abs(d[:, :3, 3]).max() < 1e-3
+            # Accepted samples lie on the fused track (raw noise: tenths of a mm).
+            acc = (rec.decision == Decision.ACCEPTED) & arm.pose_valid[k]
+            T_tracker_tcp = M.metadata_matrix(
+                ep.metadata[M.META_CALIBRATION], f"{side}.T_tracker_tcp"
+            )
+            p_fused = (arm.T_world_tcp[k[acc]] @ np.linalg.inv(T_tracker_tcp))[:, :3, 3]
+            # A sample is up to one frame (33 ms) before its frame: a hand moves < 5 cm in that.
+            assert np.median(np.linalg.norm(rec.position[acc] - p_fused, axis=1)) < 0.05
+            assert not rec.unsupported[arm.pose_valid].any()
 
 
 def test_poses_widths_and_clock_match_ground_truth(clean):

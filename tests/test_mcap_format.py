@@ -20,7 +20,8 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer
 
 from schemas import mcap_format as M
-from schemas.versioning import SchemaVersionError
+from schemas.episode_read import read_episode
+from schemas.versioning import EPISODE_MCAP, SchemaVersionError
 
 PROTO_DIR = Path(M.__file__).parent / "proto" / "umi"
 RERUN = Path(sys.executable).parent / "rerun"
@@ -65,7 +66,11 @@ def parse_proto(text: str) -> dict:
 
 @pytest.mark.parametrize(
     ("proto_file", "cls"),
-    [("gripper_state.proto", M.GripperState), ("tracking_quality.proto", M.TrackingQuality)],
+    [
+        ("gripper_state.proto", M.GripperState),
+        ("tracking_quality.proto", M.TrackingQuality),
+        ("fusion_decisions.proto", M.FusionDecisions),
+    ],
 )
 def test_proto_text_matches_python_descriptor(proto_file, cls):
     parsed = parse_proto((PROTO_DIR / proto_file).read_text())
@@ -267,6 +272,13 @@ def test_read_back_decoded_messages(episode):
     )
 
 
+def test_a_1_0_episode_without_fusion_decisions_still_opens(episode):
+    path, _ = episode
+    ep = read_episode(path)
+    assert M.read_episode_info(path).schema_version == "1.0"
+    assert ep.arms and all(arm.fusion is None for arm in ep.arms.values())
+
+
 def test_read_episode_info(episode):
     path, _ = episode
     info = M.read_episode_info(path)
@@ -310,7 +322,7 @@ def test_refuses_another_major_version(tmp_path):
     with pytest.raises(SchemaVersionError) as info:
         M.read_episode_info(path)
     msg = str(info.value)
-    assert str(path) in msg and "2.0" in msg and "1.0" in msg
+    assert str(path) in msg and "2.0" in msg and EPISODE_MCAP in msg
     minor = tmp_path / "minor.mcap"
     write_episode(minor, schema_version="1.4")
     assert M.read_episode_info(minor).schema_version == "1.4"

@@ -19,6 +19,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from schemas import mcap_format as M
 from schemas.poses import invert_T
+from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import H264Passthrough, encode_jpeg, nal_unit_types
 from umi_ingest.output.mcap_writer import EpisodeWriter, tmp_path_for
 from umi_sim.session import SimConfig, simulate
@@ -159,7 +160,7 @@ def test_read_back(episode):
         t_ns[LAST]
     )
     assert session_md["video_decode_only.right_camera"] == str(lead_in)
-    assert metadata[M.META_SOFTWARE]["schema_version"] == "1.0"
+    assert metadata[M.META_SOFTWARE]["schema_version"] == EPISODE_MCAP
     assert metadata[M.META_CLOCK]["right_camera.confidence"] == "0.9"
     assert metadata[M.META_CALIBRATION]["world_frame"].startswith("static_reference:")
     assert json.loads(metadata[M.META_CALIBRATION]["right_camera.intrinsics"])["width"] == 480

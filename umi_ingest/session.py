@@ -35,6 +35,7 @@ from umi_ingest.output.episode import (
     ArmTrack,
     CameraStream,
     EpisodeContent,
+    FusionDecisions,
     ImageEncoding,
     write_episode,
 )
@@ -111,7 +112,7 @@ def _tracker_samples(inputs: SessionInputs, side: str, world, options):
     if world is not None:
         T = world.to_world(t, T)
     fused = fuse_samples(t, T, trusted, max_gap_s=options.max_pose_gap_s)
-    return t, trusted, clean, fused
+    return t, T, trusted, clean, fused, world
 
 
 def _trackers(inputs: SessionInputs, options):
@@ -121,8 +122,17 @@ def _trackers(inputs: SessionInputs, options):
 
 def _arm(inputs, side, grid_t, samples, analysis, video_index, options) -> tuple[ArmTrack, dict]:
     role = f"{side}_gripper"
-    t, trusted, clean, fused_samples = samples
+    t, T_samples, trusted, clean, fused_samples, world = samples
     fused = fused_samples.at(grid_t)
+    decisions = FusionDecisions(
+        t_ns=t,
+        reason=fused.reason,
+        T_world_tracker=T_samples,
+        T_universe_world=world.at(grid_t)
+        if world is not None
+        else np.tile(np.eye(4), (len(grid_t), 1, 1)),
+        unsupported=fused.unsupported,
+    )
     ext = inputs.trackers[role]["extrinsics"]
     T_tracker_tcp = np.asarray(ext["T_tracker_tcp"], dtype=np.float64)
     T_tracker_camera = np.asarray(ext["T_tracker_camera"], dtype=np.float64)
@@ -167,6 +177,7 @@ def _arm(inputs, side, grid_t, samples, analysis, video_index, options) -> tuple
             rejected_before=np.searchsorted(rejected_t, grid_t, side="right"),
             T_tracker_tcp=T_tracker_tcp,
             T_tracker_camera=T_tracker_camera,
+            decisions=decisions,
         ),
         report,
     )

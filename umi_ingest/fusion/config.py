@@ -1,4 +1,5 @@
-"""Settings of the pose fusion and the codes it gives rejected samples.
+"""Settings of the pose fusion. The codes it gives rejected samples are
+``schemas.fusion_decisions.Reject`` (re-exported here), shared with the episode MCAP, viewer and QC.
 
 Every number here comes from the physics of a hand-held gripper and of VIVE tracking, never from the
 simulator's noise model; the docstring of each says where it comes from. Units: metres, radians,
@@ -9,25 +10,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntFlag
 from functools import cached_property
 
 from scipy.stats import chi2
 
+from schemas.fusion_decisions import Reject
 from umi_ingest.fusion.chain import jerk_psd
 
 __all__ = ["FusionConfig", "Reject"]
-
-
-class Reject(IntFlag):
-    """Why a sample was not used (flags: a sample can fail both gates). 0 means accepted."""
-
-    UNTRUSTED = 1  # not (Running_OK and valid and connected), or not a finite rigid pose
-    POSITION_GATE = 2  # its position is too far from the prediction (Mahalanobis gate)
-    ORIENTATION_GATE = 4  # its orientation is too far from the prediction (flips, jumps)
-    SHORT_TRACK = 8  # part of a track too short to trust: unconfirmed, or a brief solver jump
-    SPIN = 16  # the orientation steps by a constant angle per update, whatever the interval
-    DUPLICATE_CONFLICT = 32  # rows sharing a stamp that contradict each other beyond any noise
 
 
 @dataclass(frozen=True)

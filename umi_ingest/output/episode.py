@@ -45,6 +45,29 @@ class ArmTrack:
     rejected_before: np.ndarray  # cumulative count of rejected samples up to each grid frame
     T_tracker_tcp: np.ndarray
     T_tracker_camera: np.ndarray
+    decisions: FusionDecisions | None = None  # what fusion decided per raw sample (format 1.1)
+
+
+@dataclass(frozen=True, eq=False)
+class FusionDecisions:
+    """One tracker's raw samples and the fusion's verdict on each, for ``/{side}_tracker/fusion``."""
+
+    t_ns: np.ndarray  # (N,) int64, sorted
+    reason: np.ndarray  # (N,) Reject flags (schemas.fusion_decisions)
+    T_world_tracker: np.ndarray  # (N, 4, 4) the raw poses in the world (NaN where none)
+    T_universe_world: np.ndarray  # (M, 4, 4) per grid frame
+    unsupported: np.ndarray  # (M,) bool per grid frame
+
+    def since(self, t_prev_ns: int | None, t_ns: int) -> slice:
+        """The samples in ``(t_prev_ns, t_ns]``; from ``t_ns - LEAD_IN_NS`` when no previous."""
+        lo = t_ns - LEAD_IN_NS if t_prev_ns is None else t_prev_ns
+        a = int(np.searchsorted(self.t_ns, lo, side="right"))
+        b = int(np.searchsorted(self.t_ns, t_ns, side="right"))
+        return slice(a, b)
+
+
+# The first frame's message also holds the samples this long before it (viewer context).
+LEAD_IN_NS = 500_000_000
 
 
 @dataclass
@@ -145,6 +168,18 @@ def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) ->
                     outlier_rejected=rejected > 0,
                     rejected_outliers=rejected,
                 )
+                d = arm.decisions
+                if d is not None:
+                    sl = d.since(int(grid_t[k - 1]) if k > start else None, t)
+                    w.add_fusion_decisions(
+                        side,
+                        t,
+                        sample_t_ns=d.t_ns[sl],
+                        reason=d.reason[sl],
+                        T_world_tracker=d.T_world_tracker[sl],
+                        T_universe_world=d.T_universe_world[k],
+                        unsupported=bool(d.unsupported[k]),
+                    )
 
         yield t, 2, write
 

@@ -55,7 +55,7 @@ _SOURCES = {
     "finger_tags": M.GripperState.SOURCE_FINGER_TAGS,
     "encoder": M.GripperState.SOURCE_ENCODER,
 }
-_PER_FRAME_KINDS = ("tcp_pose", "gripper", "tracking")
+_PER_FRAME_KINDS = ("tcp_pose", "gripper", "tracking", "fusion")
 _KEYFRAME_NALS = {5, 7, 8}  # H.264 IDR slice, SPS, PPS
 
 
@@ -359,6 +359,36 @@ class EpisodeWriter:
         serial = tracker_serial if tracker_serial is not None else self._tracker(side).get("serial")
         msg.tracker_serial = serial or ""
         self._write(M.topic(side, "tracking"), msg, t_ns)
+
+    def add_fusion_decisions(
+        self,
+        side: str,
+        t_ns: int,
+        *,
+        sample_t_ns: np.ndarray,
+        reason: np.ndarray,
+        T_world_tracker: np.ndarray,
+        T_universe_world: np.ndarray,
+        unsupported: bool = False,
+    ) -> None:
+        """The fusion's decision on the raw samples since the previous frame (format 1.1):
+        ``sample_t_ns`` ``(n,)``, ``reason`` ``(n,)`` Reject flags, ``T_world_tracker`` ``(n, 4, 4)``
+        the raw poses in the world (NaN where none), ``T_universe_world`` ``(4, 4)``."""
+        msg = _stamp(M.FusionDecisions(frame_id=M.tracker_frame(side)), t_ns)
+        T = np.asarray(T_world_tracker, dtype=np.float64).reshape(-1, 4, 4)
+        msg.sample_time_ns.extend(np.asarray(sample_t_ns, dtype=np.int64).tolist())
+        msg.reason.extend(np.asarray(reason, dtype=np.int64).tolist())
+        msg.position.extend(T[:, :3, 3].ravel().tolist())
+        quat = np.full((len(T), 4), np.nan)
+        ok = np.isfinite(T).all(axis=(1, 2))
+        if ok.any():
+            quat[ok] = Rotation.from_matrix(T[ok, :3, :3]).as_quat()
+        msg.orientation.extend(quat.ravel().tolist())
+        msg.universe_to_world.extend(
+            np.asarray(T_universe_world, dtype=np.float64).ravel().tolist()
+        )
+        msg.unsupported = bool(unsupported)
+        self._write(M.topic(side, "fusion"), msg, t_ns)
 
     def add_log(self, t_ns: int, level: int | str, message: str, name: str = LOG_NAME) -> None:
         """An ingest note at ``t_ns`` (buffered until the stream reaches it); ``level`` is a
