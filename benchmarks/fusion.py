@@ -1,6 +1,6 @@
 """Pose fusion benchmark: interpolation vs a forward Kalman filter vs ours, at camera frame times.
 
-    python benchmarks/fusion.py [--json PATH] [--seed 7] [--minutes 2]
+    python benchmarks/fusion.py [--json PATH] [--seed 7] [--minutes 2] [--seeds 3]
 
 1. Simulates a session (``umi_sim``, the default glitches: outlier bursts, dropouts, duplicated
    and out-of-order rows) and fuses both gripper trackers three ways, each from the same cleaned
@@ -12,7 +12,19 @@
    times, on the frames all of them call valid, so the clock-offset estimate is not part of this
    benchmark.
 2. Runs the fusion on the real libsurvive recordings in ``../shared/fixtures/vive_libsurvive``
-   and counts what it rejected, by reason (skipped with a note when the folder is absent).
+   and counts what it rejected, by reason (skipped with a note when the folder is absent), the
+   fraction of frames valid, and the largest valid frame-to-frame rotation and position step, with
+   the largest rotation step the accepted raw samples between two frames do not make
+   (``max_unsupported_step_deg``: the fused step minus the raw one).
+3. The failure modes of real libsurvive recordings (issue 17), synthetic from smooth truth plus the
+   corruption (``umi_sim.vive_failures``: sparse support, solver spins of 9 and 18 deg per update,
+   a 970 Hz correction sawtooth, equal stamps at 1 kHz, mocap-like jitter), over ``--seeds``
+   seeds: per case, ours against ``interp`` (linear + SLERP between trusted samples, the trivial
+   baseline, same samples and frames): fraction of frames valid, largest valid frame-to-frame
+   rotation and position step, valid steps over 20 deg that the truth does not make, switches,
+   and position / rotation error against the truth (median, p95, p99, max). Targets: no valid
+   rotation step over 20 deg the motion does not make; >= 90 % frames valid through the sawtooth;
+   mocap-like jitter: no switch, every frame away from a dropout valid.
 
 Figures: ``pos_rmse_mm`` and ``rot_err_deg`` (RMS geodesic angle) per method, and beside them
 the tails, pooled over both arms: ``pos_median_mm``, ``pos_p95_mm``, ``pos_p99_mm``,
@@ -52,6 +64,7 @@ from umi_ingest.fusion.fuse import (  # noqa: E402
 from umi_ingest.libsurvive import read_libsurvive  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 from umi_sim.trackers import NORMAL, OUTLIER  # noqa: E402
+from umi_sim.vive_failures import CASES, FailureCase  # noqa: E402
 
 FIXTURES = ROOT.parent / "shared" / "fixtures" / "vive_libsurvive"
 # The handheld tracker with glitches; a still one (noise floor); and an Index controller swung far
@@ -193,6 +206,111 @@ def bench_sim(seed: int, minutes: float, config: FusionConfig) -> dict:
         return out
 
 
+def _steps(T: np.ndarray, valid: np.ndarray):
+    """Frame-to-frame rotation (deg) and position (mm) steps between consecutive valid frames,
+    and the index of each step's first frame."""
+    j = np.flatnonzero(valid[1:] & valid[:-1])
+    deg = _angle_deg(T[j, :3, :3], T[j + 1, :3, :3])
+    mm = np.linalg.norm(T[j + 1, :3, 3] - T[j, :3, 3], axis=1) * 1e3
+    return deg, mm, j
+
+
+def _max0(x: np.ndarray) -> float:
+    return float(x.max()) if len(x) else 0.0
+
+
+def _errors(Tq: np.ndarray, valid: np.ndarray, truth: np.ndarray) -> dict:
+    if not valid.any():
+        return {"pos_mm": None, "rot_deg": None}
+    e_mm = np.linalg.norm(Tq[valid, :3, 3] - truth[valid, :3, 3], axis=1) * 1e3
+    e_deg = _angle_deg(Tq[valid, :3, :3], truth[valid, :3, :3])
+    return {"pos_mm": _stats(e_mm), "rot_deg": _stats(e_deg)}
+
+
+def _failure_log(case: FailureCase):
+    from schemas.raw_logs import TrackerLog, TrackingResult
+
+    n = len(case.t_ns)
+    d = np.diff(case.t_ns)
+    return TrackerLog(
+        file=case.name,
+        pose_format="pos_quat",
+        quat_order="xyzw",
+        host_time_ns=case.t_ns,
+        T=case.T,
+        pose_valid=case.trusted.copy(),
+        connected=np.ones(n, dtype=bool),
+        tracking_result=np.full(n, int(TrackingResult.Running_OK), dtype=np.int16),
+        line=np.arange(1, n + 1),
+        n_duplicate_ts=int((d == 0).sum()),
+        n_out_of_order=int((d < 0).sum()),
+    )
+
+
+def bench_failures(config: FusionConfig, seeds: int) -> dict:
+    """Section 3 of the module docstring: each failure case over ``seeds`` seeds, pooled."""
+    out: dict = {}
+    for name, make in CASES.items():
+        per_method: dict = {m: {"T": [], "valid": [], "truth": []} for m in ("interp", "ours")}
+        row: dict = {"seeds": seeds, "n_samples": 0, "n_frames": 0, "seconds_ours": 0.0}
+        unsupported = {"interp": 0, "ours": 0}
+        switches, away_valid, corrupt_rejected, corrupt_n = 0, [], 0, 0
+        for seed in range(seeds):
+            case = make(seed)
+            t, T, trusted, clean = clean_samples(_failure_log(case))
+            start = time.perf_counter()
+            fused = fuse_tracker(t, T, trusted, case.frame_t_ns, config=config)
+            row["seconds_ours"] += time.perf_counter() - start
+            results = {
+                "interp": interpolate_poses(t, T, trusted, case.frame_t_ns),
+                "ours": (fused.T, fused.valid),
+            }
+            truth_deg, _, _ = _steps(case.truth_frames, np.ones(len(case.frame_t_ns), bool))
+            for m, (Tq, valid) in results.items():
+                per_method[m]["T"].append(Tq)
+                per_method[m]["valid"].append(valid)
+                per_method[m]["truth"].append(case.truth_frames)
+                deg, _, j = _steps(Tq, valid)
+                unsupported[m] += int(((deg > 20.0) & (truth_deg[j] <= 20.0)).sum())
+            switches += fused.report.n_switches
+            corrupt = case.corrupt[clean.source_row]
+            corrupt_rejected += int(fused.rejected[corrupt].sum())
+            corrupt_n += int(corrupt.sum())
+            s = (case.frame_t_ns - case.t_ns.min()) * 1e-9
+            near = np.zeros(len(s), dtype=bool)
+            for a, b in case.dropouts_s:
+                near |= (s > a - 0.05) & (s < b + 0.05)
+            away_valid.append(fused.valid[~near])
+            row["n_samples"] += len(t)
+            row["n_frames"] += len(case.frame_t_ns)
+        row["seconds_ours"] = round(row["seconds_ours"], 3)
+        row["n_switches"] = switches
+        row["corrupt_rejected_fraction"] = corrupt_rejected / corrupt_n if corrupt_n else None
+        row["frames_valid_away_from_dropouts"] = float(np.concatenate(away_valid).mean())
+        row["methods"] = {}
+        for m, d in per_method.items():
+            Tq, valid, truth = (np.concatenate(d[k]) for k in ("T", "valid", "truth"))
+            deg, mm, _ = _steps(Tq, valid)
+            row["methods"][m] = {
+                "frames_valid_fraction": float(valid.mean()),
+                "max_valid_step_deg": _max0(deg),
+                "max_valid_step_mm": _max0(mm),
+                "valid_steps_over_20deg_not_in_truth": unsupported[m],
+                **_errors(Tq, valid, truth),
+            }
+        ours = row["methods"]["ours"]
+        targets = {"no valid rotation step over 20 deg the truth lacks": unsupported["ours"] == 0}
+        if name == "correction_sawtooth":
+            targets[">= 90 % frames valid"] = ours["frames_valid_fraction"] >= 0.9
+        if name == "mocap_jitter":
+            targets["no switch, all frames away from dropouts valid"] = (
+                switches == 0 and row["frames_valid_away_from_dropouts"] == 1.0
+            )
+        row["targets"] = targets
+        out[name] = row
+    return out
+
+
 def bench_real(config: FusionConfig) -> dict:
     if not FIXTURES.exists():
         return {"skipped": f"{FIXTURES} not found"}
@@ -217,6 +335,13 @@ def bench_real(config: FusionConfig) -> dict:
         dev_mm = np.linalg.norm(fused.T[:n][acc, :3, 3] - p[acc], axis=1) * 1e3
         dev_deg = _angle_deg(fused.T[:n][acc, :3, :3], R[acc])
         rejected_at = (t[fused.rejected] - t[0]) * 1e-9
+        fv = valid[n:]
+        deg, mm, j = _steps(fused.T[n:], fv)
+        # The accepted raw samples' own rotation between the samples bracketing each step.
+        t_acc, R_acc = t[fused.accepted], R[fused.accepted]
+        a = np.clip(np.searchsorted(t_acc, frames[j]) - 1, 0, len(t_acc) - 1)
+        b = np.clip(np.searchsorted(t_acc, frames[j + 1]), 0, len(t_acc) - 1)
+        raw_deg = _angle_deg(R_acc[a], R_acc[b]) if len(j) else np.zeros(0)
         out[f"{name}/{device}"] = {
             "n_samples": n,
             "duration_s": float((t[-1] - t[0]) * 1e-9),
@@ -229,7 +354,13 @@ def bench_real(config: FusionConfig) -> dict:
             "n_tracks": fused.report.n_tracks,
             "n_switches": fused.report.n_switches,
             "n_dropped_tracks": fused.report.n_dropped_tracks,
-            "frames_valid_fraction": float(valid[n:].mean()),
+            "frames_valid_fraction": float(fv.mean()),
+            "max_valid_step_deg": _max0(deg),
+            "max_valid_step_mm": _max0(mm),
+            "max_unsupported_step_deg": _max0(np.maximum(deg - raw_deg, 0.0)),
+            "interp_frames_valid_fraction": float(
+                interpolate_poses(t, T, trusted, frames)[1].mean()
+            ),
             "deviation_from_accepted_mm": _stats(dev_mm),
             "deviation_from_accepted_deg": _stats(dev_deg),
             "seconds": round(seconds, 3),
@@ -281,8 +412,35 @@ def _print(result: dict) -> None:
             f" switches, {row['n_dropped_tracks']} dropped; frames valid"
             f" {row['frames_valid_fraction']:.3f}; deviation from accepted samples median"
             f" {row['deviation_from_accepted_mm']['median']:.2f} mm, p95"
-            f" {row['deviation_from_accepted_mm']['p95']:.2f} mm"
+            f" {row['deviation_from_accepted_mm']['p95']:.2f} mm; largest valid step"
+            f" {row['max_valid_step_deg']:.1f} deg / {row['max_valid_step_mm']:.1f} mm, beyond"
+            f" the accepted samples' {row['max_unsupported_step_deg']:.2f} deg"
         )
+    print(f"VIVE failure modes (synthetic, {result['seeds']} seeds each), ours vs interp:")
+    for name, row in result["failures"].items():
+        print(f"  {name}: {row['n_samples']} samples, {row['n_frames']} frames")
+        for m, r in row["methods"].items():
+            pm, rd = r["pos_mm"], r["rot_deg"]
+            err = (
+                "no valid frame"
+                if pm is None
+                else f"pos mm median {pm['median']:.2f} p95 {pm['p95']:.2f} p99 {pm['p99']:.2f}"
+                f" max {pm['max']:.2f}; rot deg median {rd['median']:.3f} p95 {rd['p95']:.3f}"
+                f" p99 {rd['p99']:.3f} max {rd['max']:.2f}"
+            )
+            print(
+                f"    {m:<7} valid {r['frames_valid_fraction']:.3f}; largest valid step"
+                f" {r['max_valid_step_deg']:.1f} deg / {r['max_valid_step_mm']:.1f} mm;"
+                f" steps > 20 deg not in truth {r['valid_steps_over_20deg_not_in_truth']}; {err}"
+            )
+        corrupt = row["corrupt_rejected_fraction"]
+        print(
+            f"    ours: {row['n_switches']} switches; corrupt samples rejected"
+            f" {'-' if corrupt is None else f'{corrupt:.3f}'};"
+            f" frames valid away from dropouts {row['frames_valid_away_from_dropouts']:.3f}"
+        )
+        for target, ok in row["targets"].items():
+            print(f"    target {target}: {'met' if ok else 'NOT met'}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -290,6 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--minutes", type=float, default=2.0)
+    parser.add_argument("--seeds", type=int, default=3, help="seeds per failure case")
     args = parser.parse_args(argv)
     config = FusionConfig()
     result = {
@@ -298,6 +457,8 @@ def main(argv: list[str] | None = None) -> int:
         "config": dataclasses.asdict(config),
         "sim": bench_sim(args.seed, args.minutes, config),
         "real": bench_real(config),
+        "seeds": args.seeds,
+        "failures": bench_failures(config, args.seeds),
     }
     _print(result)
     if args.json:

@@ -3,10 +3,12 @@
 Thresholds are physical, not fitted to the simulator:
 - tracking loss: FastUMI interpolates poses over at most 0.1 s; an invalid run of 0.4 s or more is
   half an action chunk (24 steps, 0.8 s) without a trustworthy pose.
-- pose jump: a step from one frame to the next that departs from the steps around it by more than
-  ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand's
-  acceleration does within one frame, less than every real VIVE glitch; the viewer calls the same
-  things jumps and flips).
+- pose jump: in episodes that record fusion's decisions (format 1.1), the frames fusion found
+  unsupported by its raw samples, as fusion decided them (no threshold here); and in every episode,
+  a step of the fused poses from one frame to the next that departs from the steps around it by
+  more than ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand's
+  acceleration does within one frame, less than every real VIVE glitch): a jump that survived
+  fusion, its message saying what fusion rejected there.
 - jitter: ``schemas.qc.jitter_per_frame`` over ``JITTER_MAX_MM`` (2 mm) for ``JITTER_MIN_S``
   (0.5 s): the definition ``umi ingest``'s ``jitter_mm`` is measured with, so ingest flags an
   episode exactly when this detector flags some span of it.
@@ -24,6 +26,7 @@ from scipy.spatial.transform import Rotation
 from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, episode_detector, merge_close, runs
 from schemas import qc as Q
+from schemas.fusion_decisions import Decision, reason_names
 
 LOSS_MIN_S = 0.4
 YAW_DEG = 40.0
@@ -81,12 +84,42 @@ def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
     return dp, dr
 
 
+def _fusion_note(arm, s: int, e: int) -> str:
+    """What the recorded fusion decided about the raw samples of frames ``s..e`` (format 1.1)."""
+    rec = arm.fusion
+    if rec is None:
+        return ""
+    inside = (rec.sample_frame >= s) & (rec.sample_frame <= e)
+    rejected = inside & (rec.decision == Decision.REJECTED)
+    reasons = sorted({reason_names(r) for r in rec.reason[rejected].tolist()})
+    return f"; fusion rejected {int(rejected.sum())} of {int(inside.sum())} raw samples there" + (
+        f" ({', '.join(reasons)})" if reasons else ""
+    )
+
+
 @episode_detector(Q.POSE_JUMP)
 def pose_jump(view: EpisodeView) -> list[Flag]:
     flags = []
     for side, arm in view.episode.arms.items():
+        rec = arm.fusion
+        if rec is not None:
+            # Fusion's own verdict (format 1.1): frames inside a track whose samples do not
+            # support the pose (an invented rotation, a speed no hand reaches).
+            for s, e in merge_close(runs(rec.unsupported), gap=3):
+                flags.append(
+                    Flag(
+                        "pose_jump",
+                        f"{side} tracker pose unsupported by its samples for {e - s} frame(s)"
+                        + _fusion_note(arm, s, e),
+                        s,
+                        e,
+                        ERROR,
+                        float(e - s),
+                    )
+                )
         if arm.pose_valid.sum() < 8:
             continue
+        # What survived fusion: a step of the fused poses unlike the steps around it.
         dp, dr = _step_residuals(arm.T_world_tcp, arm.pose_valid, t_ns=view.t_ns)
         bad = (dp > Q.JUMP_M) | (dr > Q.FLIP_DEG)
         for s, e in merge_close(runs(bad), gap=3):
@@ -94,7 +127,8 @@ def pose_jump(view: EpisodeView) -> list[Flag]:
             flags.append(
                 Flag(
                     "pose_jump",
-                    f"{side} TCP jumps {worst_m * 100:.1f} cm / {worst_deg:.0f} deg in one frame",
+                    f"{side} TCP jumps {worst_m * 100:.1f} cm / {worst_deg:.0f} deg in one frame"
+                    + _fusion_note(arm, s, e + 1),
                     s,
                     e + 1,  # step k joins frames k and k+1
                     ERROR,

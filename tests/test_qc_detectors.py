@@ -77,6 +77,16 @@ def test_pose_detectors_find_injected_faults(episode_path):
     arm.T_world_tcp[k:, :3, 3] += [0.04, 0.0, 0.0]  # a 4 cm step that survived fusion
     assert overlaps(spans(detect_pose.pose_jump(v), "pose_jump"), k - 1, k + 1)
 
+    # Fusion's own verdict, recorded in the episode (format 1.1): frames it found unsupported.
+    v = fresh(episode_path)
+    rec = v.episode.arms["left"].fusion
+    assert rec is not None and not rec.unsupported.any()
+    rec.unsupported[k : k + 3] = True
+    v.episode.arms["left"].pose_valid[k : k + 3] = False
+    found = [f for f in detect_pose.pose_jump(v) if "unsupported" in f.reason]
+    assert [(f.frame_start, f.frame_end) for f in found] == [(k, k + 3)]
+    assert "raw samples there" in found[0].reason
+
     v = fresh(episode_path)
     v.episode.arms["left"].pose_valid[k : k + 20] = False
     assert spans(detect_pose.tracking_loss(v), "tracking_loss") == [(k, k + 20)]

@@ -28,6 +28,7 @@ from typer.testing import CliRunner
 from schemas import mcap_format as M
 from schemas.actions import action_chunks
 from schemas.episode_read import iter_camera_frames, read_episode
+from schemas.fusion_decisions import Decision
 from schemas.labels import LabelsDocument, labels_path_for, render_sentence, save_labels
 from schemas.raw_logs import read_timestamps_csv, read_tracker_log
 from schemas.session import load_session
@@ -529,7 +530,8 @@ def test_episode_with_its_session_shows_raw_samples_and_marks_the_glitches(sim_e
     hits = truth_n = red_n = 0
     for side, r in found.items():
         assert f"world/{side}_raw_samples" in rb.static
-        assert any(n.startswith(f"{side}: {r.t_ns.size} raw samples") for n in summary.notes)
+        # A 1.1 episode is drawn from its recorded decisions; raw_samples is the 1.0 fallback.
+        assert any(n.startswith(f"{side}: ") and "as fusion decided" in n for n in summary.notes)
         kind = np.load(session / "ground_truth" / "trackers" / f"{r.tracker['serial']}.npz")["kind"]
         # the simulator's outliers that OpenVR vouched for, where the episode's track is known
         glitch = (kind[r.rows] == 1) & r.trusted & np.isfinite(r.distance_m)
@@ -546,3 +548,35 @@ def test_episode_with_its_session_shows_raw_samples_and_marks_the_glitches(sim_e
         truth_n,
         red_n,
     )
+
+
+def test_episode_draws_the_fusion_decisions_it_records(sim_episodes, tmp_path):
+    session, episodes = sim_episodes
+    path = first_episode(episodes)
+    out = tmp_path / "decisions.rrd"
+    summary = save_rrd(path, out)  # no session folder: the episode holds the decisions
+    verify(out)
+    rb = Readback(out)
+    ep = read_episode(path)
+    doc = json.loads((session / "session.json").read_text())
+    calib = ep.metadata[M.META_CALIBRATION]
+    hits = truth_n = rejected_n = 0
+    for side, arm in ep.arms.items():
+        rec = arm.fusion
+        assert rec is not None and f"world/{side}_raw_samples" in rb.static
+        n_acc = int((rec.decision == Decision.ACCEPTED).sum())
+        assert any(f"{n_acc} accepted" in n for n in summary.notes if n.startswith(f"{side}: "))
+        serial = calib[f"{side}.tracker_serial"]
+        tracker = next(t for t in doc["trackers"] if t["serial"] == serial)
+        log = read_tracker_log(session / tracker["pose_log"], tracker["pose_format"])
+        kind = np.load(session / "ground_truth" / "trackers" / f"{serial}.npz")["kind"]
+        # Each recorded sample is a row of the log (same host stamp).
+        order = np.argsort(log.host_time_ns, kind="stable")
+        j = np.searchsorted(log.host_time_ns[order], rec.sample_t_ns)
+        assert (log.host_time_ns[order][j] == rec.sample_t_ns).all()
+        glitch = (kind[order][j] == 1) & log.trustworthy[order][j]
+        rejected = rec.decision == Decision.REJECTED
+        hits += int((rejected & glitch).sum())
+        truth_n += int(glitch.sum())
+        rejected_n += int(rejected.sum())
+    assert truth_n > 0 and hits / truth_n >= 0.9 and hits / max(rejected_n, 1) >= 0.8

@@ -154,8 +154,9 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             Path | None,
             typer.Option(
                 "--session",
-                help="The episode's raw session folder: draw its raw tracker samples beside the "
-                "fused poses (rejected ones in red).",
+                help="For episodes of format 1.0: their raw session folder, to draw the raw "
+                "tracker samples beside the fused poses (those far off them in red). Episodes of "
+                "format 1.1 record fusion's decision on every sample and are drawn without it.",
             ),
         ] = None,
         tokenizer: Annotated[

@@ -11,7 +11,8 @@ What goes where (entity paths, all under the recording root):
   included, at their own times, so every frame decodes), or ``EncodedImage`` for JPEG topics.
 - ``world/{side}_trajectory``: the TCP path as line strips, green where the pose is valid, red
   where not; ``world/{side}_outliers``: TCP positions of frames whose tracker samples had an
-  outlier rejected (the raw samples are not in the episode: ``umi view SESSION`` shows them).
+  outlier rejected; ``world/{side}_raw_samples``: every raw sample as fusion decided it (format
+  1.1; for 1.0 episodes only with the session folder, see :mod:`viewer.raw_overlay`).
 - ``plots/gripper/{side}``: width (m) at frames where it is valid; ``plots/validity/{side}/*``:
   pose valid, width valid, OpenVR Running_OK, outlier rejected (0/1); ``plots/tracking/{side}/*``:
   interpolation gap (ms), position standard deviation (mm, from the covariance trace).
@@ -41,7 +42,7 @@ from schemas.episode_read import Episode, read_episode
 from schemas.intrinsics import Intrinsics, IntrinsicsError
 from schemas.labels import LabelsDocument
 from viewer.labels import log_labels
-from viewer.raw_overlay import log_raw_samples
+from viewer.raw_overlay import has_fusion_decisions, log_fusion_decisions, log_raw_samples
 from viewer.sink import GREEN, ORANGE, RED, Sink
 
 __all__ = ["CameraStream", "EpisodeExtras", "read_extras", "log_episode", "camera_entity"]
@@ -333,7 +334,11 @@ def log_episode(
     for side, cam in extras.cameras.items():
         _log_camera(sink, ep, side, cam)
     _log_metadata(sink, ep)
-    if session is not None:
+    if has_fusion_decisions(ep):
+        log_fusion_decisions(sink, ep)
+        if session is not None:
+            sink.note("the episode records fusion's decisions; its session's logs are not needed")
+    elif session is not None:
         log_raw_samples(sink, ep, session)
     if labels is not None:
         if labels.episode_id != ep.episode_id:

@@ -1,16 +1,20 @@
-"""An episode's raw tracker samples beside its fused poses, read from the raw session folder.
+"""An episode's raw tracker samples beside its fused poses, drawn as ``world/{side}_raw_samples``.
 
-The episode MCAP holds only the fused poses; the raw OpenVR samples stay in the session's tracker
-logs (``raw_session_v1.md``). Given that folder, each gripper tracker's samples over the episode
-(+-0.5 s) are drawn in the episode's world frame as ``world/{side}_raw_samples``: grey when trusted
-(Running_OK), yellow when OpenVR did not vouch for them, red when trusted but more than
-``schemas.qc.JUMP_M`` or ``FLIP_DEG`` from the fused tracker pose at the same time (a jump or a
-flip, as curate and the raw-session view judge them; judged only between the episode's first and
-last valid frame).
+Episodes of format 1.1 record what fusion decided about every raw sample (``/{side}_tracker/fusion``,
+``schemas.fusion_decisions``), with the sample's pose in the world: :func:`log_fusion_decisions`
+draws them as they are, grey when accepted, red when rejected (labelled with the reason: gates,
+spin, short track, contradicting stamps), yellow when untrusted (OpenVR did not vouch for them).
+Nothing is re-judged, and no session folder is needed.
 
-Frames: OpenVR's universe is mapped to the episode's world by the transform that best carries the
-trusted samples nearest each valid frame onto the fused tracker poses (median position, mean
-rotation): ``T_world_universe``. Times: tracker logs and episode frames share the host clock.
+Episodes of format 1.0 hold only the fused poses; the raw OpenVR samples stay in the session's
+tracker logs (``raw_session_v1.md``). Given that folder, :func:`log_raw_samples` draws each gripper
+tracker's samples over the episode (+-0.5 s), grey when trusted (Running_OK), yellow when not, red
+when trusted but more than ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` from the fused tracker pose at the
+same time: a guess at the fusion's decisions, for old episodes only (judged only between the
+episode's first and last valid frame). OpenVR's universe is mapped to the episode's world by the
+transform that best carries the trusted samples nearest each valid frame onto the fused tracker
+poses (median position, mean rotation): ``T_world_universe``. Times: tracker logs and episode
+frames share the host clock.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from schemas import mcap_format as M
 from schemas import qc as Q
 from schemas.episode_read import Episode
+from schemas.fusion_decisions import Decision, reason_names
 from schemas.raw_logs import read_tracker_log
 from schemas.session import load_session
 from viewer.sink import Sink
@@ -116,7 +121,43 @@ def raw_samples(ep: Episode, session_dir: Path) -> tuple[dict[str, RawSamples], 
     return out, notes
 
 
+def has_fusion_decisions(ep: Episode) -> bool:
+    return any(arm.fusion is not None for arm in ep.arms.values())
+
+
+def log_fusion_decisions(sink: Sink, ep: Episode) -> None:
+    """The recorded decisions of a 1.1 episode (module docstring); nothing for a 1.0 one."""
+    for side, arm in ep.arms.items():
+        rec = arm.fusion
+        if rec is None:
+            continue
+        d = rec.decision
+        colors = np.select(
+            [d[:, None] == Decision.ACCEPTED, d[:, None] == Decision.REJECTED],
+            [np.array(GREY), np.array(RED)],
+            np.array(YELLOW),
+        ).astype(np.uint8)
+        ok = np.isfinite(rec.position).all(axis=1)
+        labels = [reason_names(int(r)) for r in rec.reason[ok]]
+        sink.static(
+            f"world/{side}_raw_samples",
+            rr.Points3D(rec.position[ok], colors=colors[ok], radii=0.0015, labels=labels),
+        )
+        by_reason: dict[str, int] = {}
+        for r in rec.reason[d == Decision.REJECTED].tolist():
+            by_reason[reason_names(r)] = by_reason.get(reason_names(r), 0) + 1
+        sink.note(
+            f"{side}: {rec.sample_t_ns.size} raw samples as fusion decided: "
+            f"{int((d == Decision.ACCEPTED).sum())} accepted (grey), "
+            f"{int((d == Decision.REJECTED).sum())} rejected (red: "
+            + (", ".join(f"{k} {v}" for k, v in sorted(by_reason.items())) or "none")
+            + f"), {int((d == Decision.UNTRUSTED).sum())} untrusted (yellow); "
+            f"{int(rec.unsupported.sum())} frames unsupported by them"
+        )
+
+
 def log_raw_samples(sink: Sink, ep: Episode, session_dir: Path) -> None:
+    """A 1.0 episode's raw samples from its session folder, judged here (module docstring)."""
     found, notes = raw_samples(ep, session_dir)
     for note in notes:
         sink.note(note)
