@@ -64,7 +64,7 @@ from umi_ingest.fusion.fuse import (  # noqa: E402
 from umi_ingest.libsurvive import read_libsurvive  # noqa: E402
 from umi_sim.session import SimConfig, simulate  # noqa: E402
 from umi_sim.trackers import NORMAL, OUTLIER  # noqa: E402
-from umi_sim.vive_failures import CASES, FailureCase  # noqa: E402
+from umi_sim.vive_failures import CASES  # noqa: E402
 
 FIXTURES = ROOT.parent / "shared" / "fixtures" / "vive_libsurvive"
 # The handheld tracker with glitches; a still one (noise floor); and an Index controller swung far
@@ -227,26 +227,6 @@ def _errors(Tq: np.ndarray, valid: np.ndarray, truth: np.ndarray) -> dict:
     return {"pos_mm": _stats(e_mm), "rot_deg": _stats(e_deg)}
 
 
-def _failure_log(case: FailureCase):
-    from schemas.raw_logs import TrackerLog, TrackingResult
-
-    n = len(case.t_ns)
-    d = np.diff(case.t_ns)
-    return TrackerLog(
-        file=case.name,
-        pose_format="pos_quat",
-        quat_order="xyzw",
-        host_time_ns=case.t_ns,
-        T=case.T,
-        pose_valid=case.trusted.copy(),
-        connected=np.ones(n, dtype=bool),
-        tracking_result=np.full(n, int(TrackingResult.Running_OK), dtype=np.int16),
-        line=np.arange(1, n + 1),
-        n_duplicate_ts=int((d == 0).sum()),
-        n_out_of_order=int((d < 0).sum()),
-    )
-
-
 def bench_failures(config: FusionConfig, seeds: int) -> dict:
     """Section 3 of the module docstring: each failure case over ``seeds`` seeds, pooled."""
     out: dict = {}
@@ -257,7 +237,7 @@ def bench_failures(config: FusionConfig, seeds: int) -> dict:
         switches, away_valid, corrupt_rejected, corrupt_n = 0, [], 0, 0
         for seed in range(seeds):
             case = make(seed)
-            t, T, trusted, clean = clean_samples(_failure_log(case))
+            t, T, trusted, clean = clean_samples(case.log())
             start = time.perf_counter()
             fused = fuse_tracker(t, T, trusted, case.frame_t_ns, config=config)
             row["seconds_ours"] += time.perf_counter() - start

@@ -86,7 +86,9 @@ class FusionRecord:
         return decisions(self.reason)
 
 
-def _fusion_record(msgs: list[tuple[int, Any]], t_ns: np.ndarray, path: Path, topic: str):
+def _fusion_record(
+    msgs: list[tuple[int, Any]], t_ns: np.ndarray, path: Path, topic: str
+) -> FusionRecord:
     n = t_ns.size
     T_uw = np.tile(np.eye(4), (n, 1, 1))
     unsupported = np.zeros(n, dtype=bool)

@@ -15,7 +15,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import make_T
-from schemas.raw_logs import TrackerLog, TrackingResult
 from umi_ingest.fusion.config import FusionConfig, Reject
 from umi_ingest.fusion.fuse import FusedTrack, clean_samples, fuse_tracker
 from umi_ingest.fusion.spin import spin_samples
@@ -34,26 +33,8 @@ FIXTURES = Path(__file__).resolve().parents[1] / ".." / "shared" / "fixtures" / 
 CFG = FusionConfig()
 
 
-def log_of(case: FailureCase) -> TrackerLog:
-    n = len(case.t_ns)
-    d = np.diff(case.t_ns)
-    return TrackerLog(
-        file=case.name,
-        pose_format="pos_quat",
-        quat_order="xyzw",
-        host_time_ns=case.t_ns,
-        T=case.T,
-        pose_valid=case.trusted.copy(),
-        connected=np.ones(n, dtype=bool),
-        tracking_result=np.full(n, int(TrackingResult.Running_OK), dtype=np.int16),
-        line=np.arange(1, n + 1),
-        n_duplicate_ts=int((d == 0).sum()),
-        n_out_of_order=int((d < 0).sum()),
-    )
-
-
 def fuse_case(case: FailureCase):
-    t, T, trusted, clean = clean_samples(log_of(case))
+    t, T, trusted, clean = clean_samples(case.log())
     return fuse_tracker(t, T, trusted, case.frame_t_ns), clean
 
 

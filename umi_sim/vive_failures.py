@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import make_T
+from schemas.raw_logs import TrackerLog, TrackingResult
 
 __all__ = [
     "SmoothMotion",
@@ -80,7 +81,25 @@ class FailureCase:
     frame_t_ns: np.ndarray  # (M,) 30 fps camera frames over the log
     truth_frames: np.ndarray  # (M, 4, 4) truth at the frames
     dropouts_s: list[tuple[float, float]] = field(default_factory=list)
-    notes: str = ""
+
+    def log(self) -> TrackerLog:
+        """The case as a tracker log (every row Running_OK, valid and connected), as ingest
+        reads one: the fusion's input goes through ``clean_samples`` like any log."""
+        n = len(self.t_ns)
+        d = np.diff(self.t_ns)
+        return TrackerLog(
+            file=self.name,
+            pose_format="pos_quat",
+            quat_order="xyzw",
+            host_time_ns=self.t_ns,
+            T=self.T,
+            pose_valid=self.trusted.copy(),
+            connected=np.ones(n, dtype=bool),
+            tracking_result=np.full(n, int(TrackingResult.Running_OK), dtype=np.int16),
+            line=np.arange(1, n + 1),
+            n_duplicate_ts=int((d == 0).sum()),
+            n_out_of_order=int((d < 0).sum()),
+        )
 
 
 def _frames(motion: SmoothMotion, t_end_s: float):
@@ -101,11 +120,11 @@ def _irregular(rng, t_end_s: float, dt_lo: float, dt_hi: float) -> np.ndarray:
     return t[t < t_end_s]
 
 
-def _case(name, motion, t_s, p, R, corrupt, t_end_s, **kw) -> FailureCase:
+def _case(name, motion, t_s, p, R, corrupt, t_end_s, t_ns=None, **kw) -> FailureCase:
     frame_t_ns, truth = _frames(motion, t_end_s)
     return FailureCase(
         name=name,
-        t_ns=np.round(np.asarray(t_s) * 1e9).astype(np.int64),
+        t_ns=np.round(np.asarray(t_s) * 1e9).astype(np.int64) if t_ns is None else t_ns,
         T=make_T(R.as_matrix(), p),
         trusted=np.ones(len(t_s), dtype=bool),
         corrupt=corrupt,
@@ -192,16 +211,7 @@ def equal_stamps(seed: int = 0, duration_s: float = 4.0) -> FailureCase:
     corrupt[same] = True
     for j in same[[len(same) // 3, 2 * len(same) // 3]]:
         p[j] += [0.2, 0.0, 0.0]
-    frame_t_ns, truth = _frames(motion, duration_s)
-    return FailureCase(
-        name="equal_stamps",
-        t_ns=t_ns,
-        T=make_T(R.as_matrix(), p),
-        trusted=np.ones(len(t), dtype=bool),
-        corrupt=corrupt,
-        frame_t_ns=frame_t_ns,
-        truth_frames=truth,
-    )
+    return _case("equal_stamps", motion, t, p, R, corrupt, duration_s, t_ns=t_ns)
 
 
 def mocap_jitter(seed: int = 0, duration_s: float = 30.0) -> FailureCase:

@@ -9,9 +9,12 @@ Conventions (stated once for every module of :mod:`umi_ingest.fusion`):
 - Lengths metres, angles radians; quaternions scalar-last (scipy). Rotation covariances are in the
   tangent space of the parent frame (left perturbation ``R = Exp(delta) R_hat``), rad^2.
 
-The pipeline: :func:`clean_samples` sorts a log by time and settles duplicated stamps;
-:func:`fuse_tracker` gates samples (forward pass, :mod:`umi_ingest.fusion.gate`), smooths every track
-(backward pass, :mod:`umi_ingest.fusion.smooth`) and evaluates it at the query times; the static
+The pipeline: :func:`clean_samples` sorts a log by time and settles duplicated stamps (rows that
+share one are kept, weighed as readings of one instant here); :func:`fuse_tracker` rejects solver
+spins (:mod:`umi_ingest.fusion.spin`), gates samples with a measurement noise adapted to the
+stream (forward pass, :mod:`umi_ingest.fusion.gate`), smooths every track (backward pass,
+:mod:`umi_ingest.fusion.smooth`) and evaluates it at the query times, where the accepted samples
+support it (:mod:`umi_ingest.fusion.support`); the static
 reference defines the world (:func:`world_from_reference`); extrinsics turn tracker poses into TCP
 and camera poses (:func:`gripper_poses`). With a reference, fuse the samples in the world frame
 (``fuse_tracker(t, world.to_world(t, T), ...)``): a universe shift is then undone before the
