@@ -212,7 +212,7 @@ def _same_stamp_noise(t_ns, pos, quat, trusted, cfg: FusionConfig):
     conflict = np.zeros(n, dtype=bool)
     if n < 2:
         return scale, conflict
-    close = np.diff(t_ns) <= SAME_STAMP_NS * 2
+    close = np.diff(t_ns) <= SAME_STAMP_NS
     if not close.any():
         return scale, conflict
     starts = np.flatnonzero(np.r_[True, ~close])

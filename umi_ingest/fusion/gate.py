@@ -28,6 +28,13 @@ Samples form *tracks*: runs the filter followed without a break. The rules, in o
    dropped (``SHORT_TRACK``): a wrong solution that outlived the gate, contradicted by a longer
    neighbour.
 
+The measurement noise R is not fixed: it follows the innovations of the accepted samples
+(:class:`_Noise`), between the nominal VIVE jitter and a cap (config), and a sample that fails the
+gate under the current R but passes it under the cap is accepted with its noise inflated until it
+lies on the gate (:func:`_within_noise_cap`). A few millimetres of correction sawtooth or a degree
+of jitter is then noise with an honest covariance, not a jump that ends the track; centimetres and
+tens of degrees stay outside even the widest gate.
+
 Times are float seconds from the first sample; positions metres; quaternions scalar-last.
 """
 
@@ -101,8 +108,8 @@ class _Noise:
     ``E|y|^2 = 3 (P_pred + R)``; R is the mean of ``|y|^2 / 3 - P_pred`` over the last
     ``noise_window`` samples, each ``|y|^2`` capped at ``(3 sigma_max)^2`` per axis, and R kept
     between the nominal noise and its cap (config). A mean, not a median: a correction sawtooth
-    is mostly smooth drift that the filter follows, its error shows in the
-    one snap in ten. Only accepted samples count (snaps and jitter within the caps are accepted,
+    is mostly smooth drift that the filter follows, its error shows in the one snap in ten.
+    Only accepted samples count (snaps and jitter within the caps are accepted,
     down-weighted: :func:`_within_noise_cap`), so glitches never widen the gate. The estimate
     belongs to the stream, not to a track: a new track keeps it.
     """
