@@ -24,7 +24,7 @@
    rotation and position step, valid steps over 20 deg that the truth does not make, switches,
    and position / rotation error against the truth (median, p95, p99, max). Targets: no valid
    rotation step over 20 deg the motion does not make; >= 90 % frames valid through the sawtooth;
-   mocap-like jitter: no switch, every frame away from a dropout valid.
+   mocap-like jitter: no switch, every frame away from a dropout (and the first 0.1 s) valid.
 
 Figures: ``pos_rmse_mm`` and ``rot_err_deg`` (RMS geodesic angle) per method, and beside them
 the tails, pooled over both arms: ``pos_median_mm``, ``pos_p95_mm``, ``pos_p99_mm``,
@@ -231,7 +231,9 @@ def bench_failures(config: FusionConfig, seeds: int) -> dict:
     """Section 3 of the module docstring: each failure case over ``seeds`` seeds, pooled."""
     out: dict = {}
     for name, make in CASES.items():
-        per_method: dict = {m: {"T": [], "valid": [], "truth": []} for m in ("interp", "ours")}
+        per_method: dict = {
+            m: {"T": [], "valid": [], "truth": [], "deg": [], "mm": []} for m in ("interp", "ours")
+        }
         row: dict = {"seeds": seeds, "n_samples": 0, "n_frames": 0, "seconds_ours": 0.0}
         unsupported = {"interp": 0, "ours": 0}
         switches, away_valid, corrupt_rejected, corrupt_n = 0, [], 0, 0
@@ -250,14 +252,17 @@ def bench_failures(config: FusionConfig, seeds: int) -> dict:
                 per_method[m]["T"].append(Tq)
                 per_method[m]["valid"].append(valid)
                 per_method[m]["truth"].append(case.truth_frames)
-                deg, _, j = _steps(Tq, valid)
+                # Steps per seed: pooled frames of two seeds are no frame-to-frame step.
+                deg, mm, j = _steps(Tq, valid)
+                per_method[m]["deg"].append(deg)
+                per_method[m]["mm"].append(mm)
                 unsupported[m] += int(((deg > 20.0) & (truth_deg[j] <= 20.0)).sum())
             switches += fused.report.n_switches
             corrupt = case.corrupt[clean.source_row]
             corrupt_rejected += int(fused.rejected[corrupt].sum())
             corrupt_n += int(corrupt.sum())
             s = (case.frame_t_ns - case.t_ns.min()) * 1e-9
-            near = np.zeros(len(s), dtype=bool)
+            near = s < 0.1  # a track confirms over its first samples
             for a, b in case.dropouts_s:
                 near |= (s > a - 0.05) & (s < b + 0.05)
             away_valid.append(fused.valid[~near])
@@ -269,8 +274,9 @@ def bench_failures(config: FusionConfig, seeds: int) -> dict:
         row["frames_valid_away_from_dropouts"] = float(np.concatenate(away_valid).mean())
         row["methods"] = {}
         for m, d in per_method.items():
-            Tq, valid, truth = (np.concatenate(d[k]) for k in ("T", "valid", "truth"))
-            deg, mm, _ = _steps(Tq, valid)
+            Tq, valid, truth, deg, mm = (
+                np.concatenate(d[k]) for k in ("T", "valid", "truth", "deg", "mm")
+            )
             row["methods"][m] = {
                 "frames_valid_fraction": float(valid.mean()),
                 "max_valid_step_deg": _max0(deg),

@@ -190,13 +190,13 @@ def test_equal_stamps_are_kept_as_two_readings():
 # 5. Mocap-like jitter: no track switches without a jump, no invalid frame outside dropouts
 
 
-@pytest.mark.parametrize("seed", [0, 1])
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_mocap_jitter_causes_no_switches_and_no_invalid_frames(seed):
     case = mocap_jitter(seed)
     f, _ = fuse_case(case)
     assert f.report.n_switches <= 1  # 30 s; the issue saw 15-20 per 100 s
     s = frame_s(case)
-    near = np.zeros(len(s), dtype=bool)
+    near = s < 0.1  # a track confirms over its first samples
     inside = np.zeros(len(s), dtype=bool)
     for a, b in case.dropouts_s:
         near |= (s > a - 0.05) & (s < b + 0.05)

@@ -30,8 +30,8 @@ Samples form *tracks*: runs the filter followed without a break. The rules, in o
 
 The measurement noise R is not fixed: it follows the innovations of the accepted samples
 (:class:`_Noise`), between the nominal VIVE jitter and a cap (config), and a sample that fails the
-gate under the current R but passes it under the cap is accepted with its noise inflated until it
-lies on the gate (:func:`_within_noise_cap`). A few millimetres of correction sawtooth or a degree
+gate under the current R but passes it under the cap is accepted with its noise raised to the cap
+(:func:`_within_noise_cap`). A few millimetres of correction sawtooth or a degree
 of jitter is then noise with an honest covariance, not a jump that ends the track; centimetres and
 tens of degrees stay outside even the widest gate.
 
@@ -101,6 +101,10 @@ class GateResult:
     n_dropped_tracks: int  # confirmed tracks dropped by rule 5
 
 
+# Innovations needed before R follows them: enough that one glitch is an eighth of the mean.
+_MIN_NOISE_SAMPLES = 8
+
+
 class _Noise:
     """The measurement noise of one tracker's stream, from its recent innovations (adaptive R).
 
@@ -136,7 +140,7 @@ class _Noise:
         if len(self.yp) > cfg.noise_window:
             self.sp -= self.yp.popleft()
             self.sr -= self.yr.popleft()
-        if len(self.yp) >= cfg.noise_window // 2:
+        if len(self.yp) >= _MIN_NOISE_SAMPLES:
             k = len(self.yp)
             self.r_pos = min(max(self.sp / k, cfg.r_pos), cfg.r_pos_max)
             self.r_rot = min(max(self.sr / k, cfg.r_rot), cfg.r_rot_max)
@@ -241,17 +245,16 @@ def _score(d2p: float, d2r: float, prediction) -> float:
 def _within_noise_cap(prediction, s: float, cfg: FusionConfig):
     """A sample off the prediction by more than the noise now allows, but by no more than the
     largest noise VIVE's corrections produce (the caps of config): the prediction with the noise
-    inflated until the innovation lies on the gate (a Huber-like down-weighting), else ``None``.
-    A correction sawtooth's snaps are such samples: noise to weigh less, not a jump to stop at."""
+    of that sample raised to the caps, else ``None``. A correction sawtooth's snaps and mocap
+    jitter are such samples: noise to weigh less, not a jump to stop at. To the caps, not just to
+    the gate: weighed as precise, a degree of jitter 3 ms apart reads as hundreds of deg/s."""
     t, h, px, P, y, q_pred, Pr, e, rp, rr = prediction
     yy = y[0] * y[0] + y[1] * y[1] + y[2] * y[2]
     ee = e[0] * e[0] + e[1] * e[1] + e[2] * e[2]
     gate = cfg.gate
     if yy > gate * (P[0] + cfg.r_pos_max * s) or ee > gate * (Pr[0] + cfg.r_rot_max * s):
         return None
-    rp = max(rp, yy / gate - P[0])
-    rr = max(rr, ee / gate - Pr[0])
-    return (t, h, px, P, y, q_pred, Pr, e, rp, rr)
+    return (t, h, px, P, y, q_pred, Pr, e, max(rp, cfg.r_pos_max * s), max(rr, cfg.r_rot_max * s))
 
 
 def gate_samples(
