@@ -29,7 +29,7 @@ __all__ = [
 
 # One entry per artifact kind; bump MINOR for additive changes, MAJOR for breaking ones.
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
-EPISODE_MCAP = "1.0"  # one episode as MCAP
+EPISODE_MCAP = "1.1"  # one episode as MCAP (1.1: /{side}_tracker/fusion, the fusion decisions)
 LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, stats)
 # manifest.json of a shard folder; 1.1 added qc_excluded (episodes left out for QC error flags).
