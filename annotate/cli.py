@@ -6,6 +6,7 @@ Exit codes: 0 done; 1 the run completed but some episodes failed; 2 bad usage or
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import typer
@@ -18,6 +19,7 @@ from annotate.dedup import read_instructions
 from annotate.embed import SemanticUnavailable
 from annotate.paraphrase import LLMParaphraser
 from annotate.pipeline import Account, run_augment, run_steps, run_tasks
+from annotate.remote import with_storage
 from annotate.review import export_review, import_review
 from annotate.sidecar import episode_paths, labels_target
 from annotate.textsim import NEAR_THRESHOLD, SEMANTIC_THRESHOLD, get_matcher
@@ -26,6 +28,7 @@ from schemas.atomic import write_text_atomic
 from schemas.cli import EXIT_FAILED, EXIT_USAGE, console, fail, user_errors
 from schemas.episode_read import EpisodeReadError, read_episode
 from schemas.problems import ValidationError
+from schemas.storage import is_remote, parse_storage_options
 from schemas.versioning import SchemaVersionError
 
 app = typer.Typer(
@@ -34,11 +37,20 @@ app = typer.Typer(
     "Labels are JSON sidecars (schemas/labels_v1.md); MCAPs are never rewritten.",
     no_args_is_help=True,
 )
-EPISODES = typer.Argument(..., help="EPISODE.mcap files or folders of *.mcap.")
+EPISODES = typer.Argument(
+    ..., help="EPISODE.mcap files or folders of *.mcap (paths or URLs: s3://...)."
+)
 LABELS_DIR = typer.Option(
     None,
     "--labels-dir",
+    metavar="DIR|URL",
     help="Write DIR/{episode_id}.labels.json instead of the sidecar beside each episode.",
+)
+STORAGE_OPTIONS = typer.Option(
+    None,
+    "--storage-options",
+    metavar="JSON",
+    help="fsspec options for URL episodes and labels folders (default: the AWS_* variables).",
 )
 FORCE = typer.Option(False, "--force", help="Relabel records a person edited (else kept).")
 
@@ -83,8 +95,8 @@ def _finish(acc: Account, what: str) -> None:
         raise typer.Exit(EXIT_FAILED)
 
 
-def _check_exist(paths: list[Path]) -> None:
-    missing = [str(p) for p in paths if not p.exists()]
+def _check_exist(paths: Sequence[str | Path]) -> None:
+    missing = [str(p) for p in paths if not is_remote(p) and not Path(p).exists()]
     if missing:
         fail(f"not found: {', '.join(missing)}")
 
@@ -92,21 +104,27 @@ def _check_exist(paths: list[Path]) -> None:
 @app.command()
 @user_errors
 def tasks(
-    episodes: list[Path] = EPISODES, labels_dir: Path | None = LABELS_DIR, force: bool = FORCE
+    episodes: list[str] = EPISODES,
+    labels_dir: str | None = LABELS_DIR,
+    force: bool = FORCE,
+    storage_options: str | None = STORAGE_OPTIONS,
 ):
     """Stage 1: task-level clips (frame range, task id, instruction) from operator events,
     still periods and tracking gaps."""
     _check_exist(episodes)
+    so = parse_storage_options(storage_options)
     with _Bar() as bar:
-        acc = run_tasks(episodes, labels_dir, force, progress=bar)
+        acc = with_storage(
+            episodes, labels_dir, so, lambda eps, ld: run_tasks(eps, ld, force, progress=bar)
+        )
     _finish(acc, "tasks")
 
 
 @app.command()
 @user_errors
 def steps(
-    episodes: list[Path] = EPISODES,
-    labels_dir: Path | None = LABELS_DIR,
+    episodes: list[str] = EPISODES,
+    labels_dir: str | None = LABELS_DIR,
     force: bool = FORCE,
     backend: str = typer.Option("rule", help="rule (offline, default) or vlm."),
     vlm_base_url: str | None = typer.Option(
@@ -117,6 +135,7 @@ def steps(
     vlm_api_key: str | None = typer.Option(
         None, help="API key (env UMI_VLM_API_KEY or OPENAI_API_KEY).", show_default=False
     ),
+    storage_options: str | None = STORAGE_OPTIONS,
 ):
     """Stage 2: fine-grained steps (primitive, hand, object, sentence) inside each clip, on the
     existing sidecar (stage 1 runs first where there is none)."""
@@ -133,8 +152,14 @@ def steps(
         labeler = VLMLabeler(**cfg)
     else:
         fail(f"unknown backend {backend!r} (rule or vlm)")
+    so = parse_storage_options(storage_options)
     with _Bar() as bar:
-        acc = run_steps(episodes, labels_dir, force, labeler, progress=bar)
+        acc = with_storage(
+            episodes,
+            labels_dir,
+            so,
+            lambda eps, ld: run_steps(eps, ld, force, labeler, progress=bar),
+        )
     _finish(acc, "steps")
 
 

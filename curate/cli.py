@@ -15,8 +15,17 @@ from rich.console import Console
 from rich.table import Table
 
 from curate.catalog_query import Filter, filter_episodes, load_catalog, summarize
+from schemas import catalog
 from schemas.catalog_filter import FilterError
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, user_errors
+from schemas.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    StorageOptionsOption,
+    console,
+    fail,
+    out,
+    user_errors,
+)
 
 catalog_app = typer.Typer(
     help="Query the Parquet episode catalog that `umi ingest` writes.", no_args_is_help=True
@@ -197,21 +206,32 @@ def summary_cmd(
 @qc_app.command("detect")
 @user_errors
 def detect_cmd(
-    episodes: Annotated[list[Path], typer.Argument(help="Episode .mcap files or catalog folders.")],
+    episodes: Annotated[
+        list[str],
+        typer.Argument(help="Episode .mcap files or catalog folders (paths or URLs: s3://...)."),
+    ],
     detector: Annotated[list[str] | None, typer.Option(help="Run only these (repeatable).")] = None,
+    storage_options: StorageOptionsOption = None,
 ) -> None:
-    """Run the QC detectors; upsert qc_flags.parquet and qc_episodes.parquet beside the catalog."""
+    """Run the QC detectors; upsert qc_flags.parquet and qc_episodes.parquet beside the catalog.
+
+    Remote episodes are downloaded into a scratch folder ($UMI_SCRATCH) with their catalogs, and
+    the two tables are uploaded back beside them when their bytes changed."""
     from rich.progress import Progress
 
     from curate.detect import detect
+    from schemas.storage import local_inputs, parse_storage_options, push_back
 
+    so = parse_storage_options(storage_options)
+    local = local_inputs(episodes, so)
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("qc detect", total=None)
         report = detect(
-            episodes,
+            local,
             detector,
             lambda _n, done, total: bar.update(task, completed=done, total=total),
         )
+    push_back(episodes, local, so, [catalog.QC_FLAGS_FILE, catalog.QC_EPISODES_FILE])
     n_flags = sum(len(f) for f in report.flags.values())
     for eid, flags in report.flags.items():
         for f in flags:

@@ -9,7 +9,10 @@ version, never rename or drop one.
   in = frames written + frames dropped, by reason) and the content hash that lets a re-run skip it.
 
 Both are rewritten whole and atomically (temporary name, then rename) with rows keyed by id, so a
-re-run replaces a session's rows instead of duplicating them.
+re-run replaces a session's rows instead of duplicating them. ``umi ingest`` writes them from parts:
+each session's worker writes ``catalog_parts/<session_id>.json`` (:class:`SessionPart`: its rows and
+the input hash, the session's completion marker) and the driver merges every part into the two
+tables once at the end (:func:`merge_parts`), so no two processes ever rewrite one table.
 
 Every table carries ``schema_version`` (:data:`schemas.versioning.CATALOG`) in its Parquet file
 metadata; :func:`read_rows` refuses a newer major version and reads a file from before catalog 1.2
@@ -21,6 +24,7 @@ as typed records: :class:`EpisodeRow`, :class:`SessionRow`, :class:`QcFlagRow`,
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -120,12 +124,57 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     return rows
 
 
-def write_table(path: Path, table: pa.Table) -> None:
-    """Write ``table`` to ``path`` atomically, with ``schema_version`` in its file metadata."""
+def _versioned(table: pa.Table) -> pa.Table:
     meta = dict(table.schema.metadata or {})
     meta[SCHEMA_VERSION_KEY] = CATALOG.encode()
+    return table.replace_schema_metadata(meta)
+
+
+def write_table(path: Path, table: pa.Table) -> None:
+    """Write ``table`` to ``path`` atomically, with ``schema_version`` in its file metadata."""
     with atomic_path(path) as tmp:
-        pq.write_table(table.replace_schema_metadata(meta), tmp)
+        pq.write_table(_versioned(table), tmp)
+
+
+def table_bytes(table: pa.Table) -> bytes:
+    """The bytes :func:`write_table` writes for ``table``."""
+    buf = io.BytesIO()
+    pq.write_table(_versioned(table), buf)
+    return buf.getvalue()
+
+
+def read_rows_bytes(data: bytes, where: str) -> list[dict[str, Any]]:
+    """:func:`read_rows` of a table held in memory (a copy fetched from a store)."""
+    table = pq.read_table(pa.BufferReader(data))
+    meta = table.schema.metadata or {}
+    found = meta.get(SCHEMA_VERSION_KEY)
+    if found is not None:
+        try:
+            check_version(found.decode(), CATALOG, where, "catalog table")
+        except ValueError as exc:
+            raise CatalogFormatError(str(exc)) from None
+    rows: list[dict[str, Any]] = table.to_pylist()
+    for r in rows:
+        if "qc_flags" in r:
+            r["qc_flags"] = canonical_flags(r["qc_flags"])
+    return rows
+
+
+def merged_rows(
+    old: Sequence[Mapping[str, Any]],
+    key: str,
+    rows: Sequence[Mapping[str, Any] | _Row],
+    replace: set[str],
+) -> list[dict[str, Any]]:
+    """``old`` without the rows whose ``key`` is in ``replace`` or ``rows``, plus ``rows``, sorted."""
+    new = [r.to_dict() if isinstance(r, _Row) else dict(r) for r in rows]
+    new_keys = {r[key] for r in new} | replace
+    kept = [dict(r) for r in old if r[key] not in new_keys]
+    return sorted(kept + new, key=lambda r: r[key])
+
+
+def rows_table(rows: Sequence[Mapping[str, Any]], schema: pa.Schema) -> pa.Table:
+    return pa.Table.from_pylist([{c: r.get(c) for c in schema.names} for r in rows], schema)
 
 
 def upsert(
@@ -136,13 +185,7 @@ def upsert(
     replace: set[str],
 ) -> None:
     """Rewrite ``path`` with ``rows``, dropping old rows whose ``key`` is in ``replace`` or ``rows``."""
-    new = [r.to_dict() if isinstance(r, _Row) else dict(r) for r in rows]
-    new_keys = {r[key] for r in new} | replace
-    kept = [r for r in read_rows(path) if r[key] not in new_keys]
-    merged = sorted(kept + new, key=lambda r: r[key])
-    write_table(
-        path, pa.Table.from_pylist([{c: r.get(c) for c in schema.names} for r in merged], schema)
-    )
+    write_table(path, rows_table(merged_rows(read_rows(path), key, rows, replace), schema))
 
 
 # Added in catalog 1.1 by ``umi qc detect`` (curate): QC flags and what was checked, beside the
@@ -327,3 +370,59 @@ class QcEpisodeRow(_Row):
     @classmethod
     def from_dict(cls, values: Mapping[str, Any], where: str = "qc episode row") -> QcEpisodeRow:
         return _from_dict(cls, values, where)
+
+
+# -- Per-session parts ----------------------------------------------------------------------------
+PARTS_DIR = "catalog_parts"
+
+
+@dataclass(frozen=True)
+class SessionPart:
+    """``catalog_parts/<session_id>.json``: one session's rows as its worker recorded them, and the
+    byte size of each episode file it committed. Written after the episodes, so its presence with
+    the session's input hash says the session is done (a re-run skips it)."""
+
+    session: SessionRow
+    episodes: tuple[EpisodeRow, ...]
+    file_bytes: Mapping[str, int]  # episode file name (relative) -> bytes
+
+    @property
+    def input_hash(self) -> str:
+        return self.session.input_hash
+
+    def dumps(self) -> str:
+        doc = {
+            "session": self.session.to_dict(),
+            "episodes": [e.to_dict() for e in self.episodes],
+            "file_bytes": dict(sorted(self.file_bytes.items())),
+        }
+        return json.dumps(doc, indent=1, sort_keys=True) + "\n"
+
+    @classmethod
+    def loads(cls, text: str | bytes, where: str) -> SessionPart:
+        try:
+            doc = json.loads(text)
+            return cls(
+                session=SessionRow.from_dict(doc["session"], f"{where}: session"),
+                episodes=tuple(
+                    EpisodeRow.from_dict(e, f"{where}: episode {i}")
+                    for i, e in enumerate(doc["episodes"])
+                ),
+                file_bytes={str(k): int(v) for k, v in doc["file_bytes"].items()},
+            )
+        except (ValueError, KeyError, TypeError, AttributeError) as exc:
+            raise CatalogFormatError(f"{where}: not a session part: {exc}") from None
+
+
+def merge_parts(
+    parts: Sequence[SessionPart],
+    old_episodes: Sequence[Mapping[str, Any]],
+    old_sessions: Sequence[Mapping[str, Any]],
+) -> tuple[pa.Table, pa.Table]:
+    """(episodes, sessions) tables: the old tables' rows, each session that has a part replaced
+    by it (all its episode rows go; the part's come in)."""
+    sids = {p.session.session_id for p in parts}
+    gone = {r["episode_id"] for r in old_episodes if r["session_id"] in sids}
+    episodes = merged_rows(old_episodes, "episode_id", [e for p in parts for e in p.episodes], gone)
+    sessions = merged_rows(old_sessions, "session_id", [p.session for p in parts], set())
+    return rows_table(episodes, EPISODE_COLUMNS), rows_table(sessions, SESSION_COLUMNS)

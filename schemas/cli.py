@@ -8,7 +8,9 @@
 - ``fail(message)``: print ``error: message`` on stderr and exit 2.
 - ``@user_errors`` on a command: a :class:`schemas.errors.UserError` (or an ``OSError``: a path that
   cannot be read or written) becomes ``fail(str(exc))``; any other exception becomes exit 70.
-- ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read.
+- ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read
+  (``LabelsUrlOption``: the same, where the folder may be a URL, ``schemas.storage``).
+- ``StorageOptionsOption``: ``--storage-options JSON``, fsspec options for URL inputs and outputs.
 - ``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``
   (``total`` 0: not known yet).
 """
@@ -48,6 +50,8 @@ __all__ = [
     "user_errors",
     "progress_bar",
     "LabelsDirOption",
+    "LabelsUrlOption",
+    "StorageOptionsOption",
 ]
 
 # Options every stage that reads labels spells alike (README, "One grammar across the stages").
@@ -57,6 +61,26 @@ LabelsDirOption = Annotated[
         "--labels-dir",
         metavar="DIR",
         help="Folder of DIR/{episode_id}.labels.json (default: beside each episode).",
+    ),
+]
+
+LabelsUrlOption = Annotated[
+    str | None,
+    typer.Option(
+        "--labels-dir",
+        metavar="DIR|URL",
+        help="Folder (or URL: s3://...) of DIR/{episode_id}.labels.json (default: beside each "
+        "episode).",
+    ),
+]
+
+StorageOptionsOption = Annotated[
+    str | None,
+    typer.Option(
+        "--storage-options",
+        metavar="JSON",
+        help='fsspec options for URL inputs and outputs, e.g. \'{"endpoint_url": '
+        '"http://127.0.0.1:9000"}\' (default: the AWS_* environment variables).',
     ),
 ]
 

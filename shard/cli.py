@@ -26,13 +26,15 @@ from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
 from schemas.cli import (
     EXIT_FAILED,
     EXIT_OK,
-    LabelsDirOption,
+    LabelsUrlOption,
+    StorageOptionsOption,
     console,
     fail,
     out,
     progress_bar,
     user_errors,
 )
+from schemas.storage import parse_storage_options
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
 
@@ -114,16 +116,21 @@ def make_shard_command(
     @user_errors
     def shard_command(
         episodes: Annotated[
-            list[Path],
+            list[str],
             typer.Argument(
-                help="Episode .mcap files, folders of them, or episodes.parquet catalogs."
+                help="Episode .mcap files, folders of them, or episodes.parquet catalogs "
+                "(paths or URLs: s3://...)."
             ),
         ],
         out_dir: Annotated[
-            Path,
-            typer.Option("-o", "--out", help="Shards folder (train shards; val/ for validation)."),
+            str,
+            typer.Option(
+                "-o",
+                "--out",
+                help="Shards folder or URL (train shards; val/ for validation).",
+            ),
         ],
-        labels_dir: LabelsDirOption = None,
+        labels_dir: LabelsUrlOption = None,
         labels_old: Annotated[
             Path | None, typer.Option("--labels", hidden=True, help="Old name of --labels-dir.")
         ] = None,
@@ -159,10 +166,11 @@ def make_shard_command(
                 help="Blur faces in the camera images (offline detector) before resizing."
             ),
         ] = False,
+        storage_options: StorageOptionsOption = None,
     ) -> None:
         if labels_old is not None:
             console.print("[yellow]note[/]: --labels is now --labels-dir", highlight=False)
-            labels_dir = labels_dir or labels_old
+            labels_dir = labels_dir or str(labels_old)
         transform = None
         if blur_faces:
             if face_blurrer is None:
@@ -180,6 +188,7 @@ def make_shard_command(
             labels_dir=labels_dir,
             jobs=jobs,
             image_transform=transform,
+            storage_options=parse_storage_options(storage_options),
         )
         after = None
         if tokenizer is not None:

@@ -15,6 +15,13 @@ the same inputs and options reads it, keeps those shards, skips what they hold (
 their images) and carries on, so an interrupted run ends with the same shards as an uninterrupted
 one. When everything is written, ``.work`` is removed; a re-run that finds a manifest with the
 same fingerprint and its shards is up to date and writes nothing.
+
+Inputs, ``--labels-dir`` and ``OUT`` may be URLs (``schemas.storage``): remote inputs are
+downloaded into a scratch folder first; a remote ``OUT`` is built in a local scratch folder kept
+for its URL (so an interrupted run resumes there) and then pushed: each file the store does not
+already hold uploaded in one request, ``manifest.json`` last (the set's commit marker), shards of
+an earlier, longer set removed after it. A remote set whose manifest has the fingerprint and whose
+shards have the listed sizes is up to date: nothing is uploaded.
 """
 
 from __future__ import annotations
@@ -23,10 +30,12 @@ import hashlib
 import json
 import multiprocessing
 import shutil
+import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
+from fnmatch import fnmatch
 from itertools import islice
 from os import PathLike
 from pathlib import Path
@@ -55,6 +64,7 @@ from schemas.shard_manifest import (
 from schemas.shard_tar import iter_samples
 from schemas.split import SPLITS, EpisodeSplit, assign_split
 from schemas.stats import STATS_FILE
+from schemas.storage import Location, fetch, is_remote, local_inputs, location, push, scratch_dir
 from schemas.versioning import SHARD, software_version
 from shard.episode import (
     EpisodeJob,
@@ -86,9 +96,10 @@ class ShardOptions:
     shard_bytes: int = 1_000_000_000
     jpeg_quality: int = 90
     where: str | None = None
-    labels_dir: Path | None = None  # sidecars as DIR/{episode_id}.labels.json; else beside
+    labels_dir: str | Path | None = None  # sidecars as DIR/{episode_id}.labels.json; else beside
     jobs: int = 1
     image_transform: ImageTransform | None = None  # (side, rgb) -> rgb, before the resize
+    storage_options: dict | None = None  # fsspec options of URL inputs and outputs (not in key)
 
     def check(self) -> None:
         if not 0 <= self.val_fraction < 1:
@@ -118,7 +129,7 @@ class ShardOptions:
 class ShardAccount:
     """What a run did: frames in = samples written + frames dropped (by reason)."""
 
-    out_dir: Path
+    out_dir: Path | str  # a URL for a remote set
     manifest: Manifest
     up_to_date: bool = False
 
@@ -175,6 +186,43 @@ def _up_to_date(out_dir: Path, fingerprint: str) -> Manifest | None:
     if any(str(p.relative_to(out_dir)) not in listed for p in _shard_files(out_dir)):
         return None
     return manifest
+
+
+def _remote_up_to_date(dest: Location, fingerprint: str) -> Manifest | None:
+    held = dest.listing()
+    if S.MANIFEST_FILE not in held:
+        return None
+    with tempfile.TemporaryDirectory() as scratch:
+        try:
+            manifest = read_manifest(fetch(dest.child(S.MANIFEST_FILE), Path(scratch))[0])
+        except ManifestError:
+            return None
+    if manifest.fingerprint != fingerprint:
+        return None
+    if any(
+        held.get(shard.name) is None or held[shard.name].size != shard.bytes
+        for shard in manifest.shards
+    ):
+        return None
+    listed = {s.name for s in manifest.shards}
+    if any(fnmatch(rel, p) and rel not in listed for rel in held for p in PUBLISHED_SHARDS):
+        return None
+    return manifest
+
+
+# A remote set's shards: objects of these names that the manifest does not list are stale.
+PUBLISHED_SHARDS = (S.SHARD_GLOB, f"{split_folder('val')}/{S.SHARD_GLOB}")
+
+
+def _publish(out_dir: Path, dest: Location) -> None:
+    """Upload a set built in ``out_dir`` to ``dest``: manifest.json last, stale shards removed."""
+    push(
+        out_dir,
+        dest,
+        skip=[f"{WORK_DIR}/*"],
+        last=[S.MANIFEST_FILE],
+        prune=[*PUBLISHED_SHARDS, STATS_FILE],
+    )
 
 
 def _prepare(out_dir: Path, fingerprint: str) -> dict:
@@ -294,10 +342,16 @@ def run_shard(
     :class:`InputError` for bad usage or input.
     """
     options.check()
-    out_dir = Path(out_dir)
+    dest = location(out_dir, options.storage_options) if is_remote(out_dir) else None
+    out_dir = scratch_dir(dest.url, "shards") if dest else Path(out_dir)
     progress = progress or (lambda *_: None)
     conditions = parse_where(options.where)
-    inputs = find_episodes(sources)
+    if options.labels_dir is not None and is_remote(options.labels_dir):
+        labels_local = local_inputs(
+            [options.labels_dir], options.storage_options, ["*.labels.json"]
+        )[0]
+        options = replace(options, labels_dir=labels_local)
+    inputs = find_episodes(local_inputs(sources, options.storage_options))
     if not inputs:
         raise InputError("no episodes given")
     selected: list[EpisodeInput] = []
@@ -349,10 +403,17 @@ def run_shard(
     )
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    if dest is not None and after_write is None:
+        manifest = _remote_up_to_date(dest, fingerprint)
+        if manifest is not None:
+            return _account(dest.url, manifest, up_to_date=True)
     manifest = _up_to_date(out_dir, fingerprint)
     if manifest is not None:
         if after_write is not None:
             after_write(out_dir)
+        if dest is not None:
+            _publish(out_dir, dest)
+            return _account(dest.url, manifest, up_to_date=True)
         return _account(out_dir, manifest, up_to_date=True)
 
     journal = _prepare(out_dir, fingerprint)
@@ -445,6 +506,9 @@ def run_shard(
     shutil.rmtree(work)
     if after_write is not None:
         after_write(out_dir)
+    if dest is not None:
+        _publish(out_dir, dest)
+        return _account(dest.url, manifest)
     return _account(out_dir, manifest)
 
 
@@ -551,7 +615,7 @@ def _manifest(journal, splits: EpisodeSplit, results, by_id, hashes, labels_hash
     )
 
 
-def _account(out_dir: Path, manifest: Manifest, up_to_date: bool = False) -> ShardAccount:
+def _account(out_dir: Path | str, manifest: Manifest, up_to_date: bool = False) -> ShardAccount:
     return ShardAccount(out_dir=out_dir, manifest=manifest, up_to_date=up_to_date)
 
 

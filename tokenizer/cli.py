@@ -12,6 +12,7 @@ from rich.table import Table
 
 from schemas.atomic import write_text_atomic
 from schemas.cli import console, fail, out, user_errors
+from schemas.storage import is_remote
 from tokenizer.config import ConfigMismatchError, TrainConfig
 
 app = typer.Typer(
@@ -63,8 +64,11 @@ def _levels_line(val: dict) -> str:
 @user_errors
 def train(
     source: Annotated[
-        Path,
-        typer.Argument(help="A shard folder (shard-*.tar + stats.json) or episode .mcap files."),
+        str,
+        typer.Argument(
+            help="A shard folder (shard-*.tar + stats.json; or its URL, s3://..., streamed) or "
+            "episode .mcap files."
+        ),
     ],
     out_dir: Annotated[
         Path, typer.Option("-o", "--out", help="Checkpoint folder (created or resumed).")
@@ -118,7 +122,8 @@ def train(
         threads=threads,
         seed=seed,
     )
-    if not Path(source).exists():  # before the progress bar, which would sit above the error
+    # Before the progress bar, which would sit above the error.
+    if not is_remote(source) and not Path(source).exists():
         fail(f"{source}: no such file or folder")
     with _bar() as bar:
         task = bar.add_task("train", total=steps, info="")

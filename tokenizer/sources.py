@@ -9,7 +9,9 @@ an account of what was read and dropped.
   ``shard-*.tar`` in the folder and in its split subfolders. ``stats.json`` of the folder is the
   normaliser. The split is the shards' own, never computed again: ``manifest.json``'s ``splits``
   (``schemas.shard_manifest``) when there is one (an episode with samples that it does not list is
-  an error), else the folders (``val/`` holds the held-out episodes).
+  an error), else the folders (``val/`` holds the held-out episodes). The folder may be a URL
+  (``s3://bucket/shards``, credentials from the ``AWS_*`` variables; ``schemas.storage``): each
+  shard is streamed (tar read in order, never stored on disk), stats and manifest fetched.
 - Episodes: ``schemas.episode_read.read_episode`` then ``schemas.actions.action_chunks`` for every
   frame whose whole chunk (frames t..t+24) has valid poses and widths on every arm; the split is
   ``schemas.split.assign_split`` (the rule ``umi shard`` uses, so the same episodes, fraction and
@@ -26,6 +28,7 @@ import tarfile
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from fnmatch import fnmatch
 from pathlib import Path
 
 import numpy as np
@@ -43,6 +46,7 @@ from schemas.shard_format import (
 from schemas.shard_manifest import MANIFEST_FILE, ManifestError, read_manifest
 from schemas.split import TRAIN, assign_split
 from schemas.stats import STATS_FILE, StatsDocument, StatsError, read_stats
+from schemas.storage import fetch, is_remote, location, scratch_dir
 
 __all__ = [
     "SourceError",
@@ -94,13 +98,21 @@ def find_shards(shards_dir: Path) -> list[Path]:
     return found
 
 
-def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
+def _open_tar(path: Path | str, options: dict | None = None) -> tarfile.TarFile:
+    """A shard as a tar read in order: a local file, or a stream of a URL."""
+    if not is_remote(path):
+        return tarfile.open(path, "r:")
+    loc = location(str(path), options)
+    return tarfile.open(fileobj=loc.fs.open(loc.path, "rb", block_size=1 << 23), mode="r|")
+
+
+def _read_shard(path: Path | str) -> tuple[list[np.ndarray], list[str], Counter]:
     chunks, episodes = [], []
     account: Counter = Counter()
     actions: dict[str, np.ndarray] = {}
     metas: dict[str, str] = {}
     try:
-        with tarfile.open(path, "r:") as tar:
+        with _open_tar(path) as tar:
             for member in tar:
                 if not member.isfile():
                     continue
@@ -143,9 +155,27 @@ def _read_shard(path: Path) -> tuple[list[np.ndarray], list[str], Counter]:
     return chunks, episodes, account
 
 
-def _folder_split(shards_dir: Path, shard: Path) -> str:
+def _folder_split(shards_dir: Path | str, shard: Path | str) -> str:
     """The split a shard's folder holds: the top folder is training, ``val/`` validation."""
-    return TRAIN if shard.parent == shards_dir else shard.parent.name
+    if is_remote(shard):
+        parent = str(shard).rsplit("/", 1)[0]
+        return TRAIN if parent == str(shards_dir) else parent.rsplit("/", 1)[-1]
+    return TRAIN if Path(shard).parent == shards_dir else Path(shard).parent.name
+
+
+def _remote_shards(url: str) -> tuple[list[str], Path]:
+    """A remote shard folder's shard URLs (top level and split folders, sorted) and a local
+    folder holding its stats.json and manifest.json (the small files, fetched)."""
+    loc = location(url)
+    held = loc.listing()
+    top = sorted(n for n in held if "/" not in n and fnmatch(n, SHARD_GLOB))
+    sub = sorted(n for n in held if n.count("/") == 1 and fnmatch(n.split("/")[1], SHARD_GLOB))
+    meta = scratch_dir(url, "tokenizer")
+    for name in (STATS_FILE, MANIFEST_FILE):
+        (meta / name).unlink(missing_ok=True)
+        if name in held:
+            fetch(loc.child(name), meta)
+    return [loc.child(n).url for n in top + sub], meta
 
 
 def _shards_split(shards_dir: Path, found: dict[str, set[str]]) -> tuple[list[str], list[str], str]:
@@ -177,12 +207,17 @@ def _shards_split(shards_dir: Path, found: dict[str, set[str]]) -> tuple[list[st
 
 
 def load_shards(shards_dir: str | Path) -> ChunkSet:
-    """Every action chunk of a shard folder, split as the shards are (module docstring)."""
-    shards_dir = Path(shards_dir)
-    shards = find_shards(shards_dir)
+    """Every action chunk of a shard folder (or URL), split as the shards are (module docstring)."""
+    shards: Sequence[Path | str]
+    if is_remote(shards_dir):
+        shards_dir = str(shards_dir).rstrip("/")
+        shards, meta = _remote_shards(shards_dir)
+    else:
+        shards_dir = meta = Path(shards_dir)
+        shards = find_shards(shards_dir)
     if not shards:
         raise SourceError(f"{shards_dir}: no {SHARD_GLOB} files")
-    stats_path = shards_dir / STATS_FILE
+    stats_path = meta / STATS_FILE
     if not stats_path.is_file():
         raise SourceError(f"{stats_path}: no {STATS_FILE} (needed to normalise the actions)")
     try:
@@ -204,7 +239,7 @@ def load_shards(shards_dir: str | Path) -> ChunkSet:
         raise SourceError(f"{shards_dir}: the shards hold no {ACTION_EXT} members")
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
-    train, val, split_from = _shards_split(shards_dir, found)
+    train, val, split_from = _shards_split(meta, found)
     return ChunkSet(
         chunks=np.stack(chunks).astype(np.float32),
         episode=np.array([index[e] for e in episodes], dtype=np.int64),
@@ -322,6 +357,8 @@ def load_source(
     ``held_out``, else ``val_fraction`` and ``seed``, split episodes (:func:`load_episodes`);
     shards keep their own split.
     """
+    if is_remote(path):
+        return load_shards(str(path))
     path = Path(path)
     if not path.exists():
         raise SourceError(f"{path}: no such file or folder")

@@ -7,8 +7,18 @@ from typing import Annotated
 
 import typer
 
-from schemas.cli import EXIT_FAILED, EXIT_OK, console, fail, out, progress_bar, user_errors
+from schemas.cli import (
+    EXIT_FAILED,
+    EXIT_OK,
+    StorageOptionsOption,
+    console,
+    fail,
+    out,
+    progress_bar,
+    user_errors,
+)
 from schemas.errors import UserError
+from schemas.storage import parse_storage_options
 
 
 @user_errors
@@ -34,9 +44,12 @@ def validate_command(
 @user_errors
 def ingest_command(
     sessions: Annotated[
-        list[Path], typer.Argument(help="Raw session folders, or folders of sessions.")
+        list[str],
+        typer.Argument(help="Raw session folders, or folders of sessions (paths or URLs)."),
     ],
-    out_dir: Annotated[Path, typer.Option("-o", "--out", help="Output folder for episodes.")],
+    out_dir: Annotated[
+        str, typer.Option("-o", "--out", help="Output folder (or URL: s3://...) for episodes.")
+    ],
     jobs: Annotated[int, typer.Option(min=1, help="Sessions processed in parallel.")] = 1,
     image_codec: Annotated[
         str,
@@ -55,21 +68,26 @@ def ingest_command(
             "every output. Without it a raw collector id is written as 'withheld'.",
         ),
     ] = None,
+    storage_options: StorageOptionsOption = None,
 ) -> None:
     """Fuse the wrist-camera frames and VIVE tracker poses of sessions into MCAP episodes.
 
     Writes OUT/<session>_epNNNN.mcap (format v1), OUT/episodes.parquet (one QC row per episode),
     OUT/sessions.parquet (the frame account of each session) and OUT/quarantine/<session>.json for
-    sessions that could not be used. Unchanged sessions are skipped on a re-run. Exits 1 when any
+    sessions that could not be used, and OUT/catalog_parts/<session>.json (each session's rows and
+    input hash, merged into the catalogs at the end). Unchanged sessions are skipped on a re-run.
+    Sessions and OUT may be URLs (s3://bucket/prefix; docs/scale.md): remote sessions are
+    downloaded to a scratch folder ($UMI_SCRATCH) first, episodes uploaded whole. Exits 1 when any
     session was quarantined, 2 when the output cannot be written.
     """
     from umi_ingest.report import print_outcome, print_summary
     from umi_ingest.run import find_sessions, ingest_many
     from umi_ingest.session import IngestOptions
 
+    storage = parse_storage_options(storage_options)
     if image_codec not in ("video", "jpeg"):
         fail(f"--image-codec must be video or jpeg, got {image_codec!r}")
-    sources = find_sessions(sessions)
+    sources = find_sessions(list(sessions), storage)
     options = IngestOptions(
         image_codec=image_codec, offset_ms=offset_ms, pseudonym_secret=pseudonym_secret
     )
@@ -79,11 +97,16 @@ def ingest_command(
             out_dir,
             options,
             jobs=jobs,
-            progress=lambda src, name, done, total: bar(f"{Path(src).name} {name}", done, total),
+            progress=lambda src, name, done, total: bar(f"{_name(src)} {name}", done, total),
             on_done=lambda o: print_outcome(console, o),
+            storage_options=storage,
         )
     print_summary(out_console=out, outcomes=outcomes, out_dir=out_dir)
     raise typer.Exit(EXIT_FAILED if any(o.status == "quarantined" for o in outcomes) else EXIT_OK)
+
+
+def _name(source: str) -> str:
+    return str(source).rstrip("/").rsplit("/", 1)[-1]
 
 
 @user_errors

@@ -26,7 +26,7 @@ def print_outcome(console: Console, o) -> None:
         console.print(f"    ... and {len(o.notes) - 5} more notes", highlight=False)
 
 
-def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
+def print_summary(out_console: Console, outcomes: list, out_dir: str | Path) -> None:
     table = Table(title=f"umi ingest -> {out_dir}")
     for col in ("session", "status", "episodes", "frames in", "written", "dropped", "% used"):
         table.add_column(col, justify="left" if col in ("session", "status") else "right")
@@ -55,5 +55,5 @@ def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     if total_in:
         out_console.print(
             f"{total_out} of {total_in} frames written ({100 * total_out / total_in:.1f} % of raw "
-            f"data used); catalog: {Path(out_dir) / 'episodes.parquet'}"
+            f"data used); catalog: {str(out_dir).rstrip('/')}/episodes.parquet"
         )

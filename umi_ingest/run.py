@@ -1,15 +1,17 @@
-"""``umi ingest``: many sessions, in parallel, into one output folder with its catalogs.
+"""``umi ingest``: many sessions, in parallel, into one output folder (or URL) with its catalogs.
 
-Per session: skip it when its inputs (by content hash, with the options) were ingested already and
-every episode file is whole; else ingest it and replace its catalog rows and stale episode files;
-or, when it cannot be ingested, write a quarantine record (``quarantine/<session>.json``) with the
-reason. The catalogs are written by this process only, after each session, atomically.
+Per session, in the process that ingests it: skip it when its inputs (by content hash, with the
+options) were ingested already and every episode file is whole; else ingest it, remove its stale
+episode files and commit its catalog part; or, when it cannot be ingested, write a quarantine
+record (``quarantine/<session>.json``) with the reason. The driver merges the parts into the
+catalogs once, at the end (also when the run stops early), so no two processes write one file
+(``umi_ingest.store``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import traceback
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -19,12 +21,12 @@ from pathlib import Path
 from typing import Literal
 
 from schemas import catalog
-from schemas.atomic import write_text_atomic
-from schemas.mcap_format import read_episode_info
+from schemas.storage import StorageError, is_remote
 from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.privacy import scrub_collector
 from umi_ingest.session import IngestOptions, ingest_session
+from umi_ingest.store import IngestStore, local_session, session_children
 
 Status = Literal["ingested", "skipped", "quarantined"]
 STATUSES: tuple[Status, ...] = ("ingested", "skipped", "quarantined")
@@ -83,16 +85,21 @@ class SessionOutcome:
         )
 
 
-def find_sessions(paths: list[Path]) -> list[Path]:
-    """Session folders among ``paths``: each is one, or a folder whose children are."""
-    found = []
+def find_sessions(paths: list[str | Path], storage_options: dict | None = None) -> list[str | Path]:
+    """Session folders among ``paths``: each is one, or a folder whose children are. A URL
+    (``s3://bucket/raw``) is listed in its store."""
+    found: list[str | Path] = []
     for p in paths:
+        if is_remote(p):
+            urls = session_children(str(p), storage_options or {})
+            found += urls or [str(p).rstrip("/")]
+            continue
         p = Path(p)
         if (p / "session.json").is_file() or not p.is_dir():
             found.append(p)
         else:
-            children = sorted(c for c in p.iterdir() if (c / "session.json").is_file())
-            found += children or [p]
+            folders = sorted(c for c in p.iterdir() if (c / "session.json").is_file())
+            found += folders or [p]
     return found
 
 
@@ -105,143 +112,146 @@ def _session_id(source: Path) -> str:
         return source.name
 
 
-def _whole(path: Path) -> bool:
-    try:
-        read_episode_info(path)
-        return True
-    except Exception:  # noqa: BLE001 - any unreadable file is simply not done
-        return False
-
-
-def _previous(out_dir: Path, session_id: str) -> dict | None:
-    rows = catalog.read_rows(out_dir / catalog.SESSIONS_FILE)
-    return next((r for r in rows if r["session_id"] == session_id), None)
-
-
 def ingest_one(
-    source: Path, out_dir: Path, options: IngestOptions, progress=None
+    source: str | Path,
+    out_dir: str | Path,
+    options: IngestOptions,
+    progress=None,
+    storage_options: dict | None = None,
 ) -> SessionOutcome:
-    """One session, never raising for the session's own faults (they become a quarantine)."""
-    sid = _session_id(source)
+    """One session, read, ingested and committed to ``out_dir`` (a folder or a URL) by the
+    calling process; never raising for the session's own faults (they become a quarantine)."""
+    store = IngestStore(str(out_dir), storage_options or {})
+    sid = str(source).rstrip("/").rsplit("/", 1)[-1]
+    before = None
     try:
-        inputs = scrub_collector(read_inputs(source), options.pseudonym_secret)
+        root = local_session(str(source), store.options)
+        sid = _session_id(root)
+        inputs = scrub_collector(read_inputs(root), options.pseudonym_secret)
         sid = inputs.session_id
         digest = input_hash(inputs, options.key() + software_version())
-        before = _previous(out_dir, sid)
-        if (
-            before
-            and before["status"] == "ingested"
-            and before["input_hash"] == digest
-            and all(_whole(out_dir / f"{e}.mcap") for e in before["episodes"])
-        ):
+        before = store.previous(sid)
+        if store.is_done(before, digest):
+            assert before is not None
             return SessionOutcome(
                 str(source),
                 sid,
                 "skipped",
                 "unchanged since the last ingest",
-                episodes=list(before["episodes"]),
-                frames_in=before["frames_in"],
-                frames_written=before["frames_written"],
-                drops=json.loads(before["drops_json"]),
+                episodes=list(before.session["episodes"]),
+                frames_in=before.session["frames_in"],
+                frames_written=before.session["frames_written"],
+                drops=json.loads(before.session["drops_json"]),
                 input_hash=digest,
             )
-        result = ingest_session(inputs, out_dir, options, digest, progress)
+        with store.episode_folder() as work:
+            result = ingest_session(inputs, work, options, digest, progress)
+            outcome = SessionOutcome(
+                str(source),
+                sid,
+                "ingested",
+                episodes=[r.episode_id for r in result.episodes],
+                frames_in=result.frames_in,
+                frames_written=result.frames_written,
+                drops=dict(result.drops),
+                notes=list(result.notes),
+                rows=result.episodes,
+                input_hash=digest,
+                clock=dict(result.clock),
+            )
+            return _commit(store, outcome, work, before)
     except IngestError as exc:
         notes = [str(p) for p in exc.problems]
-        return SessionOutcome(
+        outcome = SessionOutcome(
             str(source), sid, "quarantined", str(exc).splitlines()[0], notes=notes
         )
-    except OutputError:
+    except (OutputError, StorageError):
         raise
     except Exception as exc:  # noqa: BLE001 - a bug must not hide a session: quarantine it
-        return SessionOutcome(
+        outcome = SessionOutcome(
             str(source),
             sid,
             "quarantined",
             f"unexpected {type(exc).__name__}: {exc}",
             notes=traceback.format_exc().splitlines(),
         )
-    return SessionOutcome(
-        str(source),
-        sid,
-        "ingested",
-        episodes=[r.episode_id for r in result.episodes],
-        frames_in=result.frames_in,
-        frames_written=result.frames_written,
-        drops=dict(result.drops),
-        notes=list(result.notes),
-        rows=result.episodes,
-        input_hash=digest,
-        clock=dict(result.clock),
-    )
+    if before is None:
+        before = store.previous(sid)
+    return _commit(store, outcome, None, before)
 
 
-def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
-    """Catalog rows, stale files and quarantine records for one finished session; the outcome
-    as recorded (a quarantined session keeps the episodes of its last good ingest)."""
-    if outcome.status == "skipped":
-        return outcome
-    quarantine = out_dir / "quarantine" / f"{outcome.session_id}.json"
-    before = _previous(out_dir, outcome.session_id)
-    old_episodes = set(before["episodes"]) if before else set()
+def _commit(store: IngestStore, outcome: SessionOutcome, work, before) -> SessionOutcome:
+    """Commit one finished session (its worker's last step); the outcome as recorded (a
+    quarantined session keeps the episodes, and their rows, of its last good ingest)."""
+    quarantine = None
     if outcome.status == "quarantined":
-        quarantine.parent.mkdir(exist_ok=True)
-        write_text_atomic(quarantine, json.dumps(outcome.quarantine_json(), indent=2))
-    elif quarantine.exists():
-        quarantine.unlink()
-    if outcome.status == "quarantined":
-        # Whole episodes of an earlier good ingest stay: they were made from data that was fine.
-        outcome = replace(outcome, episodes=sorted(old_episodes))
-    for stale in old_episodes - set(outcome.episodes):
-        (out_dir / f"{stale}.mcap").unlink(missing_ok=True)
-    version = software_version()
-    catalog.upsert(
-        out_dir / catalog.EPISODES_FILE,
-        catalog.EPISODE_COLUMNS,
-        "episode_id",
-        outcome.rows,
-        replace=old_episodes if outcome.status == "ingested" else set(),
-    )
-    catalog.upsert(
-        out_dir / catalog.SESSIONS_FILE,
-        catalog.SESSION_COLUMNS,
-        "session_id",
-        [outcome.session_row(version)],
-        replace=set(),
-    )
+        quarantine = outcome.quarantine_json()
+        kept = before.episodes if before else ()
+        outcome = replace(outcome, episodes=sorted(e.episode_id for e in kept), rows=kept)
+    try:
+        store.commit(
+            outcome.session_row(software_version()), outcome.rows, work, before, quarantine
+        )
+    except StorageError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{store.url}: cannot write the session's output: {exc}") from exc
     return outcome
 
 
-def _worker(source: str, out_dir: str, options: IngestOptions, queue) -> SessionOutcome:
+def merge_catalogs(out_dir: str | Path, storage_options: dict | None = None) -> None:
+    """``episodes.parquet`` and ``sessions.parquet`` from the sessions' parts (the driver, once)."""
+    try:
+        IngestStore(str(out_dir), storage_options or {}).merge()
+    except StorageError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
+
+
+def _worker(
+    source: str, out_dir: str, options: IngestOptions, queue, storage_options: dict | None = None
+) -> SessionOutcome:
     def progress(name: str, done: int, total: int) -> None:
         queue.put((source, name, done, total))
 
-    return ingest_one(Path(source), Path(out_dir), options, progress)
+    return ingest_one(source, out_dir, options, progress, storage_options)
 
 
 def ingest_many(
-    sources: list[Path],
-    out_dir: Path,
+    sources: list[str | Path],
+    out_dir: str | Path,
     options: IngestOptions,
     jobs: int = 1,
     progress: Callable[[str, str, int, int], None] | None = None,
     on_done: Callable[[SessionOutcome], None] | None = None,
+    storage_options: dict | None = None,
 ) -> list[SessionOutcome]:
-    out_dir = Path(out_dir)
+    """Ingest ``sources`` (folders or URLs) into ``out_dir`` (a folder or a URL); each session is
+    committed by the process that ingests it, the catalogs merged here at the end."""
+    out_dir = out_dir if is_remote(out_dir) else Path(out_dir)
+    storage_options = storage_options or {}
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        probe = out_dir / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
+        IngestStore(str(out_dir), storage_options).check_writable()
+    except StorageError as exc:
+        raise OutputError(f"{out_dir}: cannot reach the output: {exc}") from exc
     except OSError as exc:
         raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
-    outcomes = []
+    outcomes: list[SessionOutcome] = []
+    try:
+        _ingest_all(sources, out_dir, options, jobs, progress, on_done, storage_options, outcomes)
+    except BaseException:
+        # Whatever stopped the run, the sessions committed so far reach the catalogs if they can.
+        with contextlib.suppress(Exception):
+            merge_catalogs(out_dir, storage_options)
+        raise
+    merge_catalogs(out_dir, storage_options)
+    return outcomes
+
+
+def _ingest_all(sources, out_dir, options, jobs, progress, on_done, storage_options, outcomes):
 
     def finish(outcome: SessionOutcome) -> None:
-        try:
-            outcome = record(out_dir, outcome)
-        except OSError as exc:
-            raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
         outcomes.append(outcome)
         if on_done:
             on_done(outcome)
@@ -249,14 +259,17 @@ def ingest_many(
     if jobs <= 1 or len(sources) <= 1:
         for s in sources:
             cb = (lambda n, d, t, s=s: progress(str(s), n, d, t)) if progress else None
-            finish(ingest_one(Path(s), out_dir, options, cb))
+            finish(ingest_one(s, out_dir, options, cb, storage_options))
         return outcomes
     # Spawned, not forked: forking a process that already runs decoder and BLAS threads can leave
     # a child holding a lock no thread will release (seen as crashes under load).
     context = get_context("spawn")
     with context.Manager() as manager, ProcessPoolExecutor(jobs, mp_context=context) as pool:
         queue = manager.Queue()
-        futures = [pool.submit(_worker, str(s), str(out_dir), options, queue) for s in sources]
+        futures = [
+            pool.submit(_worker, str(s), str(out_dir), options, queue, storage_options)
+            for s in sources
+        ]
         pending = set(futures)
         while pending:
             while not queue.empty():
