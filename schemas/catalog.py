@@ -111,13 +111,22 @@ def read_rows(path: Path) -> list[dict[str, Any]]:
     checked and old QC flag names mapped to today's."""
     if not path.exists():
         return []
-    found = read_version(path)
-    if found is not None:
+    return _checked_rows(pq.read_table(path), path)
+
+
+def read_rows_bytes(data: bytes, where: str) -> list[dict[str, Any]]:
+    """:func:`read_rows` of a table held in memory (a copy fetched from a store)."""
+    return _checked_rows(pq.read_table(pa.BufferReader(data)), where)
+
+
+def _checked_rows(table: pa.Table, where: str | PathLike[str]) -> list[dict[str, Any]]:
+    raw = (table.schema.metadata or {}).get(SCHEMA_VERSION_KEY)
+    if raw is not None:
         try:
-            check_version(found, CATALOG, path, "catalog table")
+            check_version(raw.decode(), CATALOG, where, "catalog table")
         except ValueError as exc:
             raise CatalogFormatError(str(exc)) from None
-    rows: list[dict[str, Any]] = pq.read_table(path).to_pylist()
+    rows: list[dict[str, Any]] = table.to_pylist()
     for r in rows:
         if "qc_flags" in r:
             r["qc_flags"] = canonical_flags(r["qc_flags"])
@@ -141,23 +150,6 @@ def table_bytes(table: pa.Table) -> bytes:
     buf = io.BytesIO()
     pq.write_table(_versioned(table), buf)
     return buf.getvalue()
-
-
-def read_rows_bytes(data: bytes, where: str) -> list[dict[str, Any]]:
-    """:func:`read_rows` of a table held in memory (a copy fetched from a store)."""
-    table = pq.read_table(pa.BufferReader(data))
-    meta = table.schema.metadata or {}
-    found = meta.get(SCHEMA_VERSION_KEY)
-    if found is not None:
-        try:
-            check_version(found.decode(), CATALOG, where, "catalog table")
-        except ValueError as exc:
-            raise CatalogFormatError(str(exc)) from None
-    rows: list[dict[str, Any]] = table.to_pylist()
-    for r in rows:
-        if "qc_flags" in r:
-            r["qc_flags"] = canonical_flags(r["qc_flags"])
-    return rows
 
 
 def merged_rows(

@@ -195,10 +195,13 @@ def location(url: str | PathLike[str], options: Mapping[str, Any] | None = None)
 
 def scratch_dir(url: str, purpose: str) -> Path:
     """A local folder kept for ``url`` across runs (``$UMI_SCRATCH``, else the system temp folder),
-    so that an interrupted run resumes from its local work on the same machine."""
+    so that an interrupted run resumes from its local work on the same machine. Its path mirrors
+    the URL (``PURPOSE/s3/BUCKET/KEY...``), so relative paths between two copies (a labels
+    sidecar naming its episode) are the relative paths between the remote objects."""
     root = Path(os.environ.get("UMI_SCRATCH") or Path(tempfile.gettempdir()) / "umi-scratch")
-    key = hashlib.sha256(url.rstrip("/").encode()).hexdigest()[:16]
-    folder = root / purpose / key
+    parsed = urlparse(url.rstrip("/"))
+    parts = [parsed.scheme, parsed.netloc, *parsed.path.split("/")]
+    folder = root.joinpath(purpose, *(p for p in parts if p not in ("", ".", "..")))
     folder.mkdir(parents=True, exist_ok=True)
     return folder
 

@@ -12,6 +12,7 @@ import shutil
 import socket
 import threading
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -215,7 +216,7 @@ def test_shard_from_and_to_s3_is_the_folder_and_a_rerun_sends_no_put(
     folder, _ = written_shards
     upload(episodes, f"{s3.root}/episodes")
     upload(labels, f"{s3.root}/labels")
-    options = shard_options(labels, labels_dir=f"{s3.root}/labels")
+    options = replace(shard_options(labels), labels_dir=f"{s3.root}/labels")
     account = run_shard([f"{s3.root}/episodes"], f"{s3.root}/shards", options)
     assert account.ok and not account.up_to_date
     _same_set(objects(f"{s3.root}/shards"), files(folder))
@@ -265,12 +266,14 @@ def test_annotate_labels_to_s3_are_the_folder_labels_and_a_rerun_sends_no_put(
     local = {k: v for k, v in files(mcaps).items() if k.endswith(".labels.json")}
     remote = {k: v for k, v in objects(f"{s3.root}/eps").items() if k.endswith(".labels.json")}
     assert local and remote == local
-    puts = s3.requests["PUT"]
+    labels = tmp_path / "labels"
+    r = runner.invoke(app, ["annotate", "tasks", str(mcaps), "--labels-dir", str(labels)])
+    assert r.exit_code == 0, r.output
     r = runner.invoke(
         app, ["annotate", "tasks", f"{s3.root}/eps", "--labels-dir", f"{s3.root}/labels"]
     )
     assert r.exit_code == 0, r.output
-    assert objects(f"{s3.root}/labels") == local
+    assert objects(f"{s3.root}/labels") == files(labels) != {}
     puts = s3.requests["PUT"]
     r = runner.invoke(
         app, ["annotate", "tasks", f"{s3.root}/eps", "--labels-dir", f"{s3.root}/labels"]

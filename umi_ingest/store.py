@@ -58,7 +58,7 @@ def local_session(source: str, options: Mapping[str, Any]) -> Path:
     if path is not None:
         return path
     loc = location(source, options)
-    dest = scratch_dir(source, "sessions") / loc.path.rsplit("/", 1)[-1]
+    dest = scratch_dir(source, "sessions")
     fetch(loc, dest, ("*", "*/*"))  # the whole tree: trackers/, logs in subfolders
     return dest
 
