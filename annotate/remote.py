@@ -12,7 +12,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from schemas.storage import is_remote, local_inputs, location, push, push_back
+from schemas.storage import is_remote, local_folder, local_inputs, location, push, push_back
 
 SIDECARS = "*.labels.json"
 T = TypeVar("T")
@@ -29,7 +29,7 @@ def with_storage(
     labels_local = None
     if labels_dir is not None:
         labels_local = (
-            local_inputs([labels_dir], options, [SIDECARS])[0]
+            local_folder(labels_dir, options, [SIDECARS])
             if is_remote(labels_dir)
             else Path(labels_dir)
         )

@@ -46,6 +46,7 @@ __all__ = [
     "location",
     "scratch_dir",
     "fetch",
+    "local_folder",
     "local_inputs",
     "push",
     "push_back",
@@ -214,6 +215,11 @@ def fetch(src: Location, dest: Path, patterns: Iterable[str] = ("*",)) -> list[P
         local = dest / src.path.rsplit("/", 1)[-1]
         _download(src, local)
         return [local]
+    return fetch_dir(src, dest, patterns)
+
+
+def fetch_dir(src: Location, dest: Path, patterns: Iterable[str] = ("*",)) -> list[Path]:
+    """:func:`fetch` of a folder (none of it when nothing is stored under ``src``)."""
     got = []
     wanted = tuple(patterns)
     for rel, remote in sorted(src.listing().items()):
@@ -252,6 +258,17 @@ def _download(src: Location, local: Path) -> None:
 EPISODE_FILES = ("*.mcap", "*.labels.json", "*.parquet")
 
 
+def local_folder(
+    url: str, options: Mapping[str, Any] | None, patterns: Iterable[str] = ("*",)
+) -> Path:
+    """A remote folder's local copy (its top-level files matching ``patterns``) in the scratch
+    folder kept for its URL; an empty one when nothing is stored there yet (an output folder)."""
+    loc = location(url, options)
+    dest = scratch_dir(loc.url, "inputs")
+    fetch_dir(loc, dest, patterns)
+    return dest
+
+
 def local_inputs(
     sources: Iterable[str | PathLike[str]],
     options: Mapping[str, Any] | None = None,
@@ -269,16 +286,16 @@ def local_inputs(
             continue
         loc = location(src, options)
         if _is_dir(loc):
-            dest = scratch_dir(loc.url, "inputs")
-            fetch(loc, dest, wanted)
-            out.append(dest)
+            out.append(local_folder(loc.url, options, wanted))
             continue
         parent_url, name = loc.url.rsplit("/", 1)
         parent = location(parent_url, options)
         stem = name.rsplit(".", 1)[0]
         dest = scratch_dir(parent.url, "inputs")
         # Its sidecar, and the catalogs its rows and QC flags come from.
-        fetch(parent, dest, [name, f"{stem}.labels.json", *(p for p in wanted if p == "*.parquet")])
+        fetch_dir(
+            parent, dest, [name, f"{stem}.labels.json", *(p for p in wanted if p == "*.parquet")]
+        )
         out.append(dest / name)
     return out
 

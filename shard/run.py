@@ -64,7 +64,16 @@ from schemas.shard_manifest import (
 from schemas.shard_tar import iter_samples
 from schemas.split import SPLITS, EpisodeSplit, assign_split
 from schemas.stats import STATS_FILE
-from schemas.storage import Location, fetch, is_remote, local_inputs, location, push, scratch_dir
+from schemas.storage import (
+    Location,
+    fetch,
+    is_remote,
+    local_folder,
+    local_inputs,
+    location,
+    push,
+    scratch_dir,
+)
 from schemas.versioning import SHARD, software_version
 from shard.episode import (
     EpisodeJob,
@@ -347,10 +356,8 @@ def run_shard(
     progress = progress or (lambda *_: None)
     conditions = parse_where(options.where)
     if options.labels_dir is not None and is_remote(options.labels_dir):
-        labels_local = local_inputs(
-            [options.labels_dir], options.storage_options, ["*.labels.json"]
-        )[0]
-        options = replace(options, labels_dir=labels_local)
+        labels = local_folder(str(options.labels_dir), options.storage_options, ["*.labels.json"])
+        options = replace(options, labels_dir=labels)
     inputs = find_episodes(local_inputs(sources, options.storage_options))
     if not inputs:
         raise InputError("no episodes given")

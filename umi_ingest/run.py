@@ -233,8 +233,8 @@ def ingest_many(
     storage_options = storage_options or {}
     try:
         IngestStore(str(out_dir), storage_options).check_writable()
-    except StorageError as exc:
-        raise OutputError(f"{out_dir}: cannot reach the output: {exc}") from exc
+    except StorageError as exc:  # it names the URL and why
+        raise OutputError(str(exc)) from exc
     except OSError as exc:
         raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
     outcomes: list[SessionOutcome] = []
