@@ -219,18 +219,27 @@ def fetch(src: Location, dest: Path, patterns: Iterable[str] = ("*",)) -> list[P
 
 
 def fetch_dir(src: Location, dest: Path, patterns: Iterable[str] = ("*",)) -> list[Path]:
-    """:func:`fetch` of a folder (none of it when nothing is stored under ``src``)."""
-    got = []
+    """:func:`fetch` of a folder into ``dest``, its mirror: a file already there with the stored
+    bytes (size and MD5 ETag) is kept, and one matching ``patterns`` that the store no longer
+    holds is removed, so the copy is the folder as stored now (empty when nothing is)."""
     wanted = tuple(patterns)
-    for rel, remote in sorted(src.listing().items()):
-        if "/" in rel and not any("/" in p for p in wanted):
-            continue  # top level only, unless a pattern names a subfolder
-        if not any(fnmatch.fnmatch(rel, p) for p in wanted):
-            continue
+    deep = any("/" in p for p in wanted)  # top level only, unless a pattern names a subfolder
+
+    def matches(rel: str) -> bool:
+        return (deep or "/" not in rel) and any(fnmatch.fnmatch(rel, p) for p in wanted)
+
+    held = {rel: r for rel, r in src.listing().items() if matches(rel)}
+    got = []
+    for rel, remote in sorted(held.items()):
         local = dest / rel
-        if not (local.is_file() and local.stat().st_size == remote.size):
+        if not (local.is_file() and _same(local, remote)):
             _download(src.child(rel), local)
         got.append(local)
+    if dest.is_dir():
+        for p in dest.rglob("*") if deep else dest.iterdir():
+            rel = str(p.relative_to(dest)).replace(os.sep, "/")
+            if p.is_file() and matches(rel) and rel not in held:
+                p.unlink()
     return got
 
 
@@ -318,7 +327,9 @@ def _md5(path: Path) -> str:
 
 
 def _same(local: Path, remote: Remote | None) -> bool:
-    """Whether the store already holds ``local``'s bytes (size, then the single-PUT MD5 ETag)."""
+    """Whether the store holds ``local``'s bytes: same size and MD5 (a single PUT's ETag). An
+    object without an MD5 ETag (multipart, or a store that gives none) is never taken as the
+    same: it is transferred again."""
     if remote is None or remote.size != local.stat().st_size:
         return False
     return bool(remote.etag) and "-" not in remote.etag and remote.etag == _md5(local)
