@@ -356,8 +356,8 @@ def run_shard(
     progress = progress or (lambda *_: None)
     conditions = parse_where(options.where)
     if options.labels_dir is not None and is_remote(options.labels_dir):
-        labels = local_folder(str(options.labels_dir), options.storage_options, ["*.labels.json"])
-        options = replace(options, labels_dir=labels)
+        copy = local_folder(str(options.labels_dir), options.storage_options, ["*.labels.json"])
+        options = replace(options, labels_dir=copy)
     inputs = find_episodes(local_inputs(sources, options.storage_options))
     if not inputs:
         raise InputError("no episodes given")
