@@ -26,7 +26,7 @@ from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.privacy import scrub_collector
 from umi_ingest.session import IngestOptions, ingest_session
-from umi_ingest.store import IngestStore, local_session, session_children
+from umi_ingest.store import IngestStore, drop_session_copy, local_session, session_children
 
 Status = Literal["ingested", "skipped", "quarantined"]
 STATUSES: tuple[Status, ...] = ("ingested", "skipped", "quarantined")
@@ -120,7 +120,18 @@ def ingest_one(
     storage_options: dict | None = None,
 ) -> SessionOutcome:
     """One session, read, ingested and committed to ``out_dir`` (a folder or a URL) by the
-    calling process; never raising for the session's own faults (they become a quarantine)."""
+    calling process; never raising for the session's own faults (they become a quarantine). The
+    local copy of a remote session is removed afterwards: a node's scratch disk holds only the
+    sessions it is working on (a re-run downloads a session again to hash it; it uploads nothing
+    when nothing changed)."""
+    try:
+        return _ingest_one(source, out_dir, options, progress, storage_options)
+    finally:
+        if is_remote(source):
+            drop_session_copy(str(source))
+
+
+def _ingest_one(source, out_dir, options, progress, storage_options) -> SessionOutcome:
     store = IngestStore(str(out_dir), storage_options or {})
     sid = str(source).rstrip("/").rsplit("/", 1)[-1]
     before = None

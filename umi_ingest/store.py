@@ -9,7 +9,8 @@ at the end (:meth:`IngestStore.merge`), so two processes never rewrite one table
 A local folder is written in place (``schemas.atomic``), as before; for a remote one the episodes
 are written into a local scratch folder and each is uploaded in one request, then the part, so a
 store that fails mid-session leaves whole objects of a session whose part is missing or old: the
-re-run redoes it. Remote raw sessions are downloaded into a scratch folder before they are read.
+re-run redoes it. Remote raw sessions are downloaded into a scratch folder before they are read
+(and removed after).
 """
 
 from __future__ import annotations
@@ -57,10 +58,14 @@ def local_session(source: str, options: Mapping[str, Any]) -> Path:
     path = local_path(source)
     if path is not None:
         return path
-    loc = location(source, options)
     dest = scratch_dir(source, "sessions")
-    fetch(loc, dest, ("*", "*/*"))  # the whole tree: trackers/, logs in subfolders
+    fetch(location(source, options), dest, ("*", "*/*"))  # the whole tree: trackers/ too
     return dest
+
+
+def drop_session_copy(source: str) -> None:
+    """Remove the local copy :func:`local_session` made of a remote session."""
+    shutil.rmtree(scratch_dir(source, "sessions"), ignore_errors=True)
 
 
 def session_children(url: str, options: Mapping[str, Any]) -> list[str] | None:
