@@ -62,10 +62,11 @@ def _is_url(path: StrPath) -> bool:
 
 
 def writable_dir(path: StrPath, what: str = "output folder") -> Path:
-    """``path`` as a folder this process can write into (created with its parents if missing)."""
-    path = Path(path)
+    """``path`` as a folder this process can write into (created with its parents if missing).
+    A URL (``s3://...``) is left to the storage layer, which commits objects whole."""
     if _is_url(path):
-        return path
+        return Path(path)
+    path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputPathError(f"{path}: cannot write the {what}: it is a file, not a folder")
     try:
@@ -82,9 +83,9 @@ def writable_dir(path: StrPath, what: str = "output folder") -> Path:
 
 def writable_file(path: StrPath, what: str = "output file") -> Path:
     """``path`` as a file this process can create or replace (its folder created if missing)."""
-    path = Path(path)
     if _is_url(path):
-        return path
+        return Path(path)
+    path = Path(path)
     if path.is_dir():
         raise OutputPathError(f"{path}: cannot write the {what}: it is a folder; give a file name")
     if path.exists() and not os.access(path, os.W_OK):

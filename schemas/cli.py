@@ -8,7 +8,9 @@
 - ``fail(message)``: print ``error: message`` on stderr and exit 2.
 - ``@user_errors`` on a command: a :class:`schemas.errors.UserError` (or an ``OSError``: a path that
   cannot be read or written) becomes ``fail(str(exc))``; any other exception becomes exit 70.
-- ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read.
+- ``LabelsDirOption``: ``--labels-dir DIR``, the one spelling of where labels sidecars are read
+  (``LabelsUrlOption``: the same, where the folder may be a URL, ``schemas.storage``).
+- ``StorageOptionsOption``: ``--storage-options JSON``, fsspec options for URL inputs and outputs.
 - ``ExecutorOption``, ``RayAddressOption``: ``--executor local|ray`` and ``--ray-address ADDR`` of
   the batch commands (``schemas.executor``), spelt alike wherever work is spread over workers.
 - ``progress_bar``: one rich progress bar per named task, driven by ``(name, done, total)``
@@ -53,6 +55,8 @@ __all__ = [
     "LabelsDirOption",
     "ExecutorOption",
     "RayAddressOption",
+    "LabelsUrlOption",
+    "StorageOptionsOption",
 ]
 
 # Options every stage that reads labels spells alike (README, "One grammar across the stages").
@@ -81,6 +85,26 @@ RayAddressOption = Annotated[
         show_default=False,
         help="With --executor ray: the cluster to join (auto: the one this machine is part of; "
         "or HOST:PORT). Default: start a Ray on this machine with --jobs CPUs.",
+    ),
+]
+
+LabelsUrlOption = Annotated[
+    str | None,
+    typer.Option(
+        "--labels-dir",
+        metavar="DIR|URL",
+        help="Folder (or URL: s3://...) of DIR/{episode_id}.labels.json (default: beside each "
+        "episode).",
+    ),
+]
+
+StorageOptionsOption = Annotated[
+    str | None,
+    typer.Option(
+        "--storage-options",
+        metavar="JSON",
+        help='fsspec options for URL inputs and outputs, e.g. \'{"endpoint_url": '
+        '"http://127.0.0.1:9000"}\' (default: the AWS_* environment variables).',
     ),
 ]
 

@@ -28,8 +28,9 @@ from schemas.cli import (
     EXIT_FAILED,
     EXIT_OK,
     ExecutorOption,
-    LabelsDirOption,
+    LabelsUrlOption,
     RayAddressOption,
+    StorageOptionsOption,
     console,
     fail,
     out,
@@ -37,6 +38,7 @@ from schemas.cli import (
     user_errors,
 )
 from schemas.shard_manifest import MANIFEST_FILE, read_manifest
+from schemas.storage import parse_storage_options
 from schemas.verify import shard_mismatches
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
@@ -132,16 +134,21 @@ def make_shard_command(
     @user_errors
     def shard_command(
         episodes: Annotated[
-            list[Path],
+            list[str],
             typer.Argument(
-                help="Episode .mcap files, folders of them, or episodes.parquet catalogs."
+                help="Episode .mcap files, folders of them, or episodes.parquet catalogs "
+                "(paths or URLs: s3://...)."
             ),
         ],
         out_dir: Annotated[
-            Path,
-            typer.Option("-o", "--out", help="Shards folder (train shards; val/ for validation)."),
+            str,
+            typer.Option(
+                "-o",
+                "--out",
+                help="Shards folder or URL (train shards; val/ for validation).",
+            ),
         ],
-        labels_dir: LabelsDirOption = None,
+        labels_dir: LabelsUrlOption = None,
         labels_old: Annotated[
             Path | None, typer.Option("--labels", hidden=True, help="Old name of --labels-dir.")
         ] = None,
@@ -187,10 +194,11 @@ def make_shard_command(
                 help="Blur faces in the camera images (offline detector) before resizing."
             ),
         ] = False,
+        storage_options: StorageOptionsOption = None,
     ) -> None:
         if labels_old is not None:
             console.print("[yellow]note[/]: --labels is now --labels-dir", highlight=False)
-            labels_dir = labels_dir or labels_old
+            labels_dir = labels_dir or str(labels_old)
         transform = None
         if blur_faces:
             if face_blurrer is None:
@@ -211,6 +219,7 @@ def make_shard_command(
             executor=executor,
             ray_address=ray_address,
             include_flagged=include_flagged,
+            storage_options=parse_storage_options(storage_options),
         )
         after = None
         if tokenizer is not None:

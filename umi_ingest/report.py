@@ -29,7 +29,7 @@ def print_outcome(console: Console, o) -> None:
         )
 
 
-def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
+def print_summary(out_console: Console, outcomes: list, out_dir: str | Path) -> None:
     table = Table(title=f"umi ingest -> {out_dir}")
     # Camera frames (every camera's own), where ``umi shard`` counts episode frames (time steps).
     cols = ("session", "status", "episodes", "camera frames in", "written", "dropped", "% used")
@@ -59,6 +59,6 @@ def print_summary(out_console: Console, outcomes: list, out_dir: Path) -> None:
     total_out = sum(o.frames_written for o in outcomes)
     if total_in:
         out_console.print(
-            f"{total_out} of {total_in} camera frames written ({100 * total_out / total_in:.1f} % of raw "
-            f"data used); catalog: {Path(out_dir) / 'episodes.parquet'}"
+            f"{total_out} of {total_in} camera frames written ({100 * total_out / total_in:.1f} % of "
+            f"raw data used); catalog: {str(out_dir).rstrip('/')}/episodes.parquet"
         )

@@ -1,14 +1,19 @@
-"""``umi ingest``: many sessions, in parallel, into one output folder with its catalogs.
+"""``umi ingest``: many sessions, in parallel, into one output folder (or URL) with its catalogs.
 
-Per session: skip it when its inputs (by content hash, with the options) were ingested already and
-every episode file is whole; else ingest it and replace its catalog rows and stale episode files;
-or, when it cannot be ingested, write a quarantine record (``quarantine/<session>.json``) with the
-reason. Each session is a task of an executor (``schemas.executor``: a local process pool, or
-Ray); the catalogs are written by this process only, after each session, atomically.
+Per session, in the process that ingests it (a task of an executor, ``schemas.executor``: a local
+process pool, or Ray): skip it when its inputs (by content hash, with the options) were ingested
+already and every episode file is whole; else ingest it, remove its stale episode files and commit
+its catalog part; or, when it cannot be ingested, write a quarantine record
+(``quarantine/<session>.json``) with the reason. A session id belongs to one source folder: a second
+folder with the same id (in this run, or against what the output already holds) is a clash,
+recorded as ``quarantine/<session>.clash-<tag>.json`` and never written over the first. The driver
+merges the parts into the catalogs once, at the end (also when the run stops early), so no two
+processes write one file (``umi_ingest.store``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import traceback
@@ -18,13 +23,14 @@ from pathlib import Path
 from typing import Literal
 
 from schemas import catalog
-from schemas.atomic import OutputPathError, writable_dir, write_text_atomic
+from schemas.atomic import OutputPathError, writable_dir
 from schemas.executor import Executor, ExecutorOptions, Report, TaskFailed
-from schemas.mcap_format import read_episode_info
+from schemas.storage import StorageError, is_remote
 from schemas.versioning import software_version
 from umi_ingest.inputs import IngestError, OutputError, input_hash, read_inputs
 from umi_ingest.privacy import scrub_collector
 from umi_ingest.session import IngestOptions, ingest_session
+from umi_ingest.store import IngestStore, drop_session_copy, local_session, session_children
 
 Status = Literal["ingested", "skipped", "quarantined"]
 STATUSES: tuple[Status, ...] = ("ingested", "skipped", "quarantined")
@@ -87,16 +93,21 @@ class SessionOutcome:
         )
 
 
-def find_sessions(paths: list[Path]) -> list[Path]:
-    """Session folders among ``paths``: each is one, or a folder whose children are."""
-    found = []
+def find_sessions(paths: list[str | Path], storage_options: dict | None = None) -> list[str | Path]:
+    """Session folders among ``paths``: each is one, or a folder whose children are. A URL
+    (``s3://bucket/raw``) is listed in its store."""
+    found: list[str | Path] = []
     for p in paths:
+        if is_remote(p):
+            urls = session_children(str(p), storage_options or {})
+            found += urls or [str(p).rstrip("/")]
+            continue
         p = Path(p)
         if (p / "session.json").is_file() or not p.is_dir():
             found.append(p)
         else:
-            children = sorted(c for c in p.iterdir() if (c / "session.json").is_file())
-            found += children or [p]
+            folders = sorted(c for c in p.iterdir() if (c / "session.json").is_file())
+            found += folders or [p]
     return found
 
 
@@ -109,17 +120,26 @@ def _session_id(source: Path) -> str:
         return source.name
 
 
-def _same_source(a: str, b: Path) -> bool:
-    """Whether catalog source ``a`` (as it was given) names folder ``b``."""
-    if a == str(b):
-        return True
+def _source_key(source: str | Path) -> str:
+    """A source as one string: a URL as given, a folder resolved."""
+    if is_remote(source):
+        return str(source).rstrip("/")
     try:
-        return Path(a).resolve() == b.resolve()
+        return str(Path(source).resolve())
     except OSError:
-        return False
+        return str(source)
 
 
-def _clash(source: Path, sid: str, holder: str, where: str) -> SessionOutcome:
+def _same_source(a: str | Path, b: str | Path) -> bool:
+    """Whether catalog source ``a`` (as it was given) names the same folder or URL as ``b``."""
+    return str(a) == str(b) or _source_key(a) == _source_key(b)
+
+
+def _source_tag(source: str | Path) -> str:
+    return hashlib.sha256(_source_key(source).encode()).hexdigest()[:8]
+
+
+def _clash(source: str | Path, sid: str, holder: str, where: str) -> SessionOutcome:
     return SessionOutcome(
         str(source),
         sid,
@@ -131,144 +151,151 @@ def _clash(source: Path, sid: str, holder: str, where: str) -> SessionOutcome:
     )
 
 
-def split_clashes(sources: list[Path]) -> tuple[list[Path], list[SessionOutcome]]:
+def _record_clash(store: IngestStore, outcome: SessionOutcome) -> SessionOutcome:
+    """Its own record, named by its folder too: the rows and the quarantine record under this
+    session id belong to the session that holds it."""
+    doc = {**outcome.quarantine_json(), "clashes_with": outcome.clashes_with}
+    store.write_clash(outcome.session_id, _source_tag(outcome.source), doc)
+    return outcome
+
+
+def split_clashes(sources: list[str | Path]) -> tuple[list[str | Path], list[SessionOutcome]]:
     """(sources to ingest, clash outcomes): of several sources with one session id in this run
-    the first is ingested, every later one is a clash."""
-    first: dict[str, Path] = {}
-    keep, clashes = [], []
-    for source in map(Path, sources):
-        sid = _session_id(source)
+    the first is ingested, every later one is a clash. (A remote source's id is its folder name
+    here; its session.json is read by its worker.)"""
+    first: dict[str, str | Path] = {}
+    keep: list[str | Path] = []
+    clashes = []
+    for source in sources:
+        sid = (
+            str(source).rstrip("/").rsplit("/", 1)[-1]
+            if is_remote(source)
+            else _session_id(Path(source))
+        )
         holder = first.setdefault(sid, source)
-        if _same_source(str(holder), source):  # the same folder twice: skipped the second time
+        if _same_source(holder, source):  # the same folder twice: skipped the second time
             keep.append(source)
         else:
             clashes.append(_clash(source, sid, str(holder), "an earlier folder of this run"))
     return keep, clashes
 
 
-def _whole(path: Path) -> bool:
-    try:
-        read_episode_info(path)
-        return True
-    except Exception:  # noqa: BLE001 - any unreadable file is simply not done
-        return False
-
-
-def _previous(out_dir: Path, session_id: str) -> dict | None:
-    rows = catalog.read_rows(out_dir / catalog.SESSIONS_FILE)
-    return next((r for r in rows if r["session_id"] == session_id), None)
-
-
 def ingest_one(
-    source: Path, out_dir: Path, options: IngestOptions, progress=None
+    source: str | Path,
+    out_dir: str | Path,
+    options: IngestOptions,
+    progress=None,
+    storage_options: dict | None = None,
 ) -> SessionOutcome:
-    """One session, never raising for the session's own faults (they become a quarantine)."""
-    sid = _session_id(source)
+    """One session, read, ingested and committed to ``out_dir`` (a folder or a URL) by the
+    calling process; never raising for the session's own faults (they become a quarantine). The
+    local copy of a remote session is removed afterwards: a node's scratch disk holds only the
+    sessions it is working on (a re-run downloads a session again to hash it; it uploads nothing
+    when nothing changed)."""
     try:
-        inputs = scrub_collector(read_inputs(source), options.pseudonym_secret)
+        return _ingest_one(source, out_dir, options, progress, storage_options)
+    finally:
+        if is_remote(source):
+            drop_session_copy(str(source))
+
+
+def _ingest_one(source, out_dir, options, progress, storage_options) -> SessionOutcome:
+    store = IngestStore(str(out_dir), storage_options or {})
+    sid = str(source).rstrip("/").rsplit("/", 1)[-1]
+    before = None
+    try:
+        root = local_session(str(source), store.options)
+        sid = _session_id(root)
+        inputs = scrub_collector(read_inputs(root), options.pseudonym_secret)
         sid = inputs.session_id
         digest = input_hash(inputs, options.key() + software_version())
-        before = _previous(out_dir, sid)
-        if before and not _same_source(before["source"], source) and before["input_hash"] != digest:
-            return _clash(source, sid, before["source"], f"in {out_dir / catalog.SESSIONS_FILE}")
+        before = store.previous(sid)
         if (
             before
-            and before["status"] == "ingested"
-            and before["input_hash"] == digest
-            and all(_whole(out_dir / f"{e}.mcap") for e in before["episodes"])
+            and not _same_source(before.session["source"], source)
+            and before.session["input_hash"] != digest
         ):
+            return _record_clash(
+                store, _clash(source, sid, before.session["source"], f"in {out_dir}")
+            )
+        if store.is_done(before, digest):
+            assert before is not None
             return SessionOutcome(
                 str(source),
                 sid,
                 "skipped",
                 "unchanged since the last ingest",
-                episodes=list(before["episodes"]),
-                frames_in=before["frames_in"],
-                frames_written=before["frames_written"],
-                drops=json.loads(before["drops_json"]),
+                episodes=list(before.session["episodes"]),
+                frames_in=before.session["frames_in"],
+                frames_written=before.session["frames_written"],
+                drops=json.loads(before.session["drops_json"]),
                 input_hash=digest,
             )
-        result = ingest_session(inputs, out_dir, options, digest, progress)
+        with store.episode_folder() as work:
+            result = ingest_session(inputs, work, options, digest, progress)
+            outcome = SessionOutcome(
+                str(source),
+                sid,
+                "ingested",
+                episodes=[r.episode_id for r in result.episodes],
+                frames_in=result.frames_in,
+                frames_written=result.frames_written,
+                drops=dict(result.drops),
+                notes=list(result.notes),
+                rows=result.episodes,
+                input_hash=digest,
+                clock=dict(result.clock),
+            )
+            return _commit(store, outcome, work, before)
     except IngestError as exc:
         notes = [str(p) for p in exc.problems]
-        return SessionOutcome(
+        outcome = SessionOutcome(
             str(source), sid, "quarantined", str(exc).splitlines()[0], notes=notes
         )
-    except OutputError:
+    except (OutputError, StorageError):
         raise
     except Exception as exc:  # noqa: BLE001 - a bug must not hide a session: quarantine it
-        return SessionOutcome(
+        outcome = SessionOutcome(
             str(source),
             sid,
             "quarantined",
             f"unexpected {type(exc).__name__}: {exc}",
             notes=traceback.format_exc().splitlines(),
         )
-    return SessionOutcome(
-        str(source),
-        sid,
-        "ingested",
-        episodes=[r.episode_id for r in result.episodes],
-        frames_in=result.frames_in,
-        frames_written=result.frames_written,
-        drops=dict(result.drops),
-        notes=list(result.notes),
-        rows=result.episodes,
-        input_hash=digest,
-        clock=dict(result.clock),
-    )
+    if before is None:
+        before = store.previous(sid)
+    return _commit(store, outcome, None, before)
 
 
-def _source_tag(source: str) -> str:
-    return hashlib.sha256(str(Path(source).resolve()).encode()).hexdigest()[:8]
-
-
-def record(out_dir: Path, outcome: SessionOutcome) -> SessionOutcome:
-    """Catalog rows, stale files and quarantine records for one finished session; the outcome
-    as recorded (a quarantined session keeps the episodes of its last good ingest)."""
-    if outcome.status == "skipped":
-        return outcome
-    tag = _source_tag(outcome.source)
-    if outcome.clashes_with:
-        # Its own record, named by its folder too: the rows and the quarantine record under this
-        # session id belong to the session that holds it.
-        record_path = out_dir / "quarantine" / f"{outcome.session_id}.clash-{tag}.json"
-        record_path.parent.mkdir(exist_ok=True)
-        doc = {**outcome.quarantine_json(), "clashes_with": outcome.clashes_with}
-        write_text_atomic(record_path, json.dumps(doc, indent=2))
-        return outcome
-    quarantine = out_dir / "quarantine" / f"{outcome.session_id}.json"
-    before = _previous(out_dir, outcome.session_id)
-    old_episodes = set(before["episodes"]) if before else set()
+def _commit(store: IngestStore, outcome: SessionOutcome, work, before) -> SessionOutcome:
+    """Commit one finished session (its worker's last step); the outcome as recorded (a
+    quarantined session keeps the episodes, and their rows, of its last good ingest)."""
+    quarantine = None
     if outcome.status == "quarantined":
-        quarantine.parent.mkdir(exist_ok=True)
-        write_text_atomic(quarantine, json.dumps(outcome.quarantine_json(), indent=2))
-    elif quarantine.exists():
-        quarantine.unlink()
-    if outcome.status == "ingested":  # a clash of this folder, since given its own session id
-        for old_clash in (out_dir / "quarantine").glob(f"*.clash-{tag}.json"):
-            old_clash.unlink()
-    if outcome.status == "quarantined":
-        # Whole episodes of an earlier good ingest stay: they were made from data that was fine.
-        outcome = replace(outcome, episodes=sorted(old_episodes))
-    for stale in old_episodes - set(outcome.episodes):
-        (out_dir / f"{stale}.mcap").unlink(missing_ok=True)
-    version = software_version()
-    catalog.upsert(
-        out_dir / catalog.EPISODES_FILE,
-        catalog.EPISODE_COLUMNS,
-        "episode_id",
-        outcome.rows,
-        replace=old_episodes if outcome.status == "ingested" else set(),
-    )
-    catalog.upsert(
-        out_dir / catalog.SESSIONS_FILE,
-        catalog.SESSION_COLUMNS,
-        "session_id",
-        [outcome.session_row(version)],
-        replace=set(),
-    )
+        quarantine = outcome.quarantine_json()
+        kept = before.episodes if before else ()
+        outcome = replace(outcome, episodes=sorted(e.episode_id for e in kept), rows=kept)
+    try:
+        store.commit(
+            outcome.session_row(software_version()), outcome.rows, work, before, quarantine
+        )
+        if outcome.status == "ingested":  # a clash of this folder, since given its own id
+            store.clear_clashes(_source_tag(outcome.source))
+    except StorageError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{store.url}: cannot write the session's output: {exc}") from exc
     return outcome
+
+
+def merge_catalogs(out_dir: str | Path, storage_options: dict | None = None) -> None:
+    """``episodes.parquet`` and ``sessions.parquet`` from the sessions' parts (the driver, once)."""
+    try:
+        IngestStore(str(out_dir), storage_options or {}).merge()
+    except StorageError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -278,6 +305,7 @@ class SessionTask:
     source: str
     out_dir: str
     options: IngestOptions
+    storage_options: dict = field(default_factory=dict)
 
 
 def ingest_task(task: SessionTask, report: Report) -> SessionOutcome:
@@ -286,62 +314,77 @@ def ingest_task(task: SessionTask, report: Report) -> SessionOutcome:
     def progress(name: str, done: int, total: int) -> None:
         report(task.source, name, done, total)
 
-    return ingest_one(Path(task.source), Path(task.out_dir), task.options, progress)
+    return ingest_one(task.source, task.out_dir, task.options, progress, task.storage_options)
 
 
 def _unfinished(task: SessionTask, failed: TaskFailed) -> SessionOutcome:
-    """The quarantine of a session whose task gave no outcome (its worker died, or a bug)."""
-    if isinstance(failed.error, OutputError):
-        raise failed.error  # the output folder cannot be written: no session can be
-    source = Path(task.source)
+    """The quarantine of a session whose task gave no outcome (its worker died, or a bug),
+    committed by the driver since no worker did."""
+    if isinstance(failed.error, OutputError | StorageError):
+        raise failed.error  # the output cannot be written: no session can be
     notes = (
         traceback.format_exception(failed.error) if failed.error is not None else [failed.reason]
     )
-    return SessionOutcome(
+    source = task.source
+    sid = source.rstrip("/").rsplit("/", 1)[-1] if is_remote(source) else _session_id(Path(source))
+    outcome = SessionOutcome(
         task.source,
-        _session_id(source),
+        sid,
         "quarantined",
         failed.reason,
         notes=[line for chunk in notes for line in chunk.rstrip().splitlines()],
     )
+    store = IngestStore(task.out_dir, task.storage_options)
+    return _commit(store, outcome, None, store.previous(sid))
 
 
 def ingest_many(
-    sources: Iterable[Path],
-    out_dir: Path,
+    sources: Iterable[str | Path],
+    out_dir: str | Path,
     options: IngestOptions,
     jobs: int = 1,
     progress: Callable[[str, str, int, int], None] | None = None,
     on_done: Callable[[SessionOutcome], None] | None = None,
     executor: ExecutorOptions | None = None,
+    storage_options: dict | None = None,
 ) -> list[SessionOutcome]:
-    """Ingest ``sources`` into ``out_dir``, each session a task of ``executor`` (default: local,
-    ``jobs`` processes); the outcomes as recorded, in the order the sessions finished."""
-    out_dir = Path(out_dir)
+    """Ingest ``sources`` (folders or URLs) into ``out_dir`` (a folder or a URL), each session a
+    task of ``executor`` (default: local, ``jobs`` processes) that commits its own results; the
+    catalogs are merged here at the end. The outcomes as recorded, in the order sessions finished."""
+    out_dir = out_dir if is_remote(out_dir) else Path(out_dir)
+    storage_options = storage_options or {}
+    store = IngestStore(str(out_dir), storage_options)
     try:
-        writable_dir(out_dir)
-    except OutputPathError as exc:
-        raise OutputError(str(exc)) from None
+        if isinstance(out_dir, Path):
+            writable_dir(out_dir)  # names what is wrong: a file, a parent that is a file, ...
+        store.check_writable()
+    except (OutputPathError, StorageError) as exc:  # it names the folder or URL and why
+        raise OutputError(str(exc)) from exc
+    except OSError as exc:
+        raise OutputError(f"{out_dir}: cannot write the output folder: {exc}") from exc
     outcomes: list[SessionOutcome] = []
-    sources, clashes = split_clashes(list(sources))
 
     def finish(outcome: SessionOutcome) -> None:
-        try:
-            outcome = record(out_dir, outcome)
-        except OSError as exc:
-            raise OutputError(f"{out_dir}: cannot write the catalogs: {exc}") from exc
-        # Its episode rows are in the catalog now: the driver keeps only the account.
+        # Its episode rows are in its catalog part now: the driver keeps only the account.
         outcomes.append(replace(outcome, rows=()))
         if on_done:
             on_done(outcome)
 
-    for clash in clashes:
-        finish(clash)
-    run_on = executor or ExecutorOptions(jobs=jobs)
-    if run_on.kind == "local" and len(sources) <= 1:
-        run_on = ExecutorOptions()  # no pool to start for one session
-    tasks = (SessionTask(str(s), str(out_dir), options) for s in sources)
-    with Executor(run_on, progress) as pool:
-        for task, result in pool.map(ingest_task, tasks):
-            finish(_unfinished(task, result) if isinstance(result, TaskFailed) else result)
+    try:
+        sources, clashes = split_clashes(list(sources))
+        for clash in clashes:
+            finish(_record_clash(store, clash))
+        run_on = executor or ExecutorOptions(jobs=jobs)
+        if run_on.kind == "local" and len(sources) <= 1:
+            run_on = ExecutorOptions()  # no pool to start for one session
+        tasks = (SessionTask(str(s), str(out_dir), options, storage_options) for s in sources)
+        with Executor(run_on, progress) as pool:
+            for task, result in pool.map(ingest_task, tasks):
+                finish(_unfinished(task, result) if isinstance(result, TaskFailed) else result)
+    except BaseException:
+        # Whatever stopped the run, the sessions committed so far reach the catalogs if they can.
+        with contextlib.suppress(Exception):
+            merge_catalogs(out_dir, storage_options)
+        raise
+    merge_catalogs(out_dir, storage_options)
     return outcomes
