@@ -1,4 +1,5 @@
-"""Scale-out benchmark: the Ray executor against the local one, and the driver's memory.
+"""Scale-out benchmark: the Ray executor against the local one, object storage against a
+folder, and the driver's memory.
 
     python benchmarks/scale.py --json out.json [--sessions 6] [--jobs 2] [--repeat 3]
         [--minutes 0.1] [--resolution 160x120] [--rss-sessions 10 100]
@@ -17,6 +18,10 @@ Data: simulated sessions (``umi simulate``; the shared fixtures hold no raw sess
   ``ray_over_local_cold``: the Ray run that starts and stops its own Ray (``--executor ray``
   without ``--ray-address``, one command on one machine) over the local run. Target: <= 1.1.
   ``outputs_identical``: the two sides wrote the same bytes (every file of the output folder).
+- ``s3_over_local``: the same sessions ingested (one job) to ``s3://`` on moto's S3 server on
+  127.0.0.1 over the same ingest to a folder, alternating; best over best, the per-pair ratios and
+  what each side wrote beside it under ``storage`` (``benchmarks/scale_storage.py``, which also
+  runs alone). Loopback: a real store's network time is not in it. Target: <= 1.2.
 - ``driver_peak_rss_mb``: the driver process's peak RSS while it runs ``umi ingest`` of 10 vs 100
   sessions (sampled every 10 ms; its children not counted; ``added_mb``: above its RSS when the
   ingest began, after the imports), each in a fresh process, Ray joined at the
@@ -47,6 +52,7 @@ import psutil
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.fairness import spread  # noqa: E402
+from benchmarks.scale_storage import s3_over_local, start_s3_server  # noqa: E402
 from schemas.executor import Executor, ExecutorOptions  # noqa: E402
 from umi_ingest.run import ingest_many  # noqa: E402
 from umi_ingest.session import IngestOptions  # noqa: E402
@@ -229,10 +235,13 @@ def main() -> None:
         pairs = [
             rr["wall_s"] / ll["wall_s"] for ll, rr in zip(runs["local"], runs["ray"], strict=True)
         ]
-        # ---- s3_over_local: FOR THE STORAGE BRANCH, AT INTEGRATION ----
-        # The same sessions with -o s3://... on the tests' local S3 server against -o FOLDER
-        # (target <= 1.2), measured here alternately like the pair above, and added to `result`
-        # beside ray_over_local, with what each side did.
+        # The same sessions to -o s3://... on a local S3 server against -o FOLDER, alternately.
+        proc, endpoint = start_s3_server()
+        try:
+            storage = s3_over_local(sessions, endpoint, root / "s3", args.repeat)
+        finally:
+            proc.terminate()
+            proc.wait(timeout=30)
         rss = driver_rss(sessions[0], sorted(args.rss_sessions), args.jobs, gcs, root / "rss")
         ray.shutdown()
         median_local = spread(x["wall_s"] for x in runs["local"])["median"]
@@ -260,6 +269,9 @@ def main() -> None:
                 f"one session a task, num_cpus=1, window {2 * args.jobs}",
                 "ray_cold": "the same, with the Ray started and stopped inside the run",
             },
+            "s3_over_local": storage["s3_over_local"],
+            "target_s3_over_local": 1.2,
+            "storage": storage,
             "driver_peak_rss_mb": rss,
             "driver_rss_sessions": "copies of one session with unreadable videos: read, hashed, "
             "quarantined and recorded by the driver, no decoding (cheap by design)",
