@@ -27,6 +27,7 @@ __all__ = [
     "ManifestError",
     "Software",
     "RoundTrip",
+    "OutOfRangeCount",
     "ShardEntry",
     "SplitInfo",
     "EpisodeEntry",
@@ -94,6 +95,31 @@ class RoundTrip:
 
 
 @dataclass(frozen=True)
+class OutOfRangeCount:
+    """A shard's samples whose action chunk left the tokenizer's training bounds.
+
+    ``samples``: how many (clamped into the bounds before encoding, ``tokenizer.api``);
+    ``by_dim``: per position / gripper dim name (``schemas.action_bounds.dim_name``), how many
+    leave it; ``margin_fraction``: the margin of the bounds (fraction of each dim's range).
+    """
+
+    samples: int
+    margin_fraction: float
+    by_dim: dict[str, int]
+
+    def to_json(self) -> JSONDict:
+        return {
+            "samples": self.samples,
+            "margin_fraction": self.margin_fraction,
+            "by_dim": dict(self.by_dim),
+        }
+
+    @classmethod
+    def from_fields(cls, f: Fields) -> OutOfRangeCount:
+        return cls(f.integer("samples"), f.number("margin_fraction"), f.counts("by_dim"))
+
+
+@dataclass(frozen=True)
 class ShardEntry:
     """One shard file; ``name`` is relative to the shard folder (``val/shard-000000.tar``)."""
 
@@ -104,6 +130,8 @@ class ShardEntry:
     split: str
     tokenizer_checkpoint_sha256: str | None = None  # set by `umi tokenizer encode`
     round_trip_pos_mm: RoundTrip | None = None  # set by `umi tokenizer encode`
+    # set by `umi tokenizer encode` (schema 1.1): samples outside the tokenizer's training bounds
+    tokenizer_out_of_range: OutOfRangeCount | None = None
 
     def to_json(self) -> JSONDict:
         doc: JSONDict = {
@@ -117,12 +145,15 @@ class ShardEntry:
             doc["tokenizer_checkpoint_sha256"] = self.tokenizer_checkpoint_sha256
         if self.round_trip_pos_mm is not None:
             doc["round_trip_pos_mm"] = self.round_trip_pos_mm.to_json()
+        if self.tokenizer_out_of_range is not None:
+            doc["tokenizer_out_of_range"] = self.tokenizer_out_of_range.to_json()
         return doc
 
     @classmethod
     def from_fields(cls, f: Fields) -> ShardEntry:
         name = f.text("name")
         rt = f.get("round_trip_pos_mm", None)
+        oor = f.get("tokenizer_out_of_range", None)
         return cls(
             name=name,
             samples=f.integer("samples"),
@@ -133,6 +164,9 @@ class ShardEntry:
             round_trip_pos_mm=None
             if rt is None
             else RoundTrip.from_fields(f.obj("round_trip_pos_mm")),
+            tokenizer_out_of_range=None
+            if oor is None
+            else OutOfRangeCount.from_fields(f.obj("tokenizer_out_of_range")),
         )
 
 

@@ -30,7 +30,9 @@ __all__ = [
 SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.0"  # one episode as MCAP
 LABELS = "1.0"  # per-episode labels sidecar
-SHARD = "1.0"  # WebDataset training shards (meta.json, manifest.json, stats)
+# WebDataset training shards (meta.json, manifest.json, stats). 1.1: manifest
+# shards[].tokenizer_out_of_range.
+SHARD = "1.1"
 CATALOG = "1.2"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
 
 # What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).

@@ -3,8 +3,9 @@
 ``make_shard_command(tokenize=..., face_blurrer=...)`` builds the ``umi shard`` command; ``umi/``
 passes the two stages it joins (this stage never imports the tokenizer or curate):
 
-- ``tokenize(ckpt, shards_dir)`` runs after the shards are written (``--tokenizer CKPT``) and adds
-  ``action_token.npy`` to every sample;
+- ``tokenize(ckpt, shards_dir, allow_out_of_range)`` runs after the shards are written
+  (``--tokenizer CKPT``) and adds ``action_token.npy`` to every sample (refusing, with a user
+  error, when too many samples lie outside the tokenizer's bounds and that is not allowed);
 - ``face_blurrer()`` returns the image transform ``(side, rgb) -> rgb`` of ``--blur-faces``.
 
 Without them, those options are refused with a clear error (this package's own ``app``).
@@ -12,6 +13,7 @@ Without them, those options are refused with a clear error (this package's own `
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -22,7 +24,15 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from schemas.action_bounds import DEFAULT_TOL, bounds_cover, load_stats
+from schemas.action_bounds import (
+    DEFAULT_TOL,
+    MAX_OUT_OF_RANGE_FRACTION,
+    RANGE_MARGIN_FRACTION,
+    bounds_cover,
+    dim_name,
+    load_stats,
+)
+from schemas.actions import NORMALIZED_DIMS
 from schemas.cli import (
     EXIT_FAILED,
     EXIT_OK,
@@ -33,6 +43,7 @@ from schemas.cli import (
     progress_bar,
     user_errors,
 )
+from shard.bounds import ChunkCoverage, chunk_coverage
 from shard.inputs import InputError
 from shard.run import ShardAccount, ShardOptions, run_shard
 
@@ -47,8 +58,8 @@ __all__ = [
     "parse_bytes",
 ]
 
-# (tokenizer checkpoint, shards dir) -> None: adds action_token.npy members to every shard.
-Tokenize = Callable[[Path, Path], None]
+# (tokenizer checkpoint, shards dir, allow out-of-range) -> None: adds action_token.npy members.
+Tokenize = Callable[[Path, Path, bool], None]
 # () -> an image transform (side, rgb uint8 (H, W, 3)) -> rgb that blurs faces.
 FaceBlurrer = Callable[[], Callable]
 
@@ -153,6 +164,14 @@ def make_shard_command(
                 help="RVQ tokenizer checkpoint: add action_token.npy to every sample.",
             ),
         ] = None,
+        allow_out_of_range: Annotated[
+            bool,
+            typer.Option(
+                "--allow-out-of-range",
+                help="With --tokenizer: encode even when over 1 % of the samples lie outside the "
+                "tokenizer's training bounds (they are clamped and counted either way).",
+            ),
+        ] = False,
         blur_faces: Annotated[
             bool,
             typer.Option(
@@ -189,7 +208,7 @@ def make_shard_command(
                 fail(f"--tokenizer: {tokenizer}: no such checkpoint")
 
             def after(shards_dir: Path) -> None:
-                tokenize(tokenizer, shards_dir)
+                tokenize(tokenizer, shards_dir, allow_out_of_range)
 
         with progress_bar(console) as progress:
             account = run_shard(episodes, out_dir, options, progress=progress, after_write=after)
@@ -212,6 +231,24 @@ resumes where it stopped. Exits 1 when episodes failed or nothing was written, 2
 shard_command = make_shard_command()
 
 
+def _coverage_table(trained, cov: ChunkCoverage) -> Table:
+    lo, hi = trained.action.min, trained.action.max
+    table = Table(
+        title=f"{cov.chunks} chunk(s) in {cov.shards} shard(s) against the trained bounds "
+        f"(margin {100 * cov.check.margin_fraction:g} % of each range)"
+    )
+    for col in ("dim", "trained min", "trained max", "chunks inside"):
+        table.add_column(col, justify="right" if col != "dim" else "left")
+    fraction = cov.check.coverage()
+    for d in NORMALIZED_DIMS:
+        name = dim_name(d)
+        f = fraction[name]
+        colour = "green" if f == 1.0 else ("yellow" if f >= 0.99 else "red")
+        table.add_row(name, f"{lo[d]:.4g}", f"{hi[d]:.4g}", f"[{colour}]{100 * f:.2f} %[/]")
+    table.add_row("all dims", "", "", f"{100 * (1 - cov.check.fraction_out):.2f} %", style="bold")
+    return table
+
+
 @user_errors
 def bounds_command(
     tokenizer_or_stats: Annotated[
@@ -220,14 +257,53 @@ def bounds_command(
     ],
     shards_dir: Annotated[Path, typer.Argument(help="Shards folder (its stats.json), or a file.")],
     tol: Annotated[float, typer.Option(help="Slack in metres.")] = DEFAULT_TOL,
+    margin: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            help="Per-chunk check: margin as a fraction of each dim's trained range (the "
+            "tokenizer's own, which clamps chunks beyond it).",
+        ),
+    ] = RANGE_MARGIN_FRACTION,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the result as JSON on stdout, not tables.")
+    ] = False,
 ) -> None:
     """Check that a tokenizer's training limits cover a shard set's position and gripper range.
 
-    Exits 0 when covered, 1 listing every dimension that is not, 2 when a file cannot be read.
+    Compares the stats' extremes (pass / fail), and for a shard folder also reads every action
+    chunk and reports, per dimension, the fraction of chunks inside the trained bounds (with
+    --margin), as the tokenizer's encoder checks them. Exits 0 when covered, 1 listing every
+    dimension that is not (or when over 1 % of the chunks are outside: what `umi tokenizer
+    encode` refuses), 2 when a file cannot be read.
     """
     trained, trained_file = load_stats(tokenizer_or_stats)
     data, data_file = load_stats(shards_dir)
     problems = bounds_cover(trained, data, tol=tol, file=str(data_file))
+    cov = chunk_coverage(trained, shards_dir, margin) if shards_dir.is_dir() else None
+    too_many = cov is not None and cov.check.fraction_out > MAX_OUT_OF_RANGE_FRACTION
+    covered = not problems and not too_many
+    if as_json:
+        doc = {
+            "covered": covered,
+            "problems": [str(p) for p in problems],
+            "chunks": None if cov is None else cov.chunks,
+            "margin_fraction": margin,
+            "chunk_fraction_inside": None if cov is None else 1 - cov.check.fraction_out,
+            "chunk_fraction_inside_by_dim": None if cov is None else cov.check.coverage(),
+        }
+        typer.echo(json.dumps(doc, indent=2))
+        raise typer.Exit(EXIT_OK if covered else EXIT_FAILED)
+    if cov is not None:
+        out.print(_coverage_table(trained, cov))
+    if too_many and cov is not None:
+        out.print(
+            f"[red]not covered[/]: {100 * cov.check.fraction_out:.2f} % of the chunks lie "
+            f"outside the trained bounds (over {100 * MAX_OUT_OF_RANGE_FRACTION:g} %)",
+            highlight=False,
+        )
+        if not problems:
+            raise typer.Exit(EXIT_FAILED)
     if not problems:
         out.print(
             f"covered: {data_file} lies within the bounds of {trained_file}",

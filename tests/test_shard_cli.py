@@ -22,7 +22,9 @@ def test_cli_writes_small_shards_and_calls_the_tokenizer_it_is_given(labelled_ep
     _, episodes, labels = labelled_episodes
     seen = []
     joined = typer.Typer()
-    joined.command()(cli.make_shard_command(tokenize=lambda ckpt, out: seen.append((ckpt, out))))
+    joined.command()(
+        cli.make_shard_command(tokenize=lambda ckpt, out, allow: seen.append((ckpt, out, allow)))
+    )
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
     out = tmp_path / "shards"
@@ -31,7 +33,13 @@ def test_cli_writes_small_shards_and_calls_the_tokenizer_it_is_given(labelled_ep
     result = runner.invoke(joined, args)
     assert result.exit_code == 0, result.output
     assert "dropped: chunk_past_end" in result.output and "filtered" in result.output
-    assert seen == [(ckpt, out)]
+    assert seen == [(ckpt, out, False)]
+    # --allow-out-of-range reaches the tokenizer (it decides what to refuse)
+    result = runner.invoke(
+        joined, [*args[:2], str(tmp_path / "s2"), *args[3:], "--allow-out-of-range"]
+    )
+    assert result.exit_code == 0, result.output
+    assert seen[-1] == (ckpt, tmp_path / "s2", True)
     m = json.loads((out / S.MANIFEST_FILE).read_text())
     assert m["image"]["jpeg_quality"] == 80 and m["num_samples"] > 0 and m["tokenizer"] is None
 

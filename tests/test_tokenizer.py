@@ -285,7 +285,8 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert json.loads((tmp_path / "e.json").read_text())["num_chunks"] == 30  # val episode
     r = runner.invoke(app, ["eval", str(ck), str(shards), "--json"])  # JSON alone on stdout
     assert r.exit_code == 0 and json.loads(r.stdout)["num_chunks"] == 30, r.output
-    r = runner.invoke(app, ["encode", str(shards), "--tokenizer", str(ck)])
+    # ep-b (validation, frames 300-330) leaves ep-a's bounds: allowed, clamped and counted
+    r = runner.invoke(app, ["encode", str(shards), "--tokenizer", str(ck), "--allow-out-of-range"])
     assert r.exit_code == 0, r.output
     assert "2 written" in r.output and "round trip: position p95" in r.output
     r = runner.invoke(app, ["export", str(ck), "-o", str(tmp_path / "exp")])

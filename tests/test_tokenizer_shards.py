@@ -26,6 +26,8 @@ torch.set_num_threads(1)
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
+    # ep-b (validation) steps past ep-a's bounds: these tests are about tokens and manifests, so
+    # out-of-range chunks are allowed (tests/test_tokenizer_range.py covers the refusal).
     root = tmp_path_factory.mktemp("shards")
     chunks = synthetic_chunks(150, seed=5)
     shards = write_shards(root / "src", {"ep-a": chunks[:60], "ep-b": chunks[60:90]}, per_shard=40)
@@ -66,7 +68,7 @@ def test_encode_shards_adds_tokens_and_updates_manifest(setup, tmp_path):
     root, src = setup
     shards = _copy(src, tmp_path / "s")
     before = {p.name: _members(p) for p in shards.glob("shard-*.tar")}
-    rep = encode_shards(shards, root / "ck1")
+    rep = encode_shards(shards, root / "ck1", allow_out_of_range=True)
     assert len(rep.written) == 3 and rep.samples == 90
     tok = Tokenizer.load(root / "ck1")
     manifest = json.loads((shards / "manifest.json").read_text())
@@ -122,29 +124,30 @@ def test_encode_shards_reports_motion_unlike_the_training_data(setup, tmp_path):
     chunks = synthetic_chunks(40, seed=9)
     chunks[..., [0, 1, 2, 10, 11, 12]] *= 30  # 30x the motion: inside no trained distribution
     shards = write_shards(tmp_path / "far", {"ep-far": chunks})
-    rep = encode_shards(shards, root / "ck1")
+    rep = encode_shards(shards, root / "ck1", allow_out_of_range=True)
     assert rep.unlike_training == [p.relative_to(shards).as_posix() for p in find_shards(shards)]
     assert rep.worst_pos_mm_p95 > 3 * rep.heldout_pos_mm_p95
-    again = encode_shards(shards, root / "ck1")  # skipped shards keep their figures
+    # skipped shards keep their figures
+    again = encode_shards(shards, root / "ck1", allow_out_of_range=True)
     assert again.written == [] and again.unlike_training == rep.unlike_training
 
 
 def test_encode_shards_is_idempotent_deterministic_and_replaces(setup, tmp_path):
     root, src = setup
     shards = _copy(src, tmp_path / "s")
-    encode_shards(shards, root / "ck1")
+    encode_shards(shards, root / "ck1", allow_out_of_range=True)
     first = {p.name: p.read_bytes() for p in shards.glob("shard-*.tar")}
-    again = encode_shards(shards, root / "ck1")
+    again = encode_shards(shards, root / "ck1", allow_out_of_range=True)
     assert again.written == [] and len(again.skipped) == 3
     # A forced rewrite (the manifest forgot the checkpoint) gives byte-identical shards.
     manifest = json.loads((shards / "manifest.json").read_text())
     for e in manifest["shards"]:
         del e["tokenizer_checkpoint_sha256"]
     (shards / "manifest.json").write_text(json.dumps(manifest))
-    assert len(encode_shards(shards, root / "ck1").written) == 3
+    assert len(encode_shards(shards, root / "ck1", allow_out_of_range=True).written) == 3
     assert {p.name: p.read_bytes() for p in shards.glob("shard-*.tar")} == first
     # Another checkpoint replaces the tokens: still one token member per sample.
-    rep = encode_shards(shards, root / "ck2")
+    rep = encode_shards(shards, root / "ck2", allow_out_of_range=True)
     assert len(rep.written) == 3
     tok2 = Tokenizer.load(root / "ck2")
     for path in shards.glob("shard-*.tar"):

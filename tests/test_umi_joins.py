@@ -57,9 +57,11 @@ def tokenized_shards(labelled_episodes, checkpoint, tmp_path_factory):
     """``umi shard ... --tokenizer CKPT`` from a shell: (shards folder, the finished process)."""
     _, episodes, labels = labelled_episodes
     out = tmp_path_factory.mktemp("joins") / "shards"
+    # The validation episodes may leave the training split's bounds: allowed, clamped, counted.
     done = run_umi(
-        "shard", episodes, "-o", out, "--labels-dir", labels, *SMALL, "--tokenizer", checkpoint
-    )
+        "shard", episodes, "-o", out, "--labels-dir", labels, *SMALL, "--tokenizer", checkpoint,
+        "--allow-out-of-range",
+    )  # fmt: skip
     return out, done
 
 
@@ -68,6 +70,8 @@ def test_shard_with_tokenizer_adds_tokens_to_every_sample(tokenized_shards):
     assert done.returncode == 0, done.stdout + done.stderr
     manifest = json.loads((out / S.MANIFEST_FILE).read_text())
     assert manifest["tokenizer"] is not None and manifest["num_samples"] > 0
+    counted = [e["tokenizer_out_of_range"]["samples"] for e in manifest["shards"]]
+    assert len(counted) == len(manifest["shards"]) and all(0 <= n for n in counted)
     for shard in sorted(out.glob("shard-*.tar")):
         with tarfile.open(shard) as tar:
             names = tar.getnames()

@@ -11,15 +11,26 @@ ids = to_vlm_ids(tokens, vocab_size=151936)     # vocab_size - 1 - token: the la
 Chunks are raw RDT2 actions (``schemas.actions``); the tokenizer normalises them with the stats it
 was trained with (``schemas/external_v1.md`` section 3). Decoded rot6d values are re-orthonormalised
 (Gram-Schmidt), so decoded chunks are valid actions. Batched, under ``torch.inference_mode``.
+
+Out-of-range chunks are never encoded silently. A chunk that leaves the trained position / gripper
+bounds (``schemas.action_bounds.chunk_range``: the stats' min/max widened by
+``RANGE_MARGIN_FRACTION`` of each dim's range) is clamped into them before encoding and flagged:
+:meth:`Tokenizer.encode_checked` returns the per-chunk flags with the tokens; :meth:`Tokenizer.encode`
+warns (:class:`OutOfRangeWarning`) with the count and fraction. ``out_of_range="error"`` refuses
+such chunks instead, ``"keep"`` encodes them unclamped (flagged all the same).
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
 
+from schemas.action_bounds import RANGE_MARGIN_FRACTION, RangeCheck, chunk_range, dim_name
 from schemas.actions import normalizer_scale_offset
 from schemas.errors import UserError
 from schemas.stats import StatsDocument
@@ -28,11 +39,62 @@ from tokenizer.config import ModelConfig
 from tokenizer.geometry import orthonormalize_rot6d
 from tokenizer.model import ActionRVQ
 
-__all__ = ["Tokenizer", "TokenError", "to_vlm_ids", "from_vlm_ids"]
+__all__ = [
+    "Tokenizer",
+    "TokenError",
+    "Encoded",
+    "OutOfRange",
+    "OutOfRangeWarning",
+    "to_vlm_ids",
+    "from_vlm_ids",
+]
+
+# What encoding does with a chunk outside the trained bounds (module docstring).
+OutOfRange = Literal["clamp", "error", "keep"]
 
 
 class TokenError(UserError, ValueError):
     """Chunks or tokens that the tokenizer cannot take; the message says which and where."""
+
+
+class OutOfRangeWarning(UserWarning):
+    """Some chunks left the tokenizer's trained bounds (clamped or kept, as asked)."""
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """Tokens of chunks and, per chunk, whether it lay inside the trained bounds."""
+
+    tokens: np.ndarray  # (N, 27) int16
+    range: RangeCheck  # per chunk and dim; range.in_range (N,) bool
+    action: OutOfRange  # what was done with the chunks outside
+
+    @property
+    def in_range(self) -> np.ndarray:
+        return self.range.in_range
+
+    @property
+    def out_of_range(self) -> int:
+        return self.range.out_of_range
+
+    @property
+    def fraction_out(self) -> float:
+        return self.range.fraction_out
+
+
+_DONE = {"clamp": "clamped into them", "keep": "encoded unclamped", "error": "refused"}
+
+
+def out_of_range_message(check: RangeCheck, what: str = "chunk(s)") -> str:
+    """``"3 of 40 chunk(s) (7.5 %) ... e.g. chunk 4 in right.pos.x"``: for warnings and errors."""
+    n = len(check.outside)
+    first = int(np.flatnonzero(~check.in_range)[0])
+    dim = dim_name(int(np.flatnonzero(check.outside[first])[0]))
+    return (
+        f"{check.out_of_range} of {n} {what} ({100 * check.fraction_out:.1f} %) lie outside the "
+        f"tokenizer's training bounds (margin {100 * check.margin_fraction:g} % of each dim's "
+        f"range), e.g. chunk {first} in {dim}"
+    )
 
 
 def _first_bad(mask: np.ndarray) -> str:
@@ -120,16 +182,56 @@ class Tokenizer:
             raise TokenError(f"depth must be >= 1, got {depth}")
         return t.astype(np.int64), single
 
-    @torch.inference_mode()
-    def encode(self, chunks: np.ndarray) -> np.ndarray:
-        """Raw chunks ``(N, 24, 20)`` (or one ``(24, 20)``) -> tokens ``(N, 27)`` int16."""
+    def range_check(
+        self, chunks: np.ndarray, margin_fraction: float = RANGE_MARGIN_FRACTION
+    ) -> RangeCheck:
+        """Which raw chunks ``(N, 24, 20)`` lie outside this tokenizer's training bounds."""
+        a, _ = self._check_chunks(chunks)
+        return chunk_range(a, self.stats, margin_fraction)
+
+    def encode_checked(
+        self,
+        chunks: np.ndarray,
+        out_of_range: OutOfRange = "clamp",
+        margin_fraction: float = RANGE_MARGIN_FRACTION,
+    ) -> Encoded:
+        """Raw chunks ``(N, 24, 20)`` -> :class:`Encoded`: tokens and per-chunk range flags.
+
+        ``out_of_range``: ``"clamp"`` (into the allowed range, then encode), ``"error"``
+        (:class:`TokenError` naming the first such chunk and dim) or ``"keep"`` (encode as is).
+        """
+        if out_of_range not in ("clamp", "error", "keep"):
+            raise TokenError(f"out_of_range must be clamp, error or keep, got {out_of_range!r}")
         a, single = self._check_chunks(chunks)
+        check = chunk_range(a, self.stats, margin_fraction)
+        if check.out_of_range and out_of_range == "error":
+            raise TokenError(out_of_range_message(check))
+        if check.out_of_range and out_of_range == "clamp":
+            a = check.clamp(a)
+        tokens = self._encode(a)
+        return Encoded(tokens[0] if single else tokens, check, out_of_range)
+
+    def encode(self, chunks: np.ndarray, out_of_range: OutOfRange = "clamp") -> np.ndarray:
+        """Raw chunks ``(N, 24, 20)`` (or one ``(24, 20)``) -> tokens ``(N, 27)`` int16.
+
+        Chunks outside the training bounds are clamped (``out_of_range``, as
+        :meth:`encode_checked`) and an :class:`OutOfRangeWarning` says how many.
+        """
+        enc = self.encode_checked(chunks, out_of_range)
+        if enc.out_of_range:
+            warnings.warn(
+                f"{out_of_range_message(enc.range)}: {_DONE[out_of_range]}", OutOfRangeWarning, 2
+            )
+        return enc.tokens
+
+    @torch.inference_mode()
+    def _encode(self, a: np.ndarray) -> np.ndarray:
         out = np.empty((a.shape[0], self.num_tokens), dtype=np.int16)
         for s in range(0, a.shape[0], self.batch_size):
             x = torch.from_numpy(a[s : s + self.batch_size]).to(self.device)
             x = x * self._scale + self._offset
             out[s : s + self.batch_size] = self.model.encode(x).cpu().numpy()
-        return out[0] if single else out
+        return out
 
     @torch.inference_mode()
     def decode(self, tokens: np.ndarray, depth: int | None = None) -> np.ndarray:

@@ -10,6 +10,7 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
+from schemas.action_bounds import MAX_OUT_OF_RANGE_FRACTION
 from schemas.atomic import write_text_atomic
 from schemas.cli import console, fail, out, user_errors
 from tokenizer.config import ConfigMismatchError, TrainConfig
@@ -200,9 +201,31 @@ def encode(
         typer.Option("--checkpoint", "-c", hidden=True, help="Old name of --tokenizer."),
     ] = None,
     name: Annotated[str | None, typer.Option(help="Tokenizer name for the manifest.")] = None,
+    allow_out_of_range: Annotated[
+        bool,
+        typer.Option(
+            "--allow-out-of-range",
+            help="Encode even when more than --max-out-of-range of the samples lie outside the "
+            "tokenizer's training bounds (they are clamped into them and counted either way).",
+        ),
+    ] = False,
+    max_out_of_range: Annotated[
+        float,
+        typer.Option(
+            min=0.0,
+            max=1.0,
+            help="Largest fraction of samples outside the training bounds encoded without "
+            "--allow-out-of-range.",
+        ),
+    ] = MAX_OUT_OF_RANGE_FRACTION,
 ) -> None:
-    """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent)."""
-    from tokenizer.encode_shards import UNLIKE_TRAINING_FACTOR, encode_shards
+    """Fill {key}.action_token.npy into every shard (atomically, shard by shard; idempotent).
+
+    Samples outside the tokenizer's training bounds (5 % margin) are clamped into them, flagged
+    in manifest.json and warned about; above --max-out-of-range nothing is written (exit 2)
+    unless --allow-out-of-range.
+    """
+    from tokenizer.encode_shards import UNLIKE_TRAINING_FACTOR, encode_shards, out_of_range_warning
 
     tokenizer = tokenizer or checkpoint
     if tokenizer is None:
@@ -214,7 +237,14 @@ def encode(
         def progress(_: str, done: int, total: int) -> None:
             bar.update(task, completed=done, total=total)
 
-        rep = encode_shards(shards_dir, tokenizer, progress=progress, name=name)
+        rep = encode_shards(
+            shards_dir,
+            tokenizer,
+            progress=progress,
+            name=name,
+            allow_out_of_range=allow_out_of_range,
+            max_out_of_range=max_out_of_range,
+        )
     out.print(
         f"{rep.shards} shard(s): {len(rep.written)} written, {len(rep.skipped)} already tokenized "
         f"by this checkpoint; {rep.samples} samples; checkpoint {rep.checkpoint_sha256}"
@@ -224,6 +254,9 @@ def encode(
         out.print(
             f"round trip: position p95 {rep.worst_pos_mm_p95:.2f} mm in the worst shard{held}"
         )
+    warning = out_of_range_warning(rep)
+    if warning:
+        console.print(f"[bold yellow]warning:[/] {warning}", highlight=False)
     if rep.unlike_training:
         console.print(
             f"[bold yellow]warning:[/] {len(rep.unlike_training)} shard(s) reconstruct far worse "

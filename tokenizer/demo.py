@@ -43,13 +43,16 @@ def demo_tokenizer(
         "val": result.val,
     }
     if shards_dir is not None:
-        rep = encode_shards(shards_dir, out_dir, progress=progress)
+        # The demo's tokenizer learns from the training split only; its validation episodes may
+        # step outside those bounds: encoded clamped and counted, never refused.
+        rep = encode_shards(shards_dir, out_dir, progress=progress, allow_out_of_range=True)
         summary["encode"] = {
             "shards": rep.shards,
             "written": rep.written,
             "skipped": rep.skipped,
             "samples": rep.samples,
             "checkpoint_sha256": rep.checkpoint_sha256,
+            "out_of_range_samples": rep.out_of_range,
         }
     write_text_atomic(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     return summary

@@ -20,6 +20,13 @@ its worse arm), and the report compares the worst shard's p95 with the checkpoin
 p95: a learned tokenizer fed motion unlike its training data reconstructs it badly, within its
 training bounds too (real handheld VIVE motion through a tokenizer trained on the simulator: 68 mm
 mean against 0.59 mm held-out).
+
+Out-of-range samples (``tokenizer.api``: action chunks outside the checkpoint's training bounds,
+with ``schemas.action_bounds.RANGE_MARGIN_FRACTION`` of margin) are clamped into the bounds before
+encoding and counted per shard in the manifest (``shards[].tokenizer_out_of_range``). Before any
+shard is written, every shard to write is scanned: when more than ``max_out_of_range`` of all
+samples are outside, nothing is written and :class:`OutOfRangeError` says how many and where,
+unless ``allow_out_of_range``.
 """
 
 from __future__ import annotations
@@ -31,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.action_bounds import MAX_OUT_OF_RANGE_FRACTION, RangeCheck
 from schemas.atomic import open_atomic
 from schemas.hashing import sha256_file
 from schemas.shard_format import (
@@ -44,6 +52,7 @@ from schemas.shard_manifest import (
     MANIFEST_FILE,
     Manifest,
     ManifestError,
+    OutOfRangeCount,
     RoundTrip,
     ShardEntry,
     TokenizerInfo,
@@ -52,18 +61,30 @@ from schemas.shard_manifest import (
     write_manifest,
 )
 from schemas.shard_tar import ShardTarWriter, iter_samples
-from tokenizer.api import Tokenizer
+from tokenizer.api import TokenError, Tokenizer
 from tokenizer.checkpoint import read_config
 from tokenizer.metrics import chunk_errors
 from tokenizer.sources import SourceError, find_shards
 
-__all__ = ["EncodeReport", "encode_shards", "rewrite_shard"]
+__all__ = [
+    "EncodeReport",
+    "OutOfRangeError",
+    "MAX_OUT_OF_RANGE_FRACTION",
+    "encode_shards",
+    "rewrite_shard",
+    "scan_range",
+    "out_of_range_warning",
+]
 
 ProgressFn = Callable[[str, int, int], None]
 
 
 # Shards whose round-trip p95 exceeds the checkpoint's held-out p95 by this factor are reported.
 UNLIKE_TRAINING_FACTOR = 3.0
+
+
+class OutOfRangeError(TokenError):
+    """Too many samples lie outside the tokenizer's training bounds; nothing was written."""
 
 
 @dataclass
@@ -77,6 +98,12 @@ class EncodeReport:
     heldout_pos_mm_p95: float | None = None  # the checkpoint's own, from its training run
     # Shards whose round-trip p95 exceeds UNLIKE_TRAINING_FACTOR x the held-out p95.
     unlike_training: list[str] = field(default_factory=list)
+    out_of_range: int = 0  # samples outside the training bounds (clamped), over every shard
+    out_of_range_by_shard: dict[str, int] = field(default_factory=dict)  # shards with any
+
+    @property
+    def out_of_range_fraction(self) -> float:
+        return self.out_of_range / self.samples if self.samples else 0.0
 
 
 def _npy_bytes(a: np.ndarray) -> bytes:
@@ -85,11 +112,8 @@ def _npy_bytes(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
-    """Rewrite one shard with fresh tokens (via ``NAME.tar.tmp``).
-
-    Returns each sample's round-trip position error (mm): the mean over steps, the worse arm.
-    """
+def _read_samples(path: Path) -> list[tuple[dict, np.ndarray]]:
+    """``[(sample members without old tokens, action (24, 20))]`` of one shard, in order."""
     samples = []
     for sample in iter_samples(path):
         sample.pop(ACTION_TOKEN_EXT, None)  # replaced below
@@ -108,19 +132,42 @@ def rewrite_shard(path: Path, tok: Tokenizer) -> np.ndarray:
                 f"float32 {ACTION_SHAPE}"
             )
         samples.append((sample, a))
+    return samples
+
+
+def _actions(samples: list[tuple[dict, np.ndarray]]) -> np.ndarray:
+    return np.stack([a for _, a in samples]) if samples else np.empty((0, *ACTION_SHAPE))
+
+
+def scan_range(path: Path, tok: Tokenizer) -> RangeCheck:
+    """Which samples of one shard lie outside the tokenizer's training bounds (nothing written)."""
+    return tok.range_check(_actions(_read_samples(path)))
+
+
+def _count(check: RangeCheck) -> OutOfRangeCount:
+    by_dim = {k: v for k, v in check.by_dim().items() if v}
+    return OutOfRangeCount(check.out_of_range, check.margin_fraction, by_dim)
+
+
+def rewrite_shard(path: Path, tok: Tokenizer) -> tuple[np.ndarray, RangeCheck]:
+    """Rewrite one shard with fresh tokens (via ``NAME.tar.tmp``); out-of-range chunks clamped.
+
+    Returns each sample's round-trip position error (mm, against the unclamped action): the mean
+    over steps, the worse arm; and which samples were out of range.
+    """
+    samples = _read_samples(path)
+    actions = _actions(samples)
+    enc = tok.encode_checked(actions, "clamp")
+    tokens = enc.tokens.astype("<i2")
     errors = np.zeros(len(samples))
     if samples:
-        actions = np.stack([a for _, a in samples])
-        tokens = tok.encode(actions).astype("<i2")
         errors = chunk_errors(actions, tok.decode(tokens))["pos_mm"].mean(axis=1).max(axis=1)
-    else:
-        tokens = np.empty((0, tok.num_tokens), "<i2")
     with open_atomic(path, tmp=path.with_name(path.name + SHARD_TMP_SUFFIX)) as f:
         writer = ShardTarWriter(f)
         for (sample, _), t in zip(samples, tokens, strict=True):
             writer.write({**sample, ACTION_TOKEN_EXT: _npy_bytes(t)})
         writer.close()
-    return errors
+    return errors, enc.range
 
 
 def _read_manifest(path: Path) -> Manifest:
@@ -143,14 +190,78 @@ def _check_round_trip(report: EncodeReport, rel: str, entry: ShardEntry) -> None
         report.unlike_training.append(rel)
 
 
+def out_of_range_warning(report: EncodeReport) -> str | None:
+    """The warning to print when some samples were out of range (None when none were)."""
+    if not report.out_of_range:
+        return None
+    worst = max(report.out_of_range_by_shard.items(), key=lambda kv: kv[1])
+    return (
+        f"{report.out_of_range} of {report.samples} samples "
+        f"({100 * report.out_of_range_fraction:.2f} %) lie outside the tokenizer's training "
+        f"bounds: clamped into them before encoding, so their tokens decode to the clamped "
+        f"motion; counted per shard in manifest.json (shards[].tokenizer_out_of_range), most in "
+        f"{worst[0]} ({worst[1]})"
+    )
+
+
+def _add_out_of_range(report: EncodeReport, rel: str, count: OutOfRangeCount | None) -> None:
+    if count is not None and count.samples:
+        report.out_of_range += count.samples
+        report.out_of_range_by_shard[rel] = count.samples
+
+
+def _refuse_out_of_range(
+    tok: Tokenizer,
+    shards: list[Path],
+    rels: list[str],
+    done: set[str],
+    entries: dict[str, ShardEntry],
+    max_fraction: float,
+    progress: ProgressFn | None,
+) -> None:
+    """Scan every shard to write (recorded counts for the others); raise when too many are out."""
+    out, total = 0, 0
+    worst: tuple[int, str] = (0, "")
+    dims: dict[str, int] = {}
+    for i, (rel, path) in enumerate(zip(rels, shards, strict=True)):
+        if progress:
+            progress("check range", i, len(shards))
+        entry = entries.get(rel)
+        if rel in done and entry is not None and entry.tokenizer_out_of_range is not None:
+            count, n = entry.tokenizer_out_of_range, entry.samples
+        else:
+            check = scan_range(path, tok)
+            count, n = _count(check), len(check.outside)
+        out, total = out + count.samples, total + n
+        worst = max(worst, (count.samples, rel))
+        for k, v in count.by_dim.items():
+            dims[k] = dims.get(k, 0) + v
+    if total and out / total > max_fraction:
+        top = ", ".join(f"{k} {v}" for k, v in sorted(dims.items(), key=lambda kv: -kv[1])[:4])
+        raise OutOfRangeError(
+            f"{out} of {total} samples ({100 * out / total:.1f} %) lie outside the tokenizer's "
+            f"training bounds (over the {100 * max_fraction:g} % allowed); most in {worst[1]} "
+            f"({worst[0]}); samples outside per dim: {top}. Nothing was written. Train the "
+            "tokenizer on such motion (umi tokenizer train), or pass --allow-out-of-range to "
+            "encode them clamped into the bounds and counted in manifest.json"
+        )
+
+
 def encode_shards(
     shards_dir: str | Path,
     ckpt_dir: str | Path,
     progress: ProgressFn | None = None,
     name: str | None = None,
     device: str = "cpu",
+    allow_out_of_range: bool = False,
+    max_out_of_range: float = MAX_OUT_OF_RANGE_FRACTION,
 ) -> EncodeReport:
-    """Add RVQ tokens to every shard of ``shards_dir`` with the checkpoint ``ckpt_dir``."""
+    """Add RVQ tokens to every shard of ``shards_dir`` with the checkpoint ``ckpt_dir``.
+
+    Refuses (:class:`OutOfRangeError`, before writing anything) when more than
+    ``max_out_of_range`` of the samples lie outside the training bounds, unless
+    ``allow_out_of_range``; either way they are clamped, flagged and counted.
+    """
     shards_dir, ckpt_dir = Path(shards_dir), Path(ckpt_dir)
     manifest_path = shards_dir / MANIFEST_FILE
     manifest = _read_manifest(manifest_path)
@@ -165,21 +276,28 @@ def encode_shards(
     val = read_config(ckpt_dir).get("metrics", {}).get("val") or {}
     if val.get("prefixes"):
         report.heldout_pos_mm_p95 = float(val["prefixes"][-1]["pos_mm_p95"])
-    for i, path in enumerate(shards):
-        rel = path.relative_to(shards_dir).as_posix()
+    rels = [p.relative_to(shards_dir).as_posix() for p in shards]
+    done = {
+        rel
+        for rel, path in zip(rels, shards, strict=True)
+        if (e := entries.get(rel)) is not None
+        and e.tokenizer_checkpoint_sha256 == ck
+        and e.tokenizer_out_of_range is not None
+        and e.sha256 == sha256_file(path)
+    }
+    if not allow_out_of_range and len(done) < len(rels):  # nothing to write: nothing to refuse
+        _refuse_out_of_range(tok, shards, rels, done, entries, max_out_of_range, progress)
+    for i, (rel, path) in enumerate(zip(rels, shards, strict=True)):
         entry = entries.get(rel)
         if progress:
             progress("tokenize", i, len(shards))
-        if (
-            entry is not None
-            and entry.tokenizer_checkpoint_sha256 == ck
-            and entry.sha256 == sha256_file(path)
-        ):
+        if rel in done and entry is not None:
             report.skipped.append(rel)
             report.samples += entry.samples
+            _add_out_of_range(report, rel, entry.tokenizer_out_of_range)
             _check_round_trip(report, rel, entry)
             continue
-        errors = rewrite_shard(path, tok)
+        errors, check = rewrite_shard(path, tok)
         n = len(errors)
         entry = ShardEntry(
             name=rel,
@@ -197,8 +315,10 @@ def encode_shards(
                 if n
                 else (entry.round_trip_pos_mm if entry is not None else None)
             ),
+            tokenizer_out_of_range=_count(check),
         )
         entries[rel] = entry
+        _add_out_of_range(report, rel, entry.tokenizer_out_of_range)
         _check_round_trip(report, rel, entry)
         report.samples += n
         report.written.append(rel)

@@ -70,10 +70,13 @@ def evaluate_rvq(
 ) -> dict:
     """Round-trip ``chunks`` at every depth prefix (default 1..max depth) and report.
 
-    Returns ``{"num_chunks", "prefixes": [{"depth", "tokens", "bits", errors...}], "levels":
+    Chunks outside the training bounds are clamped before encoding (``Tokenizer.encode_checked``)
+    and scored against their unclamped selves. Returns ``{"num_chunks", "out_of_range",
+    "out_of_range_fraction", "prefixes": [{"depth", "tokens", "bits", errors...}], "levels":
     [usage per level], "min_utilization", "decode_failures", "random_decode_failures"}``.
     """
-    tokens = tok.encode(chunks)
+    enc = tok.encode_checked(chunks)  # out-of-range chunks clamped, as shards get them
+    tokens = enc.tokens
     depths = depths or list(range(1, tok.cfg.max_depth + 1))
     bits_per_token = float(np.log2(tok.codebook_size))
     prefixes = []
@@ -95,6 +98,8 @@ def evaluate_rvq(
     rand = rng.integers(0, tok.codebook_size, (random_strings, tok.num_tokens))
     return {
         "num_chunks": int(len(chunks)),
+        "out_of_range": enc.out_of_range,
+        "out_of_range_fraction": enc.fraction_out,
         "prefixes": prefixes,
         "levels": levels,
         "min_utilization": min(lv["utilization"] for lv in levels),

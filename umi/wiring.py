@@ -5,7 +5,8 @@ it imports the stage that owns the command and hands it the other stage through 
 factory, so nothing is set on a module and the joins exist in every process that runs ``umi``.
 
 - ``umi shard --tokenizer CKPT``: the shard stage writes the shards, then the tokenizer adds
-  ``action_token.npy`` to each (``tokenizer.encode_shards``).
+  ``action_token.npy`` to each (``tokenizer.encode_shards``), warning about samples outside the
+  tokenizer's training bounds and refusing too many of them unless ``--allow-out-of-range``.
 - ``umi shard --blur-faces``: the curate stage's face blurrer is the shard writer's image transform.
 - ``umi view --tokenizer CKPT``: the viewer draws the chunk the tokens decode to beside the real one.
 """
@@ -16,10 +17,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 
-def _tokenize(ckpt: Path, shards_dir: Path) -> None:
-    from tokenizer.encode_shards import encode_shards
+def _tokenize(ckpt: Path, shards_dir: Path, allow_out_of_range: bool) -> None:
+    from schemas.cli import console
+    from tokenizer.encode_shards import encode_shards, out_of_range_warning
 
-    encode_shards(shards_dir, ckpt)
+    rep = encode_shards(shards_dir, ckpt, allow_out_of_range=allow_out_of_range)
+    warning = out_of_range_warning(rep)
+    if warning:
+        console.print(f"[bold yellow]warning:[/] {warning}", highlight=False)
 
 
 def _load_decoder(ckpt: Path):
