@@ -45,8 +45,14 @@ def tracked(T_world_tcp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return out
 
 
-def session_clips(seed: int, task_id: str, minutes: float) -> list[tuple[str, np.ndarray]]:
-    """``[(episode id, chunks (n, 24, 20))]`` for every clip of one simulated session."""
+def session_clips(
+    seed: int, task_id: str, minutes: float, speeds: tuple[float, ...] = (1.0,)
+) -> list[tuple[str, np.ndarray]]:
+    """``[(episode id, chunks (n, 24, 20))]`` for every clip of one simulated session.
+
+    ``speeds`` other than 1 add the same clip replayed that many times faster (sampled every
+    ``speed / FPS`` s of script time; episode id ``...@x1.6``): training-time augmentation.
+    """
     from umi_sim.scene import _place_objects
     from umi_sim.session import session_rngs
     from umi_sim.task import BRIEFS, make_script
@@ -59,34 +65,69 @@ def session_clips(seed: int, task_id: str, minutes: float) -> list[tuple[str, np
     noise = np.random.default_rng([seed, 7])
     out = []
     for i, clip in enumerate(script.clips):
-        t = np.arange(clip.t_start_s, clip.t_end_s, 1.0 / FPS)
-        if len(t) <= CHUNK_STEPS:
-            continue
-        T_r, w_r = script.right.sample(t)
-        T_l, w_l = script.left.sample(t)
-        T_r, T_l = tracked(T_r, noise), tracked(T_l, noise)
-        w_r = w_r + noise.normal(0.0, WIDTH_NOISE_M, len(w_r))
-        w_l = w_l + noise.normal(0.0, WIDTH_NOISE_M, len(w_l))
-        starts = np.arange(len(t) - CHUNK_STEPS)
-        out.append((f"sim{seed}-{task_id}-clip{i:03d}", action_chunks(T_r, w_r, T_l, w_l, starts)))
+        for speed in speeds:
+            t = np.arange(clip.t_start_s, clip.t_end_s, speed / FPS)
+            if len(t) <= CHUNK_STEPS:
+                continue
+            T_r, w_r = script.right.sample(t)
+            T_l, w_l = script.left.sample(t)
+            T_r, T_l = tracked(T_r, noise), tracked(T_l, noise)
+            w_r = w_r + noise.normal(0.0, WIDTH_NOISE_M, len(w_r))
+            w_l = w_l + noise.normal(0.0, WIDTH_NOISE_M, len(w_l))
+            starts = np.arange(len(t) - CHUNK_STEPS)
+            eid = f"sim{seed}-{task_id}-clip{i:03d}" + ("" if speed == 1.0 else f"@x{speed:g}")
+            out.append((eid, action_chunks(T_r, w_r, T_l, w_l, starts)))
     return out
 
 
+def motion_clips(
+    sessions: list[tuple[int, str]], minutes: float, speeds: tuple[float, ...] = (1.0,)
+) -> list[tuple[str, np.ndarray]]:
+    """Every clip of many sessions (``session_clips``), in session order."""
+    return [c for seed, task in sessions for c in session_clips(seed, task, minutes, speeds)]
+
+
+def base_episode(eid: str) -> str:
+    """The clip an (augmented) episode id comes from: ``...clip003@x1.6`` -> ``...clip003``."""
+    return eid.split("@", 1)[0]
+
+
+def task_of(eid: str) -> str:
+    """``sim400-A038-clip003`` -> ``A038``."""
+    return eid.split("-")[1]
+
+
 def motion_chunkset(
-    sessions: list[tuple[int, str]], minutes: float, val_fraction: float = 0.15
+    sessions: list[tuple[int, str]],
+    minutes: float,
+    val_fraction: float = 0.15,
+    clips: list[tuple[str, np.ndarray]] | None = None,
+    held_out_task: str | None = None,
 ) -> ChunkSet:
-    """A :class:`ChunkSet` of many sessions' clips, split by episode (clip), stats from training."""
+    """A :class:`ChunkSet` of many sessions' clips, split by episode (clip), stats from training.
+
+    ``held_out_task``: every clip of that task is held out and every other one trains (a task
+    fold) instead of the split by clip. Augmented copies (``@x`` ids) only ever train: a held-out
+    clip's copies are dropped.
+    """
+    clips = clips if clips is not None else motion_clips(sessions, minutes)
+    base_ids = sorted({base_episode(e) for e, _ in clips})
+    if held_out_task is None:
+        split = assign_split(base_ids, val_fraction, seed=0)
+        held = set(split.val)
+    else:
+        held = {e for e in base_ids if task_of(e) == held_out_task}
+    clips = [(e, c) for e, c in clips if e == base_episode(e) or base_episode(e) not in held]
     chunks, episodes = [], []
-    for seed, task in sessions:
-        for eid, c in session_clips(seed, task, minutes):
-            chunks.append(c)
-            episodes += [eid] * len(c)
+    for eid, c in clips:
+        chunks.append(c)
+        episodes += [eid] * len(c)
     all_chunks = np.concatenate(chunks).astype(np.float32)
     ids = sorted(set(episodes))
     index = {e: i for i, e in enumerate(ids)}
     episode = np.array([index[e] for e in episodes], dtype=np.int64)
-    split = assign_split(ids, val_fraction, seed=0)
-    train, val = sorted(split.train), sorted(split.val)
+    train = [e for e in ids if e not in held]
+    val = sorted(held & set(ids))
     keep = np.isin(episode, [index[e] for e in train])
     return ChunkSet(
         chunks=all_chunks,
@@ -99,5 +140,6 @@ def motion_chunkset(
             "source": "simulated motion",
             "sessions": len(sessions),
             "chunks": len(all_chunks),
+            "held_out": held_out_task or f"clips (val_fraction {val_fraction})",
         },
     )

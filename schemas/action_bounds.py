@@ -137,11 +137,13 @@ def bounds_cover(
 # A chunk counts as inside when every position / gripper value lies within the trained
 # [min, max] widened on each side by this fraction of the dim's trained range, plus DEFAULT_TOL.
 # Why 5 %: the stats' min/max are the extremes of the training chunks, so held-out chunks of the
-# same motion step a little past them (benchmarks/tokenizer.py reports the RVQ error of chunks
-# by excursion band: within 5 % they reconstruct like in-range chunks; the real VIVE chunks that
-# are further out are the ones that reconstruct tens of mm off). A flat dim (an absent arm, a
-# gripper never moved) has range 0, so only DEFAULT_TOL: the tokenizer standardises every dim,
-# and any motion in a dim it never saw move is far outside its training.
+# very motion trained on step a little past them: in benchmarks/tokenizer.py, 3 % of the
+# simulator's held-out chunks lie past [min, max], all by under 5 % of the range (5.3 mm against
+# 0.92 mm inside). With no margin, encoding the tokenizer's own held-out split would be refused
+# (3 % > MAX_OUT_OF_RANGE_FRACTION); with 5 % none of it is flagged, while real VIVE chunks past
+# by more reconstruct 10-150x worse than inside (12-57 mm past by 5-25 %, 17-153 mm beyond).
+# A flat dim (an absent arm, a gripper never moved) has range 0, so only DEFAULT_TOL: the
+# tokenizer standardises every dim, and any motion in a dim it never saw move is far outside.
 RANGE_MARGIN_FRACTION = 0.05
 # Above this fraction of chunks outside, `umi tokenizer encode` / `umi shard --tokenizer` refuse
 # (unless --allow-out-of-range) and `umi bounds` fails: one chunk in a hundred decoding to its
