@@ -38,6 +38,7 @@ __all__ = [
     "ACTION_EXT",
     "ACTION_TOKEN_EXT",
     "META_EXT",
+    "read_action",
     "REQUIRED_EXTS",
     "IMAGE_SHAPE",
     "CAMERA_SIZE_PX",
@@ -151,6 +152,28 @@ def _is_forbidden(ext: str) -> bool:
 def _load_npy(data: bytes) -> np.ndarray:
     array: np.ndarray = np.load(io.BytesIO(data), allow_pickle=False)
     return array
+
+
+def read_action(
+    sample: Mapping[str, object], where: str, error: type[Exception] = ValueError
+) -> np.ndarray:
+    """A raw sample's ``action.npy`` member as float32 ``(24, 20)``; ``error`` naming ``where``
+    (the shard file), the member and what is wrong otherwise (missing, not a plain .npy, wrong
+    dtype or shape)."""
+    key = sample.get("__key__")
+    data = sample.get(ACTION_EXT)
+    if not isinstance(data, bytes):
+        raise error(f"{where}: sample {key} has no {ACTION_EXT}")
+    try:
+        a = _load_npy(data)
+    except ValueError as exc:
+        raise error(f"{where}: member {key}.{ACTION_EXT}: not a plain .npy: {exc}") from None
+    if a.dtype != ACTION_DTYPE or a.shape != ACTION_SHAPE:
+        raise error(
+            f"{where}: member {key}.{ACTION_EXT}: action is {a.dtype} {a.shape}, expected "
+            f"float32 {ACTION_SHAPE}"
+        )
+    return a
 
 
 def _check_image(data: bytes) -> list[str]:

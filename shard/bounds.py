@@ -9,7 +9,6 @@ tokenizer will encode unclamped.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from schemas.action_bounds import RANGE_MARGIN_FRACTION, RangeCheck, chunk_range
 from schemas.errors import UserError
-from schemas.shard_format import ACTION_EXT, ACTION_SHAPE, SHARD_GLOB
+from schemas.shard_format import ACTION_SHAPE, SHARD_GLOB, read_action
 from schemas.shard_tar import iter_samples
 from schemas.stats import StatsDocument
 
@@ -41,21 +40,7 @@ def shard_actions(shards_dir: Path) -> tuple[int, np.ndarray]:
         paths += sorted(sub.glob(SHARD_GLOB))
     actions = []
     for path in paths:
-        for sample in iter_samples(path):
-            if ACTION_EXT not in sample:
-                raise UserError(f"{path}: sample {sample['__key__']} has no {ACTION_EXT}")
-            try:
-                a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
-            except ValueError as exc:
-                raise UserError(
-                    f"{path}: member {sample['__key__']}.{ACTION_EXT}: not a plain .npy: {exc}"
-                ) from None
-            if a.shape != ACTION_SHAPE:
-                raise UserError(
-                    f"{path}: member {sample['__key__']}.{ACTION_EXT}: shape {a.shape}, "
-                    f"expected {ACTION_SHAPE}"
-                )
-            actions.append(a)
+        actions += [read_action(s, str(path), UserError) for s in iter_samples(path)]
     return len(paths), (np.stack(actions) if actions else np.empty((0, *ACTION_SHAPE)))
 
 

@@ -42,11 +42,10 @@ from schemas.action_bounds import MAX_OUT_OF_RANGE_FRACTION, RangeCheck
 from schemas.atomic import open_atomic
 from schemas.hashing import sha256_file
 from schemas.shard_format import (
-    ACTION_DTYPE,
-    ACTION_EXT,
     ACTION_SHAPE,
     ACTION_TOKEN_EXT,
     SHARD_TMP_SUFFIX,
+    read_action,
 )
 from schemas.shard_manifest import (
     MANIFEST_FILE,
@@ -117,21 +116,7 @@ def _read_samples(path: Path) -> list[tuple[dict, np.ndarray]]:
     samples = []
     for sample in iter_samples(path):
         sample.pop(ACTION_TOKEN_EXT, None)  # replaced below
-        key = sample["__key__"]
-        if ACTION_EXT not in sample:
-            raise SourceError(f"{path}: sample {key} has no {ACTION_EXT}")
-        try:
-            a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
-        except ValueError as exc:
-            raise SourceError(
-                f"{path}: member {key}.{ACTION_EXT}: not a plain .npy: {exc}"
-            ) from None
-        if a.dtype != ACTION_DTYPE or a.shape != ACTION_SHAPE:
-            raise SourceError(
-                f"{path}: member {key}.{ACTION_EXT}: action is {a.dtype} {a.shape}, expected "
-                f"float32 {ACTION_SHAPE}"
-            )
-        samples.append((sample, a))
+        samples.append((sample, read_action(sample, str(path), SourceError)))
     return samples
 
 
