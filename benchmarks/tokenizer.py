@@ -365,6 +365,10 @@ def main() -> None:
     ap.add_argument(
         "--augment", default="1", help="speed factors of the training clips, e.g. 0.6,1,1.7"
     )
+    ap.add_argument(
+        "--turns", type=int, default=0, help="copies of every training clip, tool frame turned"
+    )
+    ap.add_argument("--fast-scales", help="FAST scales, e.g. 1,2,5,10 (default FAST_SCALES)")
     ap.add_argument("--train-threads", type=int, default=1, help="torch threads for training")
     ap.add_argument("--threads", default="1,2", help="torch threads for the timings, e.g. 1,2")
     ap.add_argument("--data", choices=("motion", "episodes"), default="motion")
@@ -384,14 +388,15 @@ def main() -> None:
         n_ep, ep_min = (2, 0.5) if args.quick else (4, 1.0)
         data = load_episodes(episodes(args.work, n_ep, ep_min), val_fraction=0.25)
     else:
-        clips = motion.motion_clips(sessions, minutes, speeds)
+        clips = motion.motion_clips(sessions, minutes, speeds, args.turns)
         data = motion.motion_chunkset(sessions, minutes, clips=clips)
     train_chunks, val = data.train, data.val
     print(
         f"{len(data.episode_ids)} episodes: {len(train_chunks)} train / {len(val)} held-out chunks"
-        f" (training speeds {speeds})"
+        f" (training speeds {speeds}, turned copies {args.turns})"
     )
     aug = "" if speeds == (1.0,) else "-aug" + "_".join(f"{x:g}" for x in speeds)
+    aug += f"-turns{args.turns}" if args.turns else ""
     tag = f"{args.data}{aug}-{steps}-{args.batch}-{args.lr:g}"
     t0 = time.perf_counter()
     tok = train_rvq(data, args.work / f"rvq-{tag}", args, steps)
@@ -399,7 +404,10 @@ def main() -> None:
     widths = _widths(tok.stats)
 
     t0 = time.perf_counter()
-    fasts = fit_fast(train_chunks, FAST_SCALES)
+    scales = (
+        tuple(float(x) for x in args.fast_scales.split(",")) if args.fast_scales else FAST_SCALES
+    )
+    fasts = fit_fast(train_chunks, scales)
     bins = [UniformBinning.fit(train_chunks, n) for n in BINS]
     fit_s = time.perf_counter() - t0
 
@@ -414,7 +422,15 @@ def main() -> None:
     rvq_train = evaluate_rvq(tok, train_chunks, depths=[tok.cfg.max_depth], random_strings=10)
     sim_full = evaluate_rvq(tok, val)
 
-    folds = {}
+    folds: dict[str, dict] = {}
+
+    def partial() -> None:
+        # Written after every stage, so that a run cut short still leaves its figures.
+        doc = {"partial": True, "real": {"tracks": real_blocks}, "sim_heldout": sim,
+               "task_folds": {"folds": folds}, "train_steps": steps, "fold_steps": fold_steps}  # fmt: skip
+        args.json.write_text(json.dumps(doc, indent=2) + "\n")
+
+    partial()
     if args.data == "motion" and not args.no_folds:
         for task in TASKS:
             fdata = motion.motion_chunkset(sessions, minutes, clips=clips, held_out_task=task)
@@ -426,6 +442,7 @@ def main() -> None:
                        [UniformBinning.fit(ftrain, 64)], fdata.val, ARMS,
                        _widths(ftok.stats), 0)  # fmt: skip
             folds[task] = fb
+            partial()
             print(f"fold: held-out task {task} ({fb['chunks']} chunks): RVQ pos "
                   f"{fb['pos_mm_mean']:.2f} mm, ratio tokens {fb['equal_error_token_ratio']} bits "
                   f"{fb['equal_error_bits_ratio']}, rotation ratio {fb['rotation_ratio']}, "
@@ -435,7 +452,7 @@ def main() -> None:
     reps = max(1, -(-16384 // len(val)))
     bench = np.concatenate([val] * reps)[:16384]
     speed = {}
-    fast10 = fasts[FAST_SCALES.index(10)]
+    fast10 = fasts[scales.index(10)]
     for th in [int(x) for x in args.threads.split(",")]:
         torch.set_num_threads(th)
         enc_s, tokens = timed(tok.encode, bench, repeat=3)
@@ -517,6 +534,7 @@ def main() -> None:
         "timing_batch": int(len(bench)),
         "data": args.data,
         "train_speeds": list(speeds),
+        "train_turns": args.turns,
         "encode_s_per_chunk": enc_s / len(bench),
         "decode_s_per_chunk": dec_s / len(bench),
         "rvq_levels": sim_full["levels"],

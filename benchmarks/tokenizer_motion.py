@@ -46,13 +46,22 @@ def tracked(T_world_tcp: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def session_clips(
-    seed: int, task_id: str, minutes: float, speeds: tuple[float, ...] = (1.0,)
+    seed: int,
+    task_id: str,
+    minutes: float,
+    speeds: tuple[float, ...] = (1.0,),
+    turns: int = 0,
 ) -> list[tuple[str, np.ndarray]]:
     """``[(episode id, chunks (n, 24, 20))]`` for every clip of one simulated session.
 
-    ``speeds`` other than 1 add the same clip replayed that many times faster (sampled every
-    ``speed / FPS`` s of script time; episode id ``...@x1.6``): training-time augmentation.
+    Training-time augmentation: ``speeds`` other than 1 add the same clip replayed that many
+    times faster (sampled every ``speed / FPS`` s of script time; episode id ``...@x1.6``);
+    ``turns`` adds that many copies with the tool frame turned by a random rotation (``...@r2``):
+    chunks are relative to the current TCP pose, so the same motion seen from a gripper mounted
+    otherwise (a handheld tracker held any way) moves along other local axes.
     """
+    from scipy.spatial.transform import Rotation
+
     from umi_sim.scene import _place_objects
     from umi_sim.session import session_rngs
     from umi_sim.task import BRIEFS, make_script
@@ -77,14 +86,22 @@ def session_clips(
             starts = np.arange(len(t) - CHUNK_STEPS)
             eid = f"sim{seed}-{task_id}-clip{i:03d}" + ("" if speed == 1.0 else f"@x{speed:g}")
             out.append((eid, action_chunks(T_r, w_r, T_l, w_l, starts)))
+            for k in range(turns if speed == 1.0 else 0):
+                turn = np.eye(4)
+                turn[:3, :3] = Rotation.random(random_state=noise).as_matrix()
+                chunks = action_chunks(T_r @ turn, w_r, T_l @ turn, w_l, starts)
+                out.append((f"{eid}@r{k}", chunks))
     return out
 
 
 def motion_clips(
-    sessions: list[tuple[int, str]], minutes: float, speeds: tuple[float, ...] = (1.0,)
+    sessions: list[tuple[int, str]],
+    minutes: float,
+    speeds: tuple[float, ...] = (1.0,),
+    turns: int = 0,
 ) -> list[tuple[str, np.ndarray]]:
     """Every clip of many sessions (``session_clips``), in session order."""
-    return [c for seed, task in sessions for c in session_clips(seed, task, minutes, speeds)]
+    return [c for seed, task in sessions for c in session_clips(seed, task, minutes, speeds, turns)]
 
 
 def base_episode(eid: str) -> str:

@@ -6,12 +6,21 @@ back; FAST and uniform binning are the baselines (section 6). Entry points: :cla
 ``tokenizer.cli.app``.
 """
 
-from tokenizer.api import TokenError, Tokenizer, from_vlm_ids, to_vlm_ids
+from tokenizer.api import (
+    Encoded,
+    OutOfRangeWarning,
+    TokenError,
+    Tokenizer,
+    from_vlm_ids,
+    to_vlm_ids,
+)
 from tokenizer.config import ConfigMismatchError, ModelConfig, QuantizerConfig, TrainConfig
 
 __all__ = [
     "Tokenizer",
     "TokenError",
+    "Encoded",
+    "OutOfRangeWarning",
     "to_vlm_ids",
     "from_vlm_ids",
     "ModelConfig",
