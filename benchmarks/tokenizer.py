@@ -1,14 +1,16 @@
 """Tokenizer benchmark: RVQ (depth prefixes) vs FAST (scale sweep) vs uniform binning (bins sweep).
 
     python benchmarks/tokenizer.py --json out.json [--png out.png] [--work DIR] [--quick]
-        [--data motion|episodes] [--steps N] [--fold-steps N] [--no-folds] [--augment 0.6,1,1.7]
-        [--threads 1,2]
+        [--data motion|episodes] [--steps N] [--fold-steps N] [--no-folds | --only-folds A038,..]
+        [--augment 0.6,1,1.7] [--turns N] [--fast-scales 1,2,5,10] [--threads 1,2]
 
 Training data (``--data motion``, default): many minutes of the simulator's task scripts and motion
 model sampled at 30 Hz without rendering video (``benchmarks/tokenizer_motion.py``), every clip an
 episode, with the fused poses' and widths' measured noise; ``--data episodes``: simulated sessions
 rendered and ingested (slow, few chunks). ``--augment``: speed factors at which every training clip
-is also replayed (held-out clips never are). The RVQ tokenizer, FAST (fitted per scale) and binning
+is also replayed; ``--turns N``: N copies of every training clip with the tool frame turned by a
+random rotation (held-out clips never are augmented). ``--only-folds`` runs those task folds alone
+(one process per fold shares the machine's cores; their JSON holds ``task_folds.folds``). The RVQ tokenizer, FAST (fitted per scale) and binning
 are fitted on the training episodes only.
 
 Every test set gets the same block of figures (``block``): RVQ error by depth prefix, FAST at
@@ -347,6 +349,27 @@ def train_rvq(data, run_dir: Path, args, steps: int):
     return tok
 
 
+def run_folds(tasks, sessions, minutes, clips, tag, args, fold_steps, after=None) -> dict:
+    """Held-out-task folds: train on the other tasks' clips, score on every clip of ``task``."""
+    motion = _motion_module()
+    folds = {}
+    for task in tasks:
+        fdata = motion.motion_chunkset(sessions, minutes, clips=clips, held_out_task=task)
+        ftok = train_rvq(fdata, args.work / f"rvq-{tag}-fold{task}-{fold_steps}", args, fold_steps)
+        ftrain = fdata.train
+        fb = block(ftok, fit_fast(ftrain, FOLD_FAST_SCALES), [UniformBinning.fit(ftrain, 64)],
+                   fdata.val, ARMS, _widths(ftok.stats), 0)  # fmt: skip
+        folds[task] = fb
+        print(f"fold: held-out task {task} ({fb['chunks']} chunks): RVQ pos "
+              f"{fb['pos_mm_mean']:.2f} mm, ratio tokens {fb['equal_error_token_ratio']} bits "
+              f"{fb['equal_error_bits_ratio']}, rotation ratio {fb['rotation_ratio']}, "
+              f"out of range {100 * fb['out_of_range_fraction']:.1f} %, min util "
+              f"{fb['min_codebook_utilization']:.3f}", flush=True)  # fmt: skip
+        if after is not None:
+            after(folds)
+    return folds
+
+
 def _widths(stats) -> tuple[float, float]:
     from schemas.actions import GRIPPER_DIMS
 
@@ -362,6 +385,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, help="RVQ training steps (default 1500, quick 300)")
     ap.add_argument("--fold-steps", type=int, help="training steps per task fold (default --steps)")
     ap.add_argument("--no-folds", action="store_true", help="skip the held-out-task folds")
+    ap.add_argument("--only-folds", help="only these held-out-task folds (e.g. D007,F010)")
     ap.add_argument(
         "--augment", default="1", help="speed factors of the training clips, e.g. 0.6,1,1.7"
     )
@@ -398,6 +422,11 @@ def main() -> None:
     aug = "" if speeds == (1.0,) else "-aug" + "_".join(f"{x:g}" for x in speeds)
     aug += f"-turns{args.turns}" if args.turns else ""
     tag = f"{args.data}{aug}-{steps}-{args.batch}-{args.lr:g}"
+    if args.only_folds:  # a slice of the folds alone, e.g. in a second process
+        done = run_folds(args.only_folds.split(","), sessions, minutes, clips, tag, args,
+                         fold_steps)  # fmt: skip
+        args.json.write_text(json.dumps({"task_folds": {"folds": done}}, indent=2) + "\n")
+        return
     t0 = time.perf_counter()
     tok = train_rvq(data, args.work / f"rvq-{tag}", args, steps)
     train_s = time.perf_counter() - t0
@@ -424,30 +453,16 @@ def main() -> None:
 
     folds: dict[str, dict] = {}
 
-    def partial() -> None:
+    def partial(done: dict | None = None) -> None:
         # Written after every stage, so that a run cut short still leaves its figures.
         doc = {"partial": True, "real": {"tracks": real_blocks}, "sim_heldout": sim,
-               "task_folds": {"folds": folds}, "train_steps": steps, "fold_steps": fold_steps}  # fmt: skip
+               "task_folds": {"folds": done or folds}, "train_steps": steps,
+               "fold_steps": fold_steps}  # fmt: skip
         args.json.write_text(json.dumps(doc, indent=2) + "\n")
 
     partial()
     if args.data == "motion" and not args.no_folds:
-        for task in TASKS:
-            fdata = motion.motion_chunkset(sessions, minutes, clips=clips, held_out_task=task)
-            ftok = train_rvq(
-                fdata, args.work / f"rvq-{tag}-fold{task}-{fold_steps}", args, fold_steps
-            )
-            ftrain = fdata.train
-            fb = block(ftok, fit_fast(ftrain, FOLD_FAST_SCALES),
-                       [UniformBinning.fit(ftrain, 64)], fdata.val, ARMS,
-                       _widths(ftok.stats), 0)  # fmt: skip
-            folds[task] = fb
-            partial()
-            print(f"fold: held-out task {task} ({fb['chunks']} chunks): RVQ pos "
-                  f"{fb['pos_mm_mean']:.2f} mm, ratio tokens {fb['equal_error_token_ratio']} bits "
-                  f"{fb['equal_error_bits_ratio']}, rotation ratio {fb['rotation_ratio']}, "
-                  f"out of range {100 * fb['out_of_range_fraction']:.1f} %, min util "
-                  f"{fb['min_codebook_utilization']:.3f}", flush=True)  # fmt: skip
+        folds.update(run_folds(TASKS, sessions, minutes, clips, tag, args, fold_steps, partial))
 
     reps = max(1, -(-16384 // len(val)))
     bench = np.concatenate([val] * reps)[:16384]
