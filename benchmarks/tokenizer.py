@@ -10,8 +10,8 @@ episode, with the fused poses' and widths' measured noise; ``--data episodes``: 
 rendered and ingested (slow, few chunks). ``--augment``: speed factors at which every training clip
 is also replayed; ``--turns N``: N copies of every training clip with the tool frame turned by a
 random rotation (held-out clips never are augmented). ``--only-folds`` runs those task folds alone
-(one process per fold shares the machine's cores; their JSON holds ``task_folds.folds``). The RVQ tokenizer, FAST (fitted per scale) and binning
-are fitted on the training episodes only.
+(one process per fold shares the machine's cores; their JSON holds ``task_folds.folds``). The RVQ
+tokenizer, FAST (fitted per scale) and binning are fitted on the training episodes only.
 
 Every test set gets the same block of figures (``block``): RVQ error by depth prefix, FAST at
 ``FAST_SCALES`` (dense near the crossings; vocabulary 1024 up to scale 10, sized to fit above, so
