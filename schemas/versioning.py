@@ -32,8 +32,9 @@ SESSION = "1.0"  # raw session directory (session.json and its CSV files)
 EPISODE_MCAP = "1.1"  # one episode as MCAP (1.1: /{side}_tracker/fusion, the fusion decisions)
 LABELS = "1.0"  # per-episode labels sidecar
 SHARD = "1.0"  # WebDataset training shards (meta.json, stats)
-# manifest.json of a shard folder; 1.1 added qc_excluded (episodes left out for QC error flags).
-SHARD_MANIFEST = "1.1"
+# manifest.json of a shard folder; 1.1 added qc_excluded (episodes left out for QC error flags),
+# 1.2 shards[].tokenizer_out_of_range (samples outside the tokenizer's training bounds).
+SHARD_MANIFEST = "1.2"
 CATALOG = "1.3"  # Parquet catalog tables (schemas/catalog_v1.md), in each file's metadata
 
 # What every artifact records as the software that wrote it (MCAP metadata, manifests, catalogs).

@@ -29,6 +29,7 @@ from schemas.hashing import sha256_file
 from schemas.shard_manifest import read_manifest, write_manifest
 from schemas.shard_tar import ShardTarError, ShardTarWriter, iter_stream_samples, read_index
 from schemas.verify import VerifyError, verify_episodes, verify_shards
+from schemas.versioning import SHARD_MANIFEST
 from shard.loader import SampleDecodeError, ShardMapDataset, make_train_dataset
 from tokenizer.config import TrainConfig
 from tokenizer.train import train
@@ -331,7 +332,7 @@ def test_qc_error_flags_keep_episodes_out_of_training(written_shards, labelled_e
     account = run_shard([episodes], tmp_path / "gated", shard_options(labels))
     m = account.manifest
     assert [e.episode for e in m.qc_excluded] == [first.episode]
-    assert "swapped_grippers" in m.qc_excluded[0].reason and m.schema_version == "1.1"
+    assert "swapped_grippers" in m.qc_excluded[0].reason and m.schema_version == SHARD_MANIFEST
     assert m.dropped["qc_flagged"] == first.frames
     assert first.episode not in {e.episode for e in m.episodes}
     assert account.frames_in == clean_account.frames_in  # frames in = written + dropped

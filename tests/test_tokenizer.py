@@ -285,7 +285,8 @@ def test_cli_train_eval_encode_export(tmp_path, chunks):
     assert json.loads((tmp_path / "e.json").read_text())["num_chunks"] == 30  # val episode
     r = runner.invoke(app, ["eval", str(ck), str(shards), "--json"])  # JSON alone on stdout
     assert r.exit_code == 0 and json.loads(r.stdout)["num_chunks"] == 30, r.output
-    r = runner.invoke(app, ["encode", str(shards), "--tokenizer", str(ck)])
+    # ep-b (validation, frames 300-330) leaves ep-a's bounds: allowed, clamped and counted
+    r = runner.invoke(app, ["encode", str(shards), "--tokenizer", str(ck), "--allow-out-of-range"])
     assert r.exit_code == 0, r.output
     assert "2 written" in r.output and "round trip: position p95" in r.output
     r = runner.invoke(app, ["export", str(ck), "-o", str(tmp_path / "exp")])
@@ -521,3 +522,22 @@ def test_torchrun_ddp_reduces_codebook_statistics_across_ranks(tmp_path, chunks)
         if name.endswith("cluster_size"):
             assert abs(float(sizes.sum()) - per_step) < 1.0, (name, float(sizes.sum()))
     assert Tokenizer.load(ck).encode(chunks[:4]).shape == (4, 27)
+
+
+def test_fast_takes_chunks_far_outside_its_training_range():
+    """Real motion beyond the fitted DCT range (the D007 fold of the benchmark crashed FAST's
+    encoder): its integers are clipped into the BPE alphabet, so it encodes and decodes to finite
+    motion (with the large error the benchmark counts); chunks inside the range round-trip."""
+    from tokenizer.fast import FastTokenizer
+
+    train = synthetic_chunks(300, seed=1)
+    fast = FastTokenizer.fit(train, scale=10.0, vocab_size=1024)
+    inside = fast.decode(fast.encode(train[:20]))[0]
+    far = train[:20].copy()
+    far[..., :3] *= 50.0  # positions 50x the trained span, shifted far from it
+    far[..., :3] += 10.0
+    tokens = fast.encode(far)
+    decoded, failed = fast.decode(tokens)
+    assert len(tokens) == 20 and decoded.shape == far.shape
+    assert np.isfinite(decoded).all()
+    assert np.abs(inside - train[:20]).max() < np.abs(decoded - far).max()

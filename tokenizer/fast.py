@@ -36,6 +36,10 @@ class FastTokenizer:
     bpe: ByteLevelBPETokenizer
     time_horizon: int
     action_dim: int
+    # Distinct DCT integers of the training chunks (the BPE alphabet): chunks beyond them, at
+    # either end, are clipped into it (chr() of a larger value is no trained symbol, and past
+    # U+D7FF not even a string BPE can take).
+    alphabet_size: int = 0
 
     @classmethod
     def fit(
@@ -65,11 +69,13 @@ class FastTokenizer:
         )
         bpe = ByteLevelBPETokenizer()
         bpe._tokenizer.train_from_iterator(strings, trainer=trainer)
-        return cls(scale, lo, vocab_size, norm, bpe, t, d)
+        return cls(scale, lo, vocab_size, norm, bpe, t, d, needed)
 
     def _strings(self, chunks: np.ndarray) -> list[str]:
         coeff = np.around(dct(self.normalizer(chunks), axis=1, norm="ortho") * self.scale)
-        coeff = np.maximum(coeff.reshape(len(chunks), -1) - self.min_token, 0).astype(int)
+        coeff = coeff.reshape(len(chunks), -1) - self.min_token
+        top = self.alphabet_size - 1 if self.alphabet_size else None
+        coeff = np.clip(coeff, 0, top).astype(int)
         return ["".join(map(chr, row)) for row in coeff]
 
     def encode(self, chunks: np.ndarray) -> list[list[int]]:

@@ -25,7 +25,6 @@ an account of what was read and dropped.
 
 from __future__ import annotations
 
-import io
 import json
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -40,11 +39,10 @@ from schemas.actions import CHUNK_STEPS, action_chunks
 from schemas.episode_read import read_episode
 from schemas.errors import UserError
 from schemas.shard_format import (
-    ACTION_DTYPE,
     ACTION_EXT,
-    ACTION_SHAPE,
     META_EXT,
     SHARD_GLOB,
+    read_action,
 )
 from schemas.shard_manifest import MANIFEST_FILE, ManifestError, read_manifest
 from schemas.shard_tar import iter_samples, iter_stream_samples
@@ -121,17 +119,11 @@ def _read_shard(path: Path | str) -> tuple[list[np.ndarray], list[str], Counter]
     for sample in _samples(path):
         key = sample["__key__"]
         if ACTION_EXT in sample:
-            where = f"{path}: member {key}.{ACTION_EXT}"
-            try:
-                a = np.load(io.BytesIO(sample[ACTION_EXT]), allow_pickle=False)
-            except (ValueError, EOFError, OSError) as exc:
-                raise SourceError(f"{where}: not a plain .npy array: {exc}") from None
-            if a.dtype != ACTION_DTYPE or a.shape != ACTION_SHAPE:
-                raise SourceError(
-                    f"{where}: action is {a.dtype} {a.shape}, expected float32 {ACTION_SHAPE}"
-                )
+            a = read_action(sample, str(path), SourceError)
             if not np.isfinite(a).all():
-                raise SourceError(f"{where}: action has non-finite values")
+                raise SourceError(
+                    f"{path}: member {key}.{ACTION_EXT}: action has non-finite values"
+                )
             actions[key] = a
         if META_EXT in sample:
             try:
