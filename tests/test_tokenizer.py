@@ -534,10 +534,9 @@ def test_fast_takes_chunks_far_outside_its_training_range():
     fast = FastTokenizer.fit(train, scale=10.0, vocab_size=1024)
     inside = fast.decode(fast.encode(train[:20]))[0]
     far = train[:20].copy()
-    far[..., :3] *= 50.0  # positions 50x the trained span, shifted far from it
-    far[..., :3] += 10.0
+    far[..., :9] *= 1e5  # positions and rotations far beyond anything trained
     tokens = fast.encode(far)
     decoded, failed = fast.decode(tokens)
     assert len(tokens) == 20 and decoded.shape == far.shape
-    assert np.isfinite(decoded).all()
+    assert np.isfinite(decoded).all() and not failed.all()  # in the alphabet: BPE decodes it
     assert np.abs(inside - train[:20]).max() < np.abs(decoded - far).max()
