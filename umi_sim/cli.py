@@ -78,29 +78,30 @@ def simulate_command(
     out_dir = out_dir or out_old
     if out_dir is None:
         fail("Missing option '-o' / '--out': the folder to write the session into")
-    writable_dir(out_dir, "session folder")
     if task is not None and task not in BRIEFS:
         fail(f"unknown task {task!r}; known: {', '.join(sorted(BRIEFS))}")
+    resolution_wh = _parse_resolution(resolution)
+    faults = tuple(fault or ())
+    unknown = sorted(set(faults) - set(FAULTS))
+    if unknown:
+        fail(f"unknown fault(s) {', '.join(unknown)}; see `umi simulate --list-faults`")
+    writable_dir(out_dir, "session folder")  # after the arguments: a refused run leaves nothing
     if calibration:
         from umi_sim.calibration import simulate_calibration
 
         try:
             with progress_bar(console) as progress:
                 path = simulate_calibration(
-                    out_dir, seed=seed, resolution=_parse_resolution(resolution), progress=progress
+                    out_dir, seed=seed, resolution=resolution_wh, progress=progress
                 )
         except FileExistsError as exc:
             fail(str(exc))
         out.print(f"Calibration recording in {path}: run `umi calibrate {path}`.")
         raise typer.Exit(EXIT_OK)
-    faults = tuple(fault or ())
-    unknown = sorted(set(faults) - set(FAULTS))
-    if unknown:
-        fail(f"unknown fault(s) {', '.join(unknown)}; see `umi simulate --list-faults`")
     config = SimConfig(
         seed=seed,
         minutes=minutes,
-        resolution=_parse_resolution(resolution),
+        resolution=resolution_wh,
         faults=faults,
         offset_ms=offset_ms,
         task_id=task,
