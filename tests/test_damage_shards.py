@@ -172,7 +172,7 @@ def test_encode_never_rewrites_a_shard_it_could_not_read_whole(clean, tmp_path, 
     damage(folder / SHARD, how)
     before = (folder / SHARD).read_bytes()
     entry_before = read_manifest(folder / "manifest.json").shards[1]
-    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt)
+    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt, "--allow-out-of-range")
     assert r.exit_code == 1 and f"failed {SHARD}" in r.output and "1 failed" in r.output
     assert (folder / SHARD).read_bytes() == before
     entries = read_manifest(folder / "manifest.json").shards
@@ -201,7 +201,7 @@ def test_encode_refuses_a_pickle_member(clean, tmp_path):
         folder / "manifest.json", type(manifest)(**{**manifest.__dict__, "shards": tuple(entries)})
     )
     before = path.read_bytes()
-    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt)
+    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt, "--allow-out-of-range")
     assert r.exit_code == 1 and "extra.pkl is pickle-based" in r.output
     assert path.read_bytes() == before
 
@@ -251,7 +251,7 @@ def test_damaged_manifest_stats_and_checkpoint(clean, tmp_path, how):
     folder = copy(shards, tmp_path / "m")
     damage(folder / "manifest.json", how)
     before = {p.name: p.read_bytes() for p in folder.glob("shard-*.tar")}
-    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt)
+    r = cli("tokenizer", "encode", folder, "--tokenizer", ckpt, "--allow-out-of-range")
     assert r.exit_code == 2 and "manifest.json" in r.output
     assert {p.name: p.read_bytes() for p in folder.glob("shard-*.tar")} == before
     r = cli("verify", folder)

@@ -245,7 +245,12 @@ def test_ray_qc_detect_writes_the_local_executors_bytes(local_ingest, ray_cluste
     }
     assert reports["ray"].checked == reports["local"].checked and len(reports["ray"].checked) > 2
     assert [Path(p).name for p in reports["ray"].failed] == ["zz_truncated_ep0000.mcap"]
-    assert list(reports["ray"].failed.values()) == list(reports["local"].failed.values())
+    # The same reason, naming each copy's own file.
+    reasons = {
+        name: [why.replace(str(copies[name]), "COPY") for why in reports[name].failed.values()]
+        for name in reports
+    }
+    assert reasons["ray"] == reasons["local"] and "COPY/zz_truncated" in reasons["ray"][0]
     assert (copies["ray"] / catalog.QC_FLAGS_FILE).exists()
     assert _files(copies["ray"]) == _files(copies["local"])
 
