@@ -173,8 +173,10 @@ def split_clashes(sources: list[str | Path]) -> tuple[list[str | Path], list[Ses
             else _session_id(Path(source))
         )
         holder = first.setdefault(sid, source)
-        if _same_source(holder, source):  # the same folder twice: skipped the second time
+        if holder is source:
             keep.append(source)
+        elif _same_source(holder, source):
+            continue  # the same folder given twice: one task, not two writing the same files
         else:
             clashes.append(_clash(source, sid, str(holder), "an earlier folder of this run"))
     return keep, clashes
