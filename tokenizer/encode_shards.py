@@ -308,13 +308,15 @@ def encode_shards(
     if val.get("prefixes"):
         report.heldout_pos_mm_p95 = float(val["prefixes"][-1]["pos_mm_p95"])
     rels = [p.relative_to(shards_dir).as_posix() for p in shards]
+    # Each shard read once for its hash: what decides both "already done" and "damaged since".
+    found = {rel: sha256_file(path) for rel, path in zip(rels, shards, strict=True)}
     done = {
         rel
-        for rel, path in zip(rels, shards, strict=True)
+        for rel in rels
         if (e := entries.get(rel)) is not None
         and e.tokenizer_checkpoint_sha256 == ck
         and e.tokenizer_out_of_range is not None
-        and e.sha256 == sha256_file(path)
+        and e.sha256 == found[rel]
     }
     if not allow_out_of_range and len(done) < len(rels):  # nothing to write: nothing to refuse
         _refuse_out_of_range(tok, shards, rels, done, entries, max_out_of_range, progress)
@@ -322,9 +324,8 @@ def encode_shards(
         entry = entries.get(rel)
         if progress:
             progress("tokenize", i, len(shards))
-        found = sha256_file(path)
-        if entry is not None and entry.sha256 != found:
-            report.failed.append(ShardFailure(rel, _mismatch(path, found, entry.sha256)))
+        if entry is not None and entry.sha256 != found[rel]:
+            report.failed.append(ShardFailure(rel, _mismatch(path, found[rel], entry.sha256)))
             continue
         if rel in done and entry is not None:
             report.skipped.append(rel)
