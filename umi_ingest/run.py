@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Literal
 
 from schemas import catalog
-from schemas.atomic import OutputPathError, writable_dir
+from schemas.atomic import OutputPathError
 from schemas.executor import Executor, ExecutorOptions, Report, TaskFailed
 from schemas.storage import StorageError, is_remote
 from schemas.versioning import software_version
@@ -111,8 +111,12 @@ def find_sessions(paths: list[str | Path], storage_options: dict | None = None) 
     return found
 
 
-def _session_id(source: Path) -> str:
-    """The session's id from its session.json when that much can be read, else the folder name."""
+def _session_id(source: str | Path) -> str:
+    """The session's id from its session.json when that much can be read, else the folder name
+    (a URL's last part: its session.json is read where it is downloaded, by its worker)."""
+    if is_remote(source):
+        return str(source).rstrip("/").rsplit("/", 1)[-1]
+    source = Path(source)
     try:
         sid = json.loads((source / "session.json").read_text()).get("session_id")
         return sid if isinstance(sid, str) and sid else source.name
@@ -167,11 +171,7 @@ def split_clashes(sources: list[str | Path]) -> tuple[list[str | Path], list[Ses
     keep: list[str | Path] = []
     clashes = []
     for source in sources:
-        sid = (
-            str(source).rstrip("/").rsplit("/", 1)[-1]
-            if is_remote(source)
-            else _session_id(Path(source))
-        )
+        sid = _session_id(source)
         holder = first.setdefault(sid, source)
         if holder is source:
             keep.append(source)
@@ -203,7 +203,7 @@ def ingest_one(
 
 def _ingest_one(source, out_dir, options, progress, storage_options) -> SessionOutcome:
     store = IngestStore(str(out_dir), storage_options or {})
-    sid = str(source).rstrip("/").rsplit("/", 1)[-1]
+    sid = str(source).rstrip("/").rsplit("/", 1)[-1]  # the folder's name until it is read
     before = None
     try:
         root = local_session(str(source), store.options)
@@ -328,7 +328,7 @@ def _unfinished(task: SessionTask, failed: TaskFailed) -> SessionOutcome:
         traceback.format_exception(failed.error) if failed.error is not None else [failed.reason]
     )
     source = task.source
-    sid = source.rstrip("/").rsplit("/", 1)[-1] if is_remote(source) else _session_id(Path(source))
+    sid = _session_id(source)
     outcome = SessionOutcome(
         task.source,
         sid,
@@ -357,8 +357,6 @@ def ingest_many(
     storage_options = storage_options or {}
     store = IngestStore(str(out_dir), storage_options)
     try:
-        if isinstance(out_dir, Path):
-            writable_dir(out_dir)  # names what is wrong: a file, a parent that is a file, ...
         store.check_writable()
     except (OutputPathError, StorageError) as exc:  # it names the folder or URL and why
         raise OutputError(str(exc)) from exc

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from schemas import catalog
-from schemas.atomic import write_bytes_atomic
+from schemas.atomic import writable_dir, write_bytes_atomic
 from schemas.mcap_format import read_episode_info
 from schemas.storage import (
     Location,
@@ -132,14 +132,12 @@ class IngestStore:
                 (self.folder / rel).unlink(missing_ok=True)
 
     def check_writable(self) -> None:
-        """Raise ``OSError``/``StorageError`` when the output cannot be written (before any work)."""
+        """Raise ``OutputPathError``/``StorageError`` when the output cannot be written (before
+        any work): a folder as ``schemas.atomic.writable_dir`` checks one, a URL by reaching it."""
         if self.remote:
             self._loc().exists()  # reachable, with working credentials
             return
-        self.folder.mkdir(parents=True, exist_ok=True)
-        probe = self.folder / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
+        writable_dir(self.folder)
 
     # -- one session (in its worker) --------------------------------------------------------------
     def previous(self, session_id: str) -> Previous | None:
