@@ -61,11 +61,11 @@ def _is_url(path: StrPath) -> bool:
     return "://" in str(path)
 
 
-def writable_dir(path: StrPath, what: str = "output folder") -> Path:
-    """``path`` as a folder this process can write into (created with its parents if missing).
-    A URL (``s3://...``) is left to the storage layer, which commits objects whole."""
+def writable_dir(path: StrPath, what: str = "output folder") -> None:
+    """Check that ``path`` is a folder this process can write into (created with its parents if
+    missing). A URL (``s3://...``) is left to the storage layer, which commits objects whole."""
     if _is_url(path):
-        return Path(path)
+        return
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise OutputPathError(f"{path}: cannot write the {what}: it is a file, not a folder")
@@ -78,20 +78,19 @@ def writable_dir(path: StrPath, what: str = "output folder") -> Path:
         raise OutputPathError(
             f"{path}: cannot write the {what}: {exc.strerror or exc}" + _blocker(path)
         ) from None
-    return path
 
 
-def writable_file(path: StrPath, what: str = "output file") -> Path:
-    """``path`` as a file this process can create or replace (its folder created if missing)."""
+def writable_file(path: StrPath, what: str = "output file") -> None:
+    """Check that ``path`` is a file this process can create or replace (its folder created if
+    missing). A URL is left to the storage layer, as in :func:`writable_dir`."""
     if _is_url(path):
-        return Path(path)
+        return
     path = Path(path)
     if path.is_dir():
         raise OutputPathError(f"{path}: cannot write the {what}: it is a folder; give a file name")
     if path.exists() and not os.access(path, os.W_OK):
         raise OutputPathError(f"{path}: cannot write the {what}: permission denied")
     writable_dir(path.parent, f"folder of the {what}")
-    return path
 
 
 def _blocker(path: Path) -> str:

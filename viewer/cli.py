@@ -220,7 +220,9 @@ def make_view_command(load_decoder: LoadDecoder | None = None) -> Callable[..., 
             rec.flush()
             _report(summary, json_out)
             _exit(summary)
-        out = save if save is not None else writable_file(default_rrd_path(path), "recording")
+        out = save if save is not None else default_rrd_path(path)
+        if save is None:
+            writable_file(out, "recording")
         with console.status(f"logging {path} ..."):
             summary = save_rrd(
                 path, out, labels=labels, decode_tokens=decode_tokens, session=session
