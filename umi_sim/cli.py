@@ -47,6 +47,15 @@ def simulate_command(
     task: Annotated[
         str | None, typer.Option(help="Task brief id (default: chosen by seed).")
     ] = None,
+    realism: Annotated[
+        str,
+        typer.Option(
+            help="How human the recording is: 'clean' (scripted minimum-jerk operator, ideal "
+            "sensors; the output of before) or 'human' (co-articulated, hesitant, correcting "
+            "operator; 1-4 clips per episode; wandering tracker bias, lens distortion, "
+            "calibrated extrinsics). See docs/sim_realism.md.",
+        ),
+    ] = "clean",
     list_faults: Annotated[
         bool, typer.Option("--list-faults", help="List faults and exit.")
     ] = False,
@@ -67,7 +76,7 @@ def simulate_command(
     that no pipeline stage reads.
     """
     from umi_sim.faults import FAULTS
-    from umi_sim.session import SimConfig
+    from umi_sim.session import REALISM_LEVELS, SimConfig
     from umi_sim.session import simulate as run
     from umi_sim.task import BRIEFS
 
@@ -85,6 +94,8 @@ def simulate_command(
     unknown = sorted(set(faults) - set(FAULTS))
     if unknown:
         fail(f"unknown fault(s) {', '.join(unknown)}; see `umi simulate --list-faults`")
+    if realism not in REALISM_LEVELS:
+        fail(f"--realism: {realism!r} is not one of {', '.join(REALISM_LEVELS)}")
     writable_dir(out_dir, "session folder")  # after the arguments: a refused run leaves nothing
     if calibration:
         from umi_sim.calibration import simulate_calibration
@@ -105,6 +116,7 @@ def simulate_command(
         faults=faults,
         offset_ms=offset_ms,
         task_id=task,
+        realism=realism,
     )
     try:
         with progress_bar(console) as progress:

@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from schemas import versioning
 from schemas.atomic import atomic_directory
+from schemas.errors import UserError
 from schemas.intrinsics import Intrinsics
 from schemas.poses import invert_T, make_T
 from schemas.raw_logs import (
@@ -29,6 +30,7 @@ from umi_sim.camera import CameraClock, FrameTimes, H264Writer, frame_times
 from umi_sim.damage import damage_files
 from umi_sim.faults import check_faults
 from umi_sim.files import as_list, write_json
+from umi_sim.human import make_human_script
 from umi_sim.render import FingerGeometry, Scene, default_intrinsics, render_frame
 from umi_sim.rig import Rig, make_rig
 from umi_sim.task import BRIEFS, WIDTH_RANGE_M, Script, make_script
@@ -42,6 +44,10 @@ TAG_SIZE_M = 0.016
 Progress = Callable[[str, int, int], None]
 _Result = TypeVar("_Result")
 
+# ``clean``: the scripted robot-like operator of before (its output is unchanged); ``human``: the
+# operator of umi_sim.human and the sensor flaws of docs/sim_realism.md.
+REALISM_LEVELS = ("clean", "human")
+
 
 @dataclass(frozen=True)
 class SimConfig:
@@ -51,6 +57,11 @@ class SimConfig:
     faults: tuple[str, ...] = ()
     offset_ms: float | None = None  # camera-to-tracker latency; random 20-60 ms when None
     task_id: str | None = None
+    realism: str = "clean"
+
+    def __post_init__(self) -> None:
+        if self.realism not in REALISM_LEVELS:
+            raise UserError(f"realism: {self.realism!r} is not one of {', '.join(REALISM_LEVELS)}")
 
 
 @dataclass(frozen=True)
@@ -109,7 +120,10 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
     scene = Scene.generate(cfg.seed, list(brief.objects))
     rig = make_rig(rng["rig"])
     duration_s = cfg.minutes * 60.0
-    script = make_script(brief, scene.object_positions, duration_s, rng["task"])
+    if cfg.realism == "human":
+        script = make_human_script(brief, scene.object_positions, duration_s, rng["task"])
+    else:
+        script = make_script(brief, scene.object_positions, duration_s, rng["task"])
     truth: dict = {"faults": [], "clock": {}, "roles": {}}
     if "stuck_gripper" in cfg.faults:
         script.right.width_m = [script.right.width_m[0]] * len(script.right.width_m)

@@ -188,6 +188,26 @@ class Clip:
     t_end_s: float
 
 
+@dataclass(frozen=True)
+class Effect:
+    """One thing the ``human`` operator (umi_sim.human) did that the scripted one never does."""
+
+    effect: str
+    side: str
+    t_s: float  # when it began, seconds since the session's host epoch
+    step: int | None  # index into Script.steps; None while the hand is idle
+    figures: dict[str, float]  # what was drawn, each name with its unit
+
+
+@dataclass
+class Episode:
+    """One START..STOP of the ``human`` operator: its clips and how late the buttons were pressed."""
+
+    start_delay_s: float
+    stop_delay_s: float = 0.0
+    clips: list[int] = field(default_factory=list)
+
+
 @dataclass
 class Script:
     right: Trajectory
@@ -196,6 +216,10 @@ class Script:
     steps: list[Step] = field(default_factory=list)
     events: list[tuple[float, str]] = field(default_factory=list)
     duration_s: float = 0.0
+    # What the ``human`` realism level drew (umi_sim.human); empty at ``clean``.
+    effects: list[Effect] = field(default_factory=list)
+    episodes: list[Episode] = field(default_factory=list)
+    realism_params: dict[str, object] = field(default_factory=dict)
 
 
 def approach_rotation(yaw_rad: float, pitch_rad: float) -> Rotation:

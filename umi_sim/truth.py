@@ -12,6 +12,17 @@ from umi_sim.task import Script
 
 SIM_VERSION = "1.0"
 
+HUMAN_README = (
+    "\n## Realism `human`: how the steps are labelled\n\n"
+    "As a person labels the video (docs/sim_realism.md): a failed grasp and its re-grasp are one "
+    "`grasp` step; a corrective sub-move belongs to the step whose target it corrects; a pause "
+    "belongs to the step it interrupts; a within-hand re-grasp belongs to the step that holds the "
+    "object; a hand that comes over to steady the work does not make a step `both`; between two "
+    "overlapping steps the boundary is the middle of the overlap. One START..STOP may hold 1-4 "
+    "clips; time between clips, and between START/STOP and the task, is in no clip. "
+    "`truth.json` `realism` lists every effect drawn.\n"
+)
+
 
 def write_truth(
     gt: Path, cfg, script: Script, frames, rig: Rig, host_epoch_ns, truth, logs
@@ -28,6 +39,7 @@ def write_truth(
         "- `trackers/<serial>.npz`: per log row (in file order): `host_time_ns`, `true_time_ns`, "
         "`T_universe_tracker_true` (N,4,4), `kind` (0 normal, 1 outlier, 2 dropout, 3 duplicate, "
         "4 out of order, 5 injected fault).\n"
+        + (HUMAN_README if getattr(cfg, "realism", "clean") == "human" else "")
     )
     for side, ft in frames.items():
         extra = truth.pop(f"_frames_{side}")
@@ -95,6 +107,24 @@ def write_truth(
                 for s in script.steps
             ],
             "events": [{"host_time_ns": ns(t), "event": e} for t, e in script.events],
+            "realism": {
+                "level": getattr(cfg, "realism", "clean"),
+                "meaning": "each effect drawn (docs/sim_realism.md); t_s: seconds since the "
+                "host epoch; step: index into steps (null while the hand is idle)",
+                **({"params": script.realism_params} if script.realism_params else {}),
+                **({"episodes": [e.__dict__ for e in script.episodes]} if script.episodes else {}),
+                "effects": [
+                    {
+                        "effect": e.effect,
+                        "side": e.side,
+                        "t_s": e.t_s,
+                        "t_ns": ns(e.t_s),
+                        "step": e.step,
+                        **e.figures,
+                    }
+                    for e in script.effects
+                ],
+            },
         }
     )
     write_json(gt / "truth.json", truth)
