@@ -11,19 +11,28 @@ import json
 from collections import Counter
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 from typer.testing import CliRunner
 
 from schemas.errors import UserError
+from schemas.intrinsics import Intrinsics
+from schemas.raw_logs import read_tracker_log
+from schemas.session import load_session
 from umi.cli import app
+from umi.wiring import simulate_session
 from umi_ingest.run import ingest_many
 from umi_ingest.session import IngestOptions
 from umi_sim.human import HumanParams, make_human_script
 from umi_sim.motion import Trajectory
+from umi_sim.render import default_intrinsics, lens_intrinsics, render_frame
 from umi_sim.scene import Scene
-from umi_sim.session import SimConfig, session_rngs, simulate
+from umi_sim.session import SimConfig, session_rig, session_rngs, simulate
 from umi_sim.task import BRIEFS, Script, make_script
+from umi_sim.trackers import NORMAL
 
 runner = CliRunner(env={"COLUMNS": "200", "NO_COLOR": "1"})
 MOTION_EFFECTS = (
@@ -204,9 +213,113 @@ def test_steps_tile_each_clip_in_order(human):
 
 @pytest.fixture(scope="module")
 def human_session(tmp_path_factory) -> Path:
+    """One short session through ``umi simulate``'s own path: calibration included."""
     root = tmp_path_factory.mktemp("human")
-    config = SimConfig(seed=3, minutes=0.5, resolution=(160, 120), realism="human", task_id="B012")
+    config = SimConfig(seed=3, minutes=0.4, resolution=(320, 240), realism="human", task_id="B012")
+    return simulate_session(root / "s", config).session_dir
+
+
+@pytest.fixture(scope="module")
+def clean_session(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("clean")
+    config = SimConfig(seed=3, minutes=0.2, resolution=(160, 120), task_id="B012")
     return simulate(root / "s", config).session_dir
+
+
+def tracker_error(session: Path, role: str) -> tuple[np.ndarray, np.ndarray]:
+    """Times (s) and logged-minus-true position (m) of a tracker's normal rows, in time order."""
+    doc = load_session(session)
+    serial = next(t["serial"] for t in doc["trackers"] if t["role"] == role)
+    log = read_tracker_log(session / "trackers" / f"{serial}.csv")
+    with np.load(session / "ground_truth" / "trackers" / f"{serial}.npz") as z:
+        true_T, kind, t_ns = z["T_universe_tracker_true"], z["kind"], z["true_time_ns"]
+    ok = (kind == NORMAL) & log.pose_valid
+    order = np.argsort(t_ns[ok], kind="stable")
+    error = (log.T[ok, :3, 3] - true_T[ok, :3, 3])[order]
+    return t_ns[ok][order] / 1e9, error
+
+
+@pytest.mark.parametrize("role", ["static_reference", "right_gripper"])
+def test_tracker_error_wanders_at_human_and_is_white_at_clean(human_session, clean_session, role):
+    """Still VIVE devices (fixtures/vive_libsurvive) err in a correlated way: the jitter stays
+    correlated for ~0.13 s and a bias wanders over seconds, so neighbouring rows err alike."""
+
+    def lag1(e: np.ndarray) -> float:
+        e = e - e.mean(axis=0)
+        return float(np.mean(np.sum(e[1:] * e[:-1], 0) / np.sum(e * e, 0)))
+
+    _, clean_error = tracker_error(clean_session, role)
+    _, human_error = tracker_error(human_session, role)
+    assert abs(lag1(clean_error)) < 0.1
+    assert lag1(human_error) > 0.9
+    # The bias: a 1 s mean that is not zero, at the scale the truth says was drawn.
+    truth = json.loads((human_session / "ground_truth" / "truth.json").read_text())
+    drawn = next(v for v in truth["realism"]["trackers"].values() if v["role"] == role)
+    assert 0.1e-3 <= drawn["bias_std_m"] <= 1e-3 and 0.1 <= drawn["jitter_tau_s"] <= 0.15
+    assert np.max(np.abs(np.median(human_error, axis=0))) < 5 * drawn["bias_std_m"]
+
+
+def test_cameras_have_a_lens_in_the_video_and_in_session_json(human_session, clean_session):
+    truth = json.loads((human_session / "ground_truth" / "truth.json").read_text())
+    for session, distorted in ((human_session, True), (clean_session, False)):
+        for camera in load_session(session)["cameras"]:
+            intrinsics = Intrinsics.from_json(camera["intrinsics"])
+            assert intrinsics.distorted == distorted
+            if distorted:
+                side = camera["side"]
+                assert (
+                    list(intrinsics.distortion) == truth["realism"]["cameras"][side]["coefficients"]
+                )
+                assert -0.12 <= intrinsics.distortion[0] <= -0.05
+
+
+def test_rendered_lens_is_the_one_session_json_states():
+    """A point of the table seen through the lens lands where OpenCV's plumb-bob model of the
+    written intrinsics projects it, not where the pinhole does."""
+    rng = np.random.default_rng(0)
+    lens = lens_intrinsics(320, 240, rng)
+    pinhole = default_intrinsics(320, 240)
+    scene = Scene.generate(0, [])
+    T_world_camera = np.eye(4)
+    T_world_camera[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking straight down
+    T_world_camera[2, 3] = 0.3
+    a = render_frame(scene, pinhole, T_world_camera, 0.08, (None, None), noise_std=0, rng=None)
+    b = render_frame(scene, lens, T_world_camera, 0.08, (None, None), noise_std=0, rng=None)
+    gray = [cv2.cvtColor(x, cv2.COLOR_RGB2GRAY) for x in (a, b)]
+    # Match features of the pinhole image in the lens image: the lens moves them as stated.
+    pts = cv2.goodFeaturesToTrack(gray[0], 200, 0.01, 8).reshape(-1, 2)
+    pts = pts[np.linalg.norm(pts - [160, 120], axis=1) > 70]  # away from the centre: it moves
+    found, status, _ = cv2.calcOpticalFlowPyrLK(gray[0], gray[1], pts.astype(np.float32), None)
+    found, pts = found[status.ravel() == 1], pts[status.ravel() == 1]
+    normalised = (pts - [pinhole.cx, pinhole.cy]) / pinhole.fx
+    expected, _ = cv2.projectPoints(
+        np.c_[normalised, np.ones(len(pts))], np.zeros(3), np.zeros(3), lens.K, lens.dist
+    )
+    expected = expected.reshape(-1, 2)
+    assert len(pts) > 20
+    assert np.median(np.linalg.norm(found - expected, axis=1)) < 0.5
+    assert np.median(np.linalg.norm(found - pts, axis=1)) > 2.0
+
+
+def test_extrinsics_are_calibrated_close_to_but_not_the_truth(human_session):
+    truth = json.loads((human_session / "ground_truth" / "truth.json").read_text())
+    record = truth["realism"]["extrinsics"]
+    assert record["source"].startswith("umi calibrate"), record
+    assert record["takes"][-1]["accepted"]
+    rig = session_rig(3, "human")
+    for tracker in load_session(human_session)["trackers"]:
+        if "extrinsics" not in tracker:
+            continue
+        side = tracker["role"].removesuffix("_gripper")
+        for name, true_T in (
+            ("T_tracker_tcp", rig.T_tracker_tcp(side)),
+            ("T_tracker_camera", rig.T_tracker_camera(side)),
+        ):
+            T = np.asarray(tracker["extrinsics"][name])
+            error_mm = np.linalg.norm(T[:3, 3] - true_T[:3, 3]) * 1e3
+            assert 0.0 < error_mm < 5.0, (side, name, error_mm)
+            assert record[side][name]["error_mm"] == pytest.approx(error_mm, abs=1e-3)
+        assert tracker["extrinsics"]["residual_mm"] <= 2.0
 
 
 def test_human_truth_records_the_level_and_each_effect(human_session):
@@ -227,3 +340,23 @@ def test_ingest_takes_a_human_session_whole(human_session, tmp_path):
     (outcome,) = ingest_many([human_session], tmp_path / "episodes", IngestOptions())
     assert outcome.status == "ingested" and outcome.episodes
     assert outcome.frames_in == outcome.frames_written + sum(outcome.drops.values())
+    # Through the lens, the calibrated extrinsics and the wandering tracker error, the poses and
+    # widths still come out right: the intrinsics state the lens the video was made with.
+    gt = dict(np.load(human_session / "ground_truth" / "right_camera.npz"))
+    pos_err, width_err = [], []
+    for episode in outcome.episodes:
+        by_topic: dict[str, list] = {}
+        with open(tmp_path / "episodes" / f"{episode}.mcap", "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, proto in reader.iter_decoded_messages():
+                by_topic.setdefault(channel.topic, []).append((message.log_time, proto))
+        poses = by_topic["/right_tcp/pose"]
+        grips = [g for _, g in by_topic["/right_gripper/state"]]
+        for (t, pose), grip in zip(poses, grips, strict=True):
+            i = int(np.argmin(np.abs(gt["t_exposure_host_ns"] - t)))
+            p = pose.pose.position
+            pos_err.append(np.linalg.norm([p.x, p.y, p.z] - gt["T_world_tcp"][i][:3, 3]))
+            if grip.valid:
+                width_err.append(abs(grip.width_m - gt["width_m"][i]))
+    assert np.median(pos_err) < 4e-3
+    assert np.median(width_err) < 1.5e-3

@@ -16,7 +16,7 @@ from typer.core import TyperCommand, TyperGroup
 # name -> ("module:attribute" or "module:factory()", one-line summary), in pipeline order.
 STAGES: dict[str, tuple[str, str]] = {
     "simulate": (
-        "umi_sim.cli:simulate_command",
+        "umi.wiring:simulate_command()",
         "Write a simulated bimanual recording session (raw session format v1, with ground truth).",
     ),
     "validate": (

@@ -9,6 +9,9 @@ factory, so nothing is set on a module and the joins exist in every process that
   tokenizer's training bounds and refusing too many of them unless ``--allow-out-of-range``.
 - ``umi shard --blur-faces``: the curate stage's face blurrer is the shard writer's image transform.
 - ``umi view --tokenizer CKPT``: the viewer draws the chunk the tokens decode to beside the real one.
+- ``umi simulate --realism human``: the simulated session's extrinsics are what the ingest stage's
+  ``umi calibrate`` finds on a simulated calibration recording of the same rig
+  (:func:`calibrate_extrinsics`; :func:`simulate_session` for benchmarks).
 """
 
 from __future__ import annotations
@@ -57,3 +60,33 @@ def view_command() -> Callable[..., None]:
     from viewer.cli import make_view_command
 
     return make_view_command(_load_decoder)
+
+
+def calibrate_extrinsics(recording: Path, session: Path):
+    """``umi calibrate RECORDING --write-to SESSION``, for the simulator (umi_sim.session.Calibrate)."""
+    from umi_ingest.calibration.calibrate import calibrate_session, write_calibration
+    from umi_sim.calibration import CalibrationReport
+
+    result = calibrate_session(recording)
+    if result.accepted:
+        write_calibration(session, result)
+    return CalibrationReport(
+        accepted=result.accepted,
+        reason=result.reason,
+        residual_mm={s: round(float(g.residual_mm), 4) for s, g in result.grippers.items()},
+        residual_deg={s: round(float(g.residual_deg), 4) for s, g in result.grippers.items()},
+    )
+
+
+def simulate_session(out_dir: Path, config, progress=None):
+    """:func:`umi_sim.session.simulate` with the calibration joined: what ``umi simulate`` writes."""
+    from umi_sim.session import simulate
+
+    return simulate(out_dir, config, progress=progress, calibrate=calibrate_extrinsics)
+
+
+def simulate_command() -> Callable[..., None]:
+    """``umi simulate`` with ``--realism human``'s extrinsics calibrated by ``umi calibrate``."""
+    from umi_sim.cli import make_simulate_command
+
+    return make_simulate_command(calibrate_extrinsics)

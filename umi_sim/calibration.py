@@ -18,10 +18,17 @@ What the simulated operator does (the protocol a real one follows):
 Frames and units as :mod:`umi_sim.rig` (metres, radians, ``T_parent_child``). The rig is
 ``make_rig`` of the same seed's generators as :func:`umi_sim.session.simulate`: a calibration
 recording and a session simulated with one seed share trackers, cameras and mounts.
+
+At realism ``human`` (:func:`calibrated_extrinsics`) a session's extrinsics are what ``umi
+calibrate`` (handed in by ``umi/``: the simulator imports no other stage) finds on a recording of
+its rig; at ``human`` a rig serves several seeds (``umi_sim.session.HUMAN_RIGS``).
 """
 
 from __future__ import annotations
 
+import json
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,8 +39,7 @@ from schemas.charuco import DEFAULT_BOARD, CharucoSpec
 from schemas.poses import invert_T, make_T
 from umi_sim.files import as_list, write_json
 from umi_sim.motion import Trajectory
-from umi_sim.render import default_intrinsics
-from umi_sim.rig import Rig, make_rig
+from umi_sim.rig import Rig
 from umi_sim.scene import Scene
 from umi_sim.session import (
     Progress,
@@ -41,9 +47,13 @@ from umi_sim.session import (
     build_atomically,
     camera_entry,
     camera_frame_times,
+    camera_intrinsics,
     gripper_entry,
     identity_fields,
+    lens_record,
+    rig_seed,
     session_epoch_ns,
+    session_rig,
     session_rngs,
     tracker_entries,
     write_camera,
@@ -52,7 +62,14 @@ from umi_sim.session import (
 from umi_sim.task import WIDTH_OPEN_M, Script, approach_rotation
 from umi_sim.truth import write_truth
 
-__all__ = ["simulate_calibration", "BOARD_CENTRE_TABLE_M", "DIVOTS_TABLE_M"]
+__all__ = [
+    "simulate_calibration",
+    "calibrated_extrinsics",
+    "Calibrate",
+    "CalibrationReport",
+    "BOARD_CENTRE_TABLE_M",
+    "DIVOTS_TABLE_M",
+]
 
 BOARD_CENTRE_TABLE_M = (0.0, 0.08)
 # Fingertips in a divot: the TCP sits 2 mm above the table top.
@@ -200,12 +217,18 @@ def simulate_calibration(
     n_pivots: int = 20,
     board: CharucoSpec = DEFAULT_BOARD,
     progress: Progress | None = None,
+    realism: str = "clean",
+    take: int = 0,
 ) -> Path:
     """Write a calibration recording into ``out_dir`` (new or empty), atomically; return it.
 
     Same files as :func:`umi_sim.session.simulate` (session.json, MP4 + timestamps per camera,
     tracker logs with glitches and a static reference, ``ground_truth/``), no events. The truth's
     ``calibration`` entry holds the true extrinsics, the board pose and every still hold.
+
+    ``realism="human"``: the rig of ``session_rig(seed, "human")`` with its real lenses and
+    non-white tracker noise, as the sessions of that rig have. ``take`` > 0: the same rig
+    recorded again, another operator pass and noise.
     """
     if n_poses < 1 or n_pivots < 1:
         raise ValueError("n_poses and n_pivots must be at least 1")
@@ -213,7 +236,15 @@ def simulate_calibration(
     build_atomically(
         out_dir,
         lambda tmp: _simulate_into(
-            tmp, seed, resolution, n_poses, n_pivots, board, progress or (lambda *_: None)
+            tmp,
+            seed,
+            resolution,
+            n_poses,
+            n_pivots,
+            board,
+            progress or (lambda *_: None),
+            realism,
+            take,
         ),
     )
     return out_dir
@@ -227,23 +258,33 @@ def _simulate_into(
     n_pivots: int,
     board: CharucoSpec,
     progress: Progress,
+    realism: str = "clean",
+    take: int = 0,
 ) -> Path:
     rng = session_rngs(seed)
-    rig = make_rig(rng["rig"])
+    rig = session_rig(seed, realism)
+    if take:  # the same rig, everything else drawn anew
+        rng = session_rngs(seed + 7919 * take)
     scene = Scene.generate(seed, [], board=board, board_centre_m=BOARD_CENTRE_TABLE_M)
     script, holds = _script(rig, rng["task"], n_poses, n_pivots)
     # An hour before the session of the same seed: the rig is calibrated, then used.
     epoch_ns = session_epoch_ns(seed) - 3600 * 10**9
-    cfg = SimConfig(seed=seed, minutes=script.duration_s / 60.0, resolution=resolution)
-    intrinsics = default_intrinsics(*resolution)
+    cfg = SimConfig(
+        seed=seed, minutes=script.duration_s / 60.0, resolution=resolution, realism=realism
+    )
+    intrinsics = camera_intrinsics(cfg)
     truth: dict = {"faults": [], "clock": {}, "roles": {}}
+    if realism == "human":
+        truth["realism"] = {"cameras": {s: lens_record(k) for s, k in intrinsics.items()}}
     frames = {}
     for side in ("right", "left"):
         r = rng[side]
         ft = camera_frame_times(side, script.duration_s, epoch_ns, cfg, r, rng["meta"], truth)
         frames[side] = ft
-        write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, r, progress)
-    logs = write_trackers(root, script, rig, script.duration_s, epoch_ns, cfg, truth, rng)
+        write_camera(root, side, ft, script, rig, scene, intrinsics[side], cfg, truth, r, progress)
+    logs = write_trackers(
+        root, script, rig, script.duration_s, epoch_ns, cfg, truth, rng, error_stream=1 + take
+    )
     doc = {
         **identity_fields(seed, epoch_ns),
         "session_id": f"sim-cal-{seed:06d}",
@@ -258,7 +299,7 @@ def _simulate_into(
                 "divot",
             ],
         },
-        "cameras": [camera_entry(side, rig, intrinsics) for side in ("right", "left")],
+        "cameras": [camera_entry(side, rig, intrinsics[side]) for side in ("right", "left")],
         "trackers": tracker_entries(rig, with_extrinsics=False),
         "grippers": [gripper_entry(side) for side in ("right", "left")],
     }
@@ -305,3 +346,101 @@ def _calibration_truth(
             for h in holds
         ],
     }
+
+
+# --- Sessions at realism ``human``: extrinsics from ``umi calibrate`` -------------------------
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What ``umi calibrate`` made of one calibration recording (a :data:`Calibrate` returns it)."""
+
+    accepted: bool
+    reason: str | None
+    residual_mm: dict[str, float]  # held-out, per gripper side
+    residual_deg: dict[str, float]
+
+
+# (calibration recording, session folder) -> report; writes the extrinsics into the session's
+# session.json when accepted. The simulator cannot import the calibration (another stage): umi/
+# hands it in (umi.wiring.calibrate_extrinsics).
+Calibrate = Callable[[Path, Path], CalibrationReport]
+CALIBRATION_TAKES = 3  # a rejected calibration is recorded again, as an operator would
+CALIBRATION_RESOLUTION = (480, 360)  # the board needs pixels; the lens is the same at any size
+CALIBRATION_POSES = (15, 11)  # board views, pivots per gripper
+
+
+def calibrated_extrinsics(
+    root: Path, cfg: SimConfig, rig: Rig, calibrate: Calibrate | None, progress: Progress
+) -> dict:
+    """Give the session in ``root`` (its session.json written) the extrinsics ``umi calibrate``
+    finds on a calibration recording of its rig; return the truth's ``realism.extrinsics``: how
+    they were found and how far they are from the true ones (true ones when ``calibrate`` is None
+    or every take is rejected)."""
+    record: dict = {"source": "true: no calibrator was given (umi.wiring.calibrate_extrinsics)"}
+    key = (rig_seed(cfg.seed, cfg.realism), id(calibrate))
+    if calibrate is not None and key in _CALIBRATED:
+        record = {**_CALIBRATED[key][0], "reused": True}
+        _write_extrinsics(root, _CALIBRATED[key][1])
+    elif calibrate is not None:
+        takes = []
+        with tempfile.TemporaryDirectory(prefix="umi-sim-calibration-") as tmp:
+            for take in range(CALIBRATION_TAKES):
+                recording = simulate_calibration(  # the rig's own: the same for all its sessions
+                    Path(tmp) / f"take{take}",
+                    seed=key[0],
+                    resolution=CALIBRATION_RESOLUTION,
+                    n_poses=CALIBRATION_POSES[0],
+                    n_pivots=CALIBRATION_POSES[1],
+                    progress=lambda what, i, n: progress(f"calibration: {what}", i, n),
+                    realism="human",
+                    take=take,
+                )
+                report = calibrate(recording, root)
+                takes.append({"take": take, **report.__dict__})
+                if report.accepted:
+                    break
+        accepted = takes[-1]["accepted"]
+        record = {
+            "source": "umi calibrate on a simulated calibration recording of this rig"
+            if accepted
+            else "true: every calibration take was rejected",
+            "rig_seed": key[0],
+            "takes": takes,
+        }
+        written = {
+            t["role"]: t["extrinsics"]
+            for t in json.loads((root / "session.json").read_text())["trackers"]
+            if "extrinsics" in t
+        }
+        _CALIBRATED[key] = (record, written)
+    doc = json.loads((root / "session.json").read_text())
+    for tracker in doc["trackers"]:
+        side = tracker["role"].removesuffix("_gripper")
+        if side in ("right", "left"):
+            extrinsics = tracker["extrinsics"]
+            errors = {}
+            for name, true_T in (
+                ("T_tracker_tcp", rig.T_tracker_tcp(side)),
+                ("T_tracker_camera", rig.T_tracker_camera(side)),
+            ):
+                T = np.asarray(extrinsics[name])
+                angle = Rotation.from_matrix(T[:3, :3].T @ true_T[:3, :3]).magnitude()
+                errors[name] = {
+                    "error_mm": round(float(np.linalg.norm(T[:3, 3] - true_T[:3, 3]) * 1e3), 4),
+                    "error_deg": round(float(np.rad2deg(angle)), 4),
+                }
+            record[side] = errors
+    return record
+
+
+# (rig seed, calibrator) -> (record, extrinsics by tracker role): a rig is calibrated once.
+_CALIBRATED: dict[tuple[int, int], tuple[dict, dict[str, dict]]] = {}
+
+
+def _write_extrinsics(root: Path, extrinsics: dict[str, dict]) -> None:
+    doc = json.loads((root / "session.json").read_text())
+    for tracker in doc["trackers"]:
+        if tracker["role"] in extrinsics:
+            tracker["extrinsics"] = extrinsics[tracker["role"]]
+    write_json(root / "session.json", doc)

@@ -30,6 +30,7 @@ __all__ = [
     "Scene",
     "Intrinsics",
     "default_intrinsics",
+    "lens_intrinsics",
     "FingerGeometry",
     "render_frame",
     "table_mask",
@@ -412,6 +413,25 @@ def render_frame(
     used only for noise (it may be None when ``noise_std`` is 0), so equal inputs and equal
     generator states give equal bytes.
     """
+    if intrinsics.distorted:
+        # A real lens: render the ideal pinhole image, wide enough for every pixel the lens sees,
+        # and move each pixel to where the lens puts it; sensor noise comes after the lens.
+        pinhole, map_x, map_y = _lens_maps(intrinsics)
+        ideal = render_frame(
+            scene,
+            pinhole,
+            T_world_camera,
+            width_m,
+            tag_ids,
+            gain=gain,
+            blur_px=blur_px,
+            noise_std=0.0,
+            rng=None,
+            geometry=geometry,
+            blur_angle_rad=blur_angle_rad,
+        )
+        frame = cv2.remap(ideal, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return _sensor_noise(frame, noise_std, rng)
     w, h = intrinsics.width, intrinsics.height
     K = intrinsics.K
     T_world_camera = np.asarray(T_world_camera, dtype=np.float64)
@@ -450,11 +470,59 @@ def render_frame(
         frame = _motion_blur(frame, blur_px, blur_angle_rad)
     if gain != 1.0:
         frame = cv2.convertScaleAbs(frame, alpha=gain)
+    return _sensor_noise(frame, noise_std, rng)
+
+
+def _sensor_noise(frame: np.ndarray, noise_std: float, rng: np.random.Generator | None):
     if noise_std > 0:
         if rng is None:
             raise ValueError("noise_std > 0 needs an rng (where the noise pattern starts)")
+        h, w = frame.shape[:2]
         pos, neg = _noise_bank(w, h, int(round(noise_std * 100)))
         ox, oy = rng.integers(0, _NOISE_PAD, 2)
         frame = cv2.add(frame, pos[oy : oy + h, ox : ox + w])
         frame = cv2.subtract(frame, neg[oy : oy + h, ox : ox + w])
     return frame
+
+
+@lru_cache(maxsize=8)
+def _lens_maps(lens: Intrinsics) -> tuple[Intrinsics, np.ndarray, np.ndarray]:
+    """The pinhole camera (same ``K``, padded) whose image :func:`cv2.remap` turns into what
+    ``lens`` records, and the two float32 maps (distorted pixel -> pinhole pixel)."""
+    v, u = np.mgrid[0 : lens.height, 0 : lens.width].astype(np.float64)
+    ideal = lens.undistort_points(np.stack([u.ravel(), v.ravel()], axis=1))
+    pad_x = int(np.ceil(max(0.0, -ideal[:, 0].min(), ideal[:, 0].max() - (lens.width - 1)))) + 2
+    pad_y = int(np.ceil(max(0.0, -ideal[:, 1].min(), ideal[:, 1].max() - (lens.height - 1)))) + 2
+    pad_x, pad_y = pad_x + pad_x % 2, pad_y + pad_y % 2
+    pinhole = Intrinsics(
+        lens.width + 2 * pad_x,
+        lens.height + 2 * pad_y,
+        lens.fx,
+        lens.fy,
+        lens.cx + pad_x,
+        lens.cy + pad_y,
+    )
+    shape = (lens.height, lens.width)
+    map_x = (ideal[:, 0] + pad_x).reshape(shape).astype(np.float32)
+    map_y = (ideal[:, 1] + pad_y).reshape(shape).astype(np.float32)
+    return pinhole, map_x, map_y
+
+
+def lens_intrinsics(
+    width: int, height: int, rng: np.random.Generator, hfov_deg: float = 90.0
+) -> Intrinsics:
+    """:func:`default_intrinsics` with a plumb-bob lens drawn from ``rng`` (``docs/sim_realism.md``):
+    barrel ``k1`` -0.12 to -0.05, ``k2`` 0 to 0.03, tangential ``p1``, ``p2`` of about 1e-3."""
+    pinhole = default_intrinsics(width, height, hfov_deg)
+    k1, k2 = rng.uniform(-0.12, -0.05), rng.uniform(0.0, 0.03)
+    p1, p2 = rng.normal(0, 1e-3, 2)
+    return Intrinsics(
+        width,
+        height,
+        pinhole.fx,
+        pinhole.fy,
+        pinhole.cx,
+        pinhole.cy,
+        distortion_model="plumb_bob",
+        distortion=tuple(round(float(c), 6) for c in (k1, k2, p1, p2, 0.0)),
+    )

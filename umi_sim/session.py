@@ -6,10 +6,11 @@ the same seed gives the same bytes, and injecting a fault changes only what the 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TypeVar
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -31,11 +32,22 @@ from umi_sim.damage import damage_files
 from umi_sim.faults import check_faults
 from umi_sim.files import as_list, write_json
 from umi_sim.human import make_human_script
-from umi_sim.render import FingerGeometry, Scene, default_intrinsics, render_frame
+from umi_sim.render import FingerGeometry, Scene, default_intrinsics, lens_intrinsics, render_frame
 from umi_sim.rig import Rig, make_rig
 from umi_sim.task import BRIEFS, WIDTH_RANGE_M, Script, make_script
-from umi_sim.trackers import FAULT, TrackerLog, TrackerNoise, poll_times, simulate_log
+from umi_sim.trackers import (
+    FAULT,
+    HUMAN_TRACKER_NOISE,
+    TrackerLog,
+    TrackerNoise,
+    WanderingError,
+    poll_times,
+    simulate_log,
+)
 from umi_sim.truth import write_truth
+
+if TYPE_CHECKING:
+    from umi_sim.calibration import Calibrate
 
 FPS = 30
 TAG_IDS = {"right": (0, 1), "left": (6, 7)}
@@ -75,12 +87,23 @@ class SimResult:
     task_id: str
 
 
-def simulate(out_dir: Path, config: SimConfig, progress: Progress | None = None) -> SimResult:
-    """Write a session into ``out_dir`` (created; must not exist or be empty), atomically."""
+def simulate(
+    out_dir: Path,
+    config: SimConfig,
+    progress: Progress | None = None,
+    calibrate: Calibrate | None = None,
+) -> SimResult:
+    """Write a session into ``out_dir`` (created; must not exist or be empty), atomically.
+
+    At ``human``, with ``calibrate``, the extrinsics in session.json are what ``umi calibrate``
+    found on a simulated calibration recording of the same rig; without it, the true ones (the
+    truth's ``realism.extrinsics`` says which).
+    """
     check_faults(config.faults)
     out_dir = Path(out_dir)
     result = build_atomically(
-        out_dir, lambda tmp: _simulate_into(tmp, config, progress or (lambda *_: None))
+        out_dir,
+        lambda tmp: _simulate_into(tmp, config, progress or (lambda *_: None), calibrate),
     )
     return SimResult(**{**result.__dict__, "session_dir": out_dir})
 
@@ -108,17 +131,65 @@ def session_rngs(seed: int) -> dict[str, np.random.Generator]:
     return {n: np.random.default_rng(c) for n, c in zip(RNG_NAMES, children, strict=True)}
 
 
+# The ``human`` level's own generators, apart from RNG_NAMES so that ``clean`` draws what it always
+# drew. A lens belongs to the rig: a session and a calibration recording of one seed share it.
+REALISM_RNG_NAMES = (
+    "lens_right",
+    "lens_left",
+    "err_right_gripper",
+    "err_left_gripper",
+    "err_static_reference",
+)
+
+
+# At ``human`` a lab's few rigs record many sessions: seed s uses rig s % HUMAN_RIGS (mounts,
+# serials, lenses, each tracker's noise figures), calibrated once per process (and rig) by
+# ``umi calibrate``. At ``clean`` every seed has its own rig, as before.
+HUMAN_RIGS = 8
+
+
+def rig_seed(seed: int, realism: str) -> int:
+    return seed % HUMAN_RIGS if realism == "human" else seed
+
+
+def session_rig(seed: int, realism: str) -> Rig:
+    return make_rig(session_rngs(rig_seed(seed, realism))["rig"])
+
+
+def realism_rng(seed: int, name: str, stream: int = 0) -> np.random.Generator:
+    """``stream`` tells apart what one seed draws for different recordings or purposes."""
+    return np.random.default_rng([seed, 16, REALISM_RNG_NAMES.index(name), stream])
+
+
+def camera_intrinsics(cfg: SimConfig) -> dict[str, Intrinsics]:
+    """Each camera's intrinsics: the ideal pinhole at ``clean``, a real lens at ``human``."""
+    width, height = cfg.resolution
+    if cfg.realism != "human":
+        pinhole = default_intrinsics(width, height)
+        return {"right": pinhole, "left": pinhole}
+    return {
+        s: lens_intrinsics(width, height, realism_rng(rig_seed(cfg.seed, "human"), f"lens_{s}"))
+        for s in ("right", "left")
+    }
+
+
+def lens_record(intrinsics: Intrinsics) -> dict:
+    return {"model": intrinsics.distortion_model, "coefficients": list(intrinsics.distortion)}
+
+
 def session_epoch_ns(seed: int) -> int:
     """Host clock at the start of the session simulated with ``seed``."""
     return (1_765_000_000 + 86_400 * (seed % 3650)) * 1_000_000_000
 
 
-def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
+def _simulate_into(
+    root: Path, cfg: SimConfig, progress: Progress, calibrate: Calibrate | None = None
+) -> SimResult:
     rng = session_rngs(cfg.seed)
     task_ids = sorted(BRIEFS)
     brief = BRIEFS[cfg.task_id or task_ids[cfg.seed % len(task_ids)]]
     scene = Scene.generate(cfg.seed, list(brief.objects))
-    rig = make_rig(rng["rig"])
+    rig = session_rig(cfg.seed, cfg.realism)
     duration_s = cfg.minutes * 60.0
     if cfg.realism == "human":
         script = make_human_script(brief, scene.object_positions, duration_s, rng["task"])
@@ -131,15 +202,16 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
             {"name": "stuck_gripper", "t_start_s": 0.0, "t_end_s": duration_s, "gripper": "right"}
         )
     epoch_ns = session_epoch_ns(cfg.seed)
-    width, height = cfg.resolution
-    intrinsics = default_intrinsics(width, height)
+    intrinsics = camera_intrinsics(cfg)
+    if cfg.realism == "human":
+        truth["realism"] = {"cameras": {s: lens_record(k) for s, k in intrinsics.items()}}
 
     frames: dict[str, FrameTimes] = {}
     for side in ("right", "left"):
         r = rng[side]
         ft = camera_frame_times(side, duration_s, epoch_ns, cfg, r, rng["meta"], truth)
         frames[side] = ft
-        write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, r, progress)
+        write_camera(root, side, ft, script, rig, scene, intrinsics[side], cfg, truth, r, progress)
 
     tracker_logs = write_trackers(root, script, rig, duration_s, epoch_ns, cfg, truth, rng)
     events = [(epoch_ns + int(t * 1e9), name) for t, name in script.events]
@@ -147,6 +219,11 @@ def _simulate_into(root: Path, cfg: SimConfig, progress: Progress) -> SimResult:
 
     doc = _session_json(cfg, brief, rig, intrinsics, epoch_ns)
     write_json(root / "session.json", doc)
+    if cfg.realism == "human":
+        from umi_sim.calibration import calibrated_extrinsics  # it builds on this module
+
+        truth["realism"]["extrinsics"] = calibrated_extrinsics(root, cfg, rig, calibrate, progress)
+        doc = json.loads((root / "session.json").read_text())
     damage_files(root, cfg, doc, rig, truth, rng["meta"])
     write_truth(root / "ground_truth", cfg, script, frames, rig, epoch_ns, truth, tracker_logs)
     return SimResult(
@@ -269,10 +346,16 @@ def write_camera(root, side, ft, script, rig, scene, intrinsics, cfg, truth, rng
     }
 
 
-def write_trackers(root, script: Script, rig: Rig, duration_s, host_epoch_ns, cfg, truth, rng):
-    """Write the three tracker logs (grippers from ``script``, the static reference); return them."""
+def write_trackers(
+    root, script: Script, rig: Rig, duration_s, host_epoch_ns, cfg, truth, rng, error_stream=0
+):
+    """Write the three tracker logs (grippers from ``script``, the static reference); return them.
+
+    At ``human`` each carries a :class:`WanderingError` of its device (``error_stream`` tells
+    recordings of one seed apart)."""
     (root / "trackers").mkdir()
-    noise = TrackerNoise()
+    human = cfg.realism == "human"
+    noise = HUMAN_TRACKER_NOISE if human else TrackerNoise()
     logs: dict[str, TrackerLog] = {}
     shift_span = _fault_span(cfg, "universe_shift", script.duration_s * 0.5, 0.0, truth)
     T_shift = make_T(Rotation.from_rotvec([0, 0.05, 0]).as_matrix(), [0.12, 0.0, -0.08])
@@ -291,7 +374,16 @@ def write_trackers(root, script: Script, rig: Rig, duration_s, host_epoch_ns, cf
             true_T = (
                 rig.T_universe_world @ rig.T_world_table @ T_table_tcp @ rig.T_tcp_tracker[side]
             )
-        log = simulate_log(t, true_T, host_epoch_ns, noise, r)
+        error = None
+        if human:
+            # The device's figures are the rig's; the noise itself is this recording's.
+            name = f"err_{role}"
+            wander = WanderingError.draw(realism_rng(rig_seed(cfg.seed, "human"), name))
+            error = wander.sample(t, realism_rng(cfg.seed, name, 1 + error_stream))
+            truth.setdefault("realism", {}).setdefault("trackers", {})[
+                rig.tracker_serials[role]
+            ] = {"role": role, **wander.__dict__}
+        log = simulate_log(t, true_T, host_epoch_ns, noise, r, error=error)
         if shift_span:
             after = log.true_time_s >= shift_span[0]
             log.T_universe_tracker[after] = T_shift @ log.T_universe_tracker[after]
@@ -454,7 +546,9 @@ def identity_fields(seed: int, epoch_ns: int) -> dict:
     }
 
 
-def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, epoch_ns: int) -> dict:
+def _session_json(
+    cfg: SimConfig, brief, rig: Rig, intrinsics: dict[str, Intrinsics], epoch_ns: int
+) -> dict:
     return {
         **identity_fields(cfg.seed, epoch_ns),
         "task": {
@@ -463,7 +557,7 @@ def _session_json(cfg: SimConfig, brief, rig: Rig, intrinsics, epoch_ns: int) ->
             "family": brief.family,
             "objects": list(brief.objects),
         },
-        "cameras": [camera_entry(side, rig, intrinsics) for side in ("right", "left")],
+        "cameras": [camera_entry(side, rig, intrinsics[side]) for side in ("right", "left")],
         "trackers": tracker_entries(rig),
         "grippers": [gripper_entry(side) for side in ("right", "left")],
         "events_file": "events.csv",

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 from scipy.spatial.transform import Rotation
 
 from schemas.poses import make_T
@@ -31,6 +32,56 @@ class TrackerNoise:
     dropouts_per_min: float = 3.0
     duplicate_fraction: float = 0.004
     out_of_order_fraction: float = 0.002
+
+
+# The ``human`` level's white part: the sample-to-sample steps of the still devices in
+# fixtures/vive_libsurvive (0.014-0.07 mm, 0.01 deg), not the 0.3 mm of ``clean``; the rest of the
+# error is the correlated jitter and wandering bias of :class:`WanderingError`.
+HUMAN_TRACKER_NOISE = TrackerNoise(position_std_m=0.00004, angle_std_rad=np.deg2rad(0.01))
+
+
+@dataclass(frozen=True)
+class WanderingError:
+    """Non-white tracker error (``human`` level): two first-order Gauss-Markov processes per axis,
+    a correlated jitter (about 0.13 s) and a slowly wandering bias (about 10 s), as measured on the
+    still devices in fixtures/vive_libsurvive (``docs/sim_realism.md``, "Tracker noise")."""
+
+    jitter_std_m: float
+    jitter_tau_s: float
+    bias_std_m: float
+    bias_tau_s: float
+    jitter_std_rad: float
+    bias_std_rad: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> WanderingError:
+        return cls(
+            jitter_std_m=float(rng.uniform(0.07e-3, 0.3e-3)),
+            jitter_tau_s=float(rng.uniform(0.1, 0.15)),
+            bias_std_m=float(rng.uniform(0.1e-3, 1.0e-3)),
+            bias_tau_s=float(rng.uniform(5.0, 20.0)),
+            jitter_std_rad=float(np.deg2rad(rng.uniform(0.02, 0.06))),
+            bias_std_rad=float(np.deg2rad(rng.uniform(0.03, 0.15))),
+        )
+
+    def sample(self, t_s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) position error (m) and (N, 3) rotation-vector error (rad) at times ``t_s``."""
+        dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.01
+        position = _markov(len(t_s), dt, self.jitter_tau_s, self.jitter_std_m, rng) + _markov(
+            len(t_s), dt, self.bias_tau_s, self.bias_std_m, rng
+        )
+        angle = _markov(len(t_s), dt, self.jitter_tau_s, self.jitter_std_rad, rng) + _markov(
+            len(t_s), dt, self.bias_tau_s, self.bias_std_rad, rng
+        )
+        return position, angle
+
+
+def _markov(n: int, dt: float, tau_s: float, std: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 3) stationary first-order Gauss-Markov samples, ``dt`` apart: AR(1) by one filter."""
+    a = float(np.exp(-dt / tau_s))
+    drive = rng.normal(0.0, std * np.sqrt(1.0 - a * a), (n, 3))
+    start = rng.normal(0.0, std, 3)
+    return lfilter([1.0], [1.0, -a], drive, axis=0, zi=a * start[None, :])[0]
 
 
 @dataclass
@@ -62,8 +113,10 @@ def simulate_log(
     noise: TrackerNoise,
     rng: np.random.Generator,
     glitches: bool = True,
+    error: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> TrackerLog:
-    """Noisy, glitchy rows for a tracker whose true universe poses at ``true_time_s`` are ``true_T``."""
+    """Noisy, glitchy rows for a tracker whose true universe poses at ``true_time_s`` are ``true_T``;
+    ``error``: a (position m, rotation vector rad) error per row added before the glitches."""
     n = len(true_time_s)
     kind = np.full(n, NORMAL, dtype=np.int8)
     result = np.full(n, int(TrackingResult.Running_OK), dtype=np.int16)
@@ -75,6 +128,9 @@ def simulate_log(
         rot_noise @ true_T[:, :3, :3],
         true_T[:, :3, 3] + rng.normal(0, noise.position_std_m, (n, 3)),
     )
+    if error is not None:
+        T[:, :3, :3] = Rotation.from_rotvec(error[1]).as_matrix() @ T[:, :3, :3]
+        T[:, :3, 3] += error[0]
     minutes = (true_time_s[-1] - true_time_s[0]) / 60.0 if n else 0.0
 
     if glitches and n > 100:

@@ -20,7 +20,9 @@ HUMAN_README = (
     "object; a hand that comes over to steady the work does not make a step `both`; between two "
     "overlapping steps the boundary is the middle of the overlap. One START..STOP may hold 1-4 "
     "clips; time between clips, and between START/STOP and the task, is in no clip. "
-    "`truth.json` `realism` lists every effect drawn.\n"
+    "`truth.json` `realism` lists every effect drawn, each tracker's noise figures (`trackers`), "
+    "each camera's lens (`cameras`, as session.json states it) and how the extrinsics in "
+    "session.json were calibrated and how far they are from the true ones (`extrinsics`).\n"
 )
 
 
@@ -66,6 +68,7 @@ def write_truth(
     def ns(t: float) -> int:
         return host_epoch_ns + int(round(t * 1e9))
 
+    sensors = truth.pop("realism", {})  # what the session drew for its sensors
     truth.update(
         {
             "simulator_version": SIM_VERSION,
@@ -113,6 +116,7 @@ def write_truth(
                 "host epoch; step: index into steps (null while the hand is idle)",
                 **({"params": script.realism_params} if script.realism_params else {}),
                 **({"episodes": [e.__dict__ for e in script.episodes]} if script.episodes else {}),
+                **sensors,
                 "effects": [
                     {
                         "effect": e.effect,
