@@ -18,6 +18,10 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from umi_sim.calibration import CalibrationReport
 
 
 def _tokenize(ckpt: Path, shards_dir: Path, allow_out_of_range: bool) -> None:
@@ -62,8 +66,9 @@ def view_command() -> Callable[..., None]:
     return make_view_command(_load_decoder)
 
 
-def calibrate_extrinsics(recording: Path, session: Path):
-    """``umi calibrate RECORDING --write-to SESSION``, for the simulator (umi_sim.session.Calibrate)."""
+def calibrate_extrinsics(recording: Path, session: Path) -> CalibrationReport:
+    """``umi calibrate RECORDING --write-to SESSION``, for the simulator
+    (:data:`umi_sim.calibration.Calibrate`)."""
     from umi_ingest.calibration.calibrate import calibrate_session, write_calibration
     from umi_sim.calibration import CalibrationReport
 

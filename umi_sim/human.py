@@ -182,7 +182,7 @@ class _Operator:
     def idle(self, side: str, until_s: float) -> None:
         """Drift and fidget (never a hold) until ``until_s``, within a few cm of where it began."""
         traj, h = self.traj(side), self.habits
-        h.primitive, h.side = None, side
+        h.primitive, h.step, h.side = None, None, side
         anchor = traj.position.copy()
         speed = self._u(self.p.drift_speed_m_s)
         if until_s - traj.end_s > 0.3:
@@ -333,9 +333,10 @@ def _transition(op: _Operator, now: float, params: HumanParams) -> float:
     for side, arm in op.arms.items():
         if arm.traj.end_s <= now:
             rest, _ = arm.rest_pose()
-            op.habits.primitive, op.habits.side = None, side
+            op.habits.primitive, op.habits.step, op.habits.side = None, None, side
             towards = arm.traj.position + op._u((0.3, 0.7)) * (rest - arm.traj.position)
             Trajectory.to(arm.traj, max(0.5, 0.6 * length), towards)
+    op.habits.step, op.habits.side = None, "both"
     op.habits.log("transition", now, length_s=round(length, 4))
     return max(now + length, *(a.traj.end_s for a in op.arms.values()))
 
