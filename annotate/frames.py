@@ -21,11 +21,26 @@ right bowl on the left bowl"). :func:`same_content` is stricter (object words eq
 
 from __future__ import annotations
 
+import itertools
 import re
 import unicodedata
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Protocol
 
-__all__ = ["ACTIONS", "NOUN_SYNONYMS", "Frame", "frame", "agree", "same_content", "simplifies"]
+__all__ = [
+    "ACTIONS",
+    "NOUN_SYNONYMS",
+    "OPPOSITE_ACTIONS",
+    "Frame",
+    "Phrase",
+    "Verb",
+    "Sense",
+    "frame",
+    "agree",
+    "same_content",
+    "simplifies",
+]
 
 # Action classes: single verbs, and verb + particle (the particle within 4 words after the verb).
 ACTIONS: dict[str, str] = {
@@ -65,6 +80,45 @@ _PARTICLES: dict[str, dict[str, str]] = {
     "let": {"go": "release"},
 }
 _PARTICLE_WORDS = {p for d in _PARTICLES.values() for p in d}
+# Particles and resultatives that name the state an action leaves behind, with any verb outside
+# the put/take classes (there "on"/"off" are prepositions: "take the pot off the stove"): "shut off
+# the stove", "flip the stove on", "kick the drawer shut".
+_STATE_PARTICLES = {
+    "on": "turn_on",
+    "off": "turn_off",
+    "open": "open",
+    "shut": "close",
+    "closed": "close",
+}
+# Particles of a verb outside the table ("fire up the stove"): part of the verb. Not "in", "out",
+# "over": before a noun phrase they are prepositions as often ("the butter in the basket").
+_VERB_PARTICLES = {"up", "down", "away"}
+# The small explicit list of opposites the embedding cannot tell apart (it puts "open" and "close
+# the drawer" at 0.91): an action class and its opposite, and what a particle rules out.
+OPPOSITE_ACTIONS = {
+    "turn_on": "turn_off",
+    "turn_off": "turn_on",
+    "open": "close",
+    "close": "open",
+    "take": "put",
+    "put": "take",
+}
+_PARTICLE_RULES_OUT = {
+    "on": {"turn_off", "close"},
+    "up": {"turn_off", "close", "put"},
+    "off": {"turn_on", "open"},
+    "down": {"take", "turn_on"},
+    "out": {"close", "put"},
+    "in": {"take", "open"},
+    "open": {"close"},
+    "shut": {"open"},
+    "closed": {"open"},
+}
+_NEGATING_PREFIXES = ("un", "dis")
+# Where the object goes after a verb outside the table: a goal makes it a placement ("toss it into
+# the basket"), a source a removal ("yank it out of the drawer").
+_GOALS = {"into", "onto", "in", "on", "inside", "to", "toward", "towards", "atop", "upon"}
+_SOURCES = {"from", "off", "out"}
 NOUN_SYNONYMS: dict[str, str] = {
     "mug": "cup",
     "dish": "plate",
@@ -135,16 +189,43 @@ _IGNORE = (
     - _BOUNDARY
     - {"both"}
 )
+_DETERMINERS = set(
+    "the a an your my its it them this that these those their each every all".split()
+)
+# Words that may come before an imperative's verb ("please go", "could you", "then").
+_FRAMING = _IGNORE - _DETERMINERS
+_NOT_VERBS = (
+    (_IGNORE | _DETERMINERS | _BOUNDARY | _COLOURS | set(_SIDES) | set(_POSITIONS) | set(_COUNTS))
+    | _HAND_NOUNS
+    | _WRAPPERS
+)
 _WORD = re.compile(r"[^\w\s]|_", re.UNICODE)
 
 
 @dataclass(frozen=True)
+class Phrase:
+    words: frozenset[str]  # object and attribute words
+    head: str | None
+    nouns: tuple[str, ...]  # object words in order
+
+
+@dataclass(frozen=True)
+class Verb:
+    """A verb outside ``ACTIONS``: its words ("hit", "fire up") and their positions in ``words``."""
+
+    text: str
+    at: tuple[int, ...]
+
+
+@dataclass(frozen=True)
 class Frame:
-    actions: frozenset[str]
+    actions: frozenset[str]  # action classes; a verb outside the table as "?verb"
     keys: tuple[str, ...]  # object words in order; attributes as "@word"
     hand: str | None
-    # (object and attribute words, head noun) per noun phrase, in order
-    phrases: tuple[tuple[frozenset[str], str | None], ...] = ()
+    phrases: tuple[Phrase, ...] = ()
+    words: tuple[str, ...] = ()  # the sentence as read (lower case, no punctuation)
+    classes: tuple[str, ...] = ()  # action classes in order, before "take" folds into "put"
+    unknown: tuple[Verb, ...] = ()
 
     @property
     def attributes(self) -> tuple[str, ...]:
@@ -212,9 +293,12 @@ def frame(text: str) -> Frame:
             and w not in ("open", "close")
             or (w in ("open", "close") and _is_verb_position(words, i))
         ):
-            actions.append(ACTIONS[w])
-            skip.add(i)
+            sp = _state_particle(words, i, skip) if ACTIONS[w] not in ("take", "put") else None
+            actions.append(_STATE_PARTICLES[words[sp]] if sp is not None else ACTIONS[w])
+            skip |= {i} if sp is None else {i, sp}
+    unknown = _unknown_verbs(words, skip, actions)
     verbs = {i for i in skip if words[i] in ACTIONS or words[i] in _PARTICLES}
+    verbs |= {i for v in unknown for i in v.at}
     phrases: list[tuple[list[str], list[str], str | None]] = []  # (nouns, attributes, head)
     nouns: list[str] = []
     attrs: list[str] = []
@@ -241,6 +325,8 @@ def frame(text: str) -> Frame:
             attrs.append("@" + w)
         elif w in _SIDES:
             attrs.append("@" + _SIDES[w])
+        elif w in _POSITIONS and nouns and _ends_phrase(words, i, verbs):
+            nouns.append(w)  # a part after its whole: "the stove top", "the cabinet top"
         elif w in _POSITIONS:
             attrs.append("@" + _POSITIONS[w])
         elif w in _COUNTS and i + 1 < len(words) and words[i + 1] not in _IGNORE:
@@ -259,15 +345,69 @@ def frame(text: str) -> Frame:
             merged[-1] = (ns, merged[-1][1] + ats, hd)
         else:
             merged.append((list(ns), list(ats), hd))
-    acts = set(actions)
-    if "put" in acts or "stack" in acts:
-        acts.discard("take")
     return Frame(
-        frozenset(acts),
+        _fold(actions),
         tuple(k for ns, ats, _ in merged for k in (*ats, *ns)),
         hand,
-        tuple((frozenset([*ns, *ats]), hd) for ns, ats, hd in merged),
+        tuple(Phrase(frozenset([*ns, *ats]), hd, tuple(ns)) for ns, ats, hd in merged),
+        tuple(words),
+        tuple(actions),
+        unknown,
     )
+
+
+def _fold(classes: Iterable[str]) -> frozenset[str]:
+    acts = set(classes)
+    if "put" in acts or "stack" in acts:
+        acts.discard("take")
+    return frozenset(acts)
+
+
+def _state_particle(words: list[str], i: int, skip: set[int]) -> int | None:
+    """The index of a state particle right after the verb at ``i`` or ending its clause."""
+    end = i + 1
+    while end < len(words) and words[end] not in ("and", "then"):
+        end += 1
+    for j in (i + 1, end - 1):
+        if i < j < len(words) and j not in skip and words[j] in _STATE_PARTICLES:
+            return j
+    return None
+
+
+def _unknown_verbs(words: list[str], skip: set[int], actions: list[str]) -> tuple[Verb, ...]:
+    """Verbs outside the table: the first word of a clause (after "please", "could you", "and",
+    "then", "to") that is no known word and takes an object ("hit the button", "toss it") or a
+    particle ("fire up the stove"). A state particle gives the class at once ("flip on the light");
+    otherwise the verb is kept as "?verb" for the embedding to place (``agree``)."""
+    found: list[Verb] = []
+    starts = [0] + [i + 1 for i, w in enumerate(words) if w in ("and", "then", "to")]
+    for i in starts:
+        while i < len(words) and words[i] in _FRAMING:
+            i += 1
+        if i + 1 >= len(words) or i in skip:
+            continue
+        w, nxt = words[i], words[i + 1]
+        if w in _NOT_VERBS or w in ACTIONS or w in _PARTICLES or w.isdigit() or i + 1 in skip:
+            continue
+        j = _state_particle(words, i, skip)
+        if j is not None:
+            actions.append(_STATE_PARTICLES[words[j]])
+            skip |= {i, j}
+        elif nxt in _VERB_PARTICLES and (i + 2 == len(words) or words[i + 2] in _DETERMINERS):
+            found.append(Verb(f"{w} {nxt}", (i, i + 1)))
+        elif nxt in _DETERMINERS:
+            found.append(Verb(w, (i,)))
+        else:
+            continue
+        skip.add(i)
+    for v in found:
+        actions.append("?" + v.text)
+        skip.update(v.at)
+    return tuple(found)
+
+
+def _ends_phrase(words: list[str], i: int, verbs: set[int]) -> bool:
+    return i + 1 == len(words) or words[i + 1] in _BOUNDARY or i + 1 in verbs
 
 
 def _is_verb_position(words: list[str], i: int) -> bool:
@@ -279,9 +419,92 @@ def _hands_agree(a: Frame, b: Frame) -> bool:
     return a.hand is None or b.hand is None or a.hand == b.hand
 
 
-def agree(a: Frame, b: Frame) -> tuple[bool, str]:
-    """(may be the same instruction, why not): for de-duplication."""
-    if a.actions != b.actions:
+class Sense(Protocol):
+    """Word and phrase similarity for what the tables do not list (``annotate.senses``)."""
+
+    def verb_fits(self, f: Frame, verb: Verb, action: str, versus_opposite: bool) -> bool:
+        """``verb`` may stand for ``action`` in ``f`` (and, with ``versus_opposite``, not for the
+        opposite class: False where a guard has ruled the opposite out already)."""
+        ...
+
+    def same_noun(self, a: str, b: str) -> bool: ...
+
+    def same_phrase(self, short: tuple[str, ...], long: tuple[str, ...]) -> bool: ...
+
+
+def action_forms(action: str) -> list[str]:
+    """Every verb of the tables for an action class ("turn_on": "ignite", "turn on", ...)."""
+    forms = [w for w, c in ACTIONS.items() if c == action]
+    forms += [f"{v} {p}" for v, d in _PARTICLES.items() for p, c in d.items() if c == action]
+    return forms
+
+
+def _ruled_out(f: Frame, verb: Verb) -> set[str]:
+    """The explicit guards: the classes a particle rules out ("shut off" is never "turn_on"), put
+    or take by where the object goes, and every class for a negated known verb ("unfold")."""
+    first, *rest = verb.text.split()
+    if any(first.startswith(x) and first[len(x) :] in ACTIONS for x in _NEGATING_PREFIXES):
+        return set(ACTIONS.values())
+    out = {c for p in rest for c in _PARTICLE_RULES_OUT.get(p, ())}
+    for w in f.words[verb.at[-1] + 1 :]:
+        if w in ("and", "then"):
+            break
+        if w in _GOALS or w in _SOURCES:
+            out.add("take" if w in _GOALS else "put")
+            break
+    return out
+
+
+def _readings(f: Frame, other: Frame, sense: Sense) -> set[frozenset[str]]:
+    """The action sets ``f`` may have: each verb outside the table stays itself or takes a class
+    of ``other`` that it fits."""
+    targets = sorted({c for c in other.classes if not c.startswith("?")})
+    choices: list[list[str]] = []
+    for v in f.unknown:
+        no = _ruled_out(f, v)
+        fits = [
+            c
+            for c in targets
+            if c not in no and sense.verb_fits(f, v, c, OPPOSITE_ACTIONS.get(c) not in no)
+        ]
+        choices.append(["?" + v.text, *fits])
+    readings: set[frozenset[str]] = set()
+    for combo in itertools.product(*choices):
+        sub = dict(zip(("?" + v.text for v in f.unknown), combo, strict=True))
+        readings.add(_fold(sub.get(c, c) for c in f.classes))
+    return readings
+
+
+def _actions_agree(a: Frame, b: Frame, sense: Sense | None) -> bool:
+    if a.actions == b.actions:
+        return True
+    if sense is None or not (a.unknown or b.unknown):
+        return False
+    return bool(_readings(a, b, sense) & _readings(b, a, sense))
+
+
+def _phrases_agree(pa: Phrase, pb: Phrase, sense: Sense | None) -> bool:
+    if pa.head == pb.head and (pa.words <= pb.words or pb.words <= pa.words):
+        return True
+    if sense is None:
+        return False
+    ats_a, ats_b = pa.words - set(pa.nouns), pb.words - set(pb.nouns)
+    na, nb = set(pa.nouns), set(pb.nouns)
+    if not (ats_a <= ats_b or ats_b <= ats_a) or not na or not nb:
+        return False
+    if na < nb or nb < na:  # a compound for a shorter name: "the microwave oven", "the stove top"
+        short, long = (pa, pb) if na < nb else (pb, pa)
+        return sense.same_phrase(short.nouns, long.nouns)
+    only_a, only_b = na - nb, nb - na
+    if len(only_a) == 1 == len(only_b):  # one noun for another: "the coffee mug", "the cup"
+        return sense.same_noun(only_a.pop(), only_b.pop())
+    return False
+
+
+def agree(a: Frame, b: Frame, sense: Sense | None = None) -> tuple[bool, str]:
+    """(may be the same instruction, why not): for de-duplication. With ``sense``, verbs outside
+    the table and nouns that differ are compared by their embeddings (``annotate.senses``)."""
+    if not _actions_agree(a, b, sense):
         return False, f"actions differ ({', '.join(sorted(a.actions)) or 'none'} vs " + (
             f"{', '.join(sorted(b.actions)) or 'none'})"
         )
@@ -295,8 +518,8 @@ def agree(a: Frame, b: Frame) -> tuple[bool, str]:
     diff = f"objects differ ({' '.join(a.nouns) or 'none'} vs {' '.join(b.nouns) or 'none'})"
     if len(a.phrases) != len(b.phrases):
         return False, diff
-    for (na, ha), (nb, hb) in zip(a.phrases, b.phrases, strict=True):
-        if ha != hb or not (na <= nb or nb <= na):
+    for pa, pb in zip(a.phrases, b.phrases, strict=True):
+        if not _phrases_agree(pa, pb, sense):
             return False, diff
     return True, ""
 

@@ -149,8 +149,10 @@ class SemanticMatcher:
         lexical_threshold: float = NEAR_THRESHOLD,
     ) -> None:
         from annotate.frames import frame
+        from annotate.senses import EmbeddingSense
 
         self.embedder = embedder
+        self.sense = EmbeddingSense(embedder)
         self.threshold = threshold
         self.lexical_threshold = lexical_threshold
         self._frame = frame
@@ -173,7 +175,7 @@ class SemanticMatcher:
 
         fa, fb = self._frame_of(a), self._frame_of(b)
         cos = self.cosine(a, b)
-        ok, why = agree(fa, fb)
+        ok, why = agree(fa, fb, self.sense)
         if not ok:
             return Match(False, cos, "", why)
         if near_duplicate(a, b, self.lexical_threshold):

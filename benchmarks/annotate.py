@@ -11,7 +11,8 @@ labels sessions with injected faults and reports that nothing crashed (not score
 Language (``--language-only`` runs just this part): near-duplicate detection on the labelled set
 ``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
 task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
-semantic matcher, and the same on the held-out paraphrases written after the rules were fixed) and
+semantic matcher; the same on the first held-out paraphrases, examined while the word-similarity
+rules were made, and on the second, written before them: the held-out figure) and
 de-duplication with each group's texts split in halves (train / test); diversity of the variants
 over a grid of labels (every primitive x hand x 3 objects): ``distinct_1`` / ``distinct_2``
 (distinct word uni- / bigrams over all n-grams of a label's variants, averaged over labels) and
@@ -143,23 +144,33 @@ def _language(use_llm: bool) -> dict:
     out: dict = {}
     if LIBERO.exists():
         groups = _metrics.load_groups(LIBERO)
-        both = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT)
-        held = {
-            t
-            for line in _metrics.HELDOUT.read_text().splitlines()[1:]
-            if line and not line.startswith("#")
-            for t in [line.split("\t")[1]]
-        }
+        # The first held-out set was examined while the word-similarity rules (annotate.senses)
+        # were made; the second was written before them and is the held-out figure.
+        examined = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT)
+        every = _metrics.load_groups(
+            LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT, _metrics.HELDOUT2
+        )
+
+        def texts_of(path: Path) -> set[str]:
+            rows = [x.split("\t") for x in path.read_text("utf-8").splitlines()[1:]]
+            return {r[1] for r in rows if len(r) == 3 and not r[0].startswith("#")}
+
         keep = ("precision", "recall", "positive_pairs", "negative_pairs", "merges_across_tasks")
         matchers = {"lexical": LexicalMatcher()}
         if emb is not None:
             matchers["semantic"] = SemanticMatcher(emb)
         for name, m in matchers.items():
             r = _metrics.pair_scores(m, groups)
-            h = _metrics.pair_scores(m, both, focus=held)
+            e = _metrics.pair_scores(m, examined, focus=texts_of(_metrics.HELDOUT))
+            h = _metrics.pair_scores(m, every, focus=texts_of(_metrics.HELDOUT2))
             sh = _metrics.split_halves(m, groups)
-            out[f"pairs_{name}"] = {k: r[k] for k in ("texts", "groups", *keep)}
-            out[f"pairs_{name}_heldout"] = {k: h[k] for k in keep} | {"misses": h["misses"]}
+            out[f"pairs_{name}"] = {k: r[k] for k in ("texts", "groups", *keep)} | {
+                "merges": r["merges"]
+            }
+            out[f"pairs_{name}_examined"] = {k: e[k] for k in keep} | {"misses": e["misses"]}
+            out[f"pairs_{name}_heldout"] = {k: h[k] for k in keep} | {
+                "misses": h["misses"], "merges": h["merges"],
+            }  # fmt: skip
             out[f"halves_{name}"] = {k: v for k, v in sh.items() if k != "wrong"}
     else:
         out["pairs"] = f"skipped: {LIBERO} absent"
@@ -195,7 +206,7 @@ def _language(use_llm: bool) -> dict:
 def _print_language(lang: dict) -> None:
     for k, v in lang.items():
         if isinstance(v, dict):
-            v = {a: b for a, b in v.items() if a != "misses"}
+            v = {a: b for a, b in v.items() if a not in ("misses", "merges")}
         print(f"{k}: {v}")
 
 

@@ -112,6 +112,7 @@ def load_truth(session_dir: Path) -> dict:
 
 PARAPHRASES = Path(__file__).resolve().parents[1] / "tests" / "data" / "instruction_paraphrases.tsv"
 HELDOUT = PARAPHRASES.with_name("instruction_paraphrases_heldout.tsv")
+HELDOUT2 = PARAPHRASES.with_name("instruction_paraphrases_heldout2.tsv")
 
 
 def load_groups(libero_tsv: Path, *paraphrases: Path) -> list[tuple[str, str]]:

@@ -23,6 +23,7 @@ from annotate import embed
 from annotate.cli import app
 from annotate.frames import agree, frame
 from annotate.paraphrase import LLMParaphraser, check_variants
+from annotate.senses import EmbeddingSense
 from annotate.textsim import (
     SEMANTIC_THRESHOLD,
     LexicalMatcher,
@@ -113,6 +114,41 @@ def test_frames_keep_actions_objects_and_hands_apart() -> None:
     for a, b in different:
         ok, why = agree(frame(a), frame(b))
         assert not ok and why, (a, b)
+
+
+def test_sense_places_words_outside_the_tables(embedder: embed.Embedder) -> None:
+    """Verbs and nouns no table lists, compared by the model, with the opposites guard."""
+    sense = EmbeddingSense(embedder)
+    same = [
+        ("hit the button", "press the button"),
+        ("fire up the stove", "turn on the stove"),
+        ("grab the milk and toss it into the basket", "pick up the milk and put it in the basket"),
+        ("yank the cup out of the drawer", "take the cup from the drawer"),
+        ("open the microwave oven", "open the microwave"),
+        ("place the moka pot onto the stove top", "put the moka pot on the stove"),
+        ("put the milk in the fridge", "put the milk in the refrigerator"),
+    ]
+    for a, b in same:
+        assert not agree(frame(a), frame(b))[0], (a, b)  # the tables alone do not know them
+        assert agree(frame(a), frame(b), sense)[0], (a, b)
+    different = [
+        ("fire up the stove", "turn off the stove"),
+        ("kill the stove", "turn on the stove"),  # leans to "turn on" by 0.012: under the margin
+        ("unfold the towel", "fold the towel"),
+        ("unplug the kettle", "plug in the kettle"),
+        ("yank the cup out of the drawer", "put the cup in the drawer"),
+        ("hit the button", "release the button"),
+        ("put the frying pan on the cabinet shelf", "put the frying pan on top of the cabinet"),
+        ("put the cup in the drawer", "put the cup in the cabinet"),
+        ("put the red mug on the plate", "put the red bowl on the plate"),
+        ("put the red mug on the plate", "put the blue mug on the plate"),
+    ]
+    for a, b in different:
+        ok, why = agree(frame(a), frame(b), sense)
+        assert not ok and why, (a, b)
+    # a particle decides without the model: "shut off" is "turn off", never "turn on"
+    assert agree(frame("shut off the stove"), frame("turn the stove off"))[0]
+    assert not agree(frame("shut off the stove"), frame("switch on the stove"), sense)[0]
 
 
 def test_labelled_set_meets_targets(embedder: embed.Embedder) -> None:
