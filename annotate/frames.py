@@ -15,7 +15,14 @@ all-MiniLM-L6-v2) or the red block from the blue one. :func:`frame` reads a sent
 same attribute words, hands that do not contradict, and object words of which one sequence is a
 subsequence of the other (words may be dropped, "the bottom drawer of the cabinet" = "the bottom
 drawer", never replaced or reordered: "stack the left bowl on the right bowl" is not "stack the
-right bowl on the left bowl"). :func:`same_content` is stricter (object words equal) and
+right bowl on the left bowl"). With a :class:`Sense` (``annotate.senses``, the embedding model),
+``agree`` also places what the tables lack: a verb outside ``ACTIONS`` (kept as "?verb") may stand
+for an action class of the other sentence, unless an explicit guard rules it out
+(``OPPOSITE_ACTIONS``; a particle: "shut off" is never "turn_on"; a goal or source preposition:
+"toss it into" is no "take"; a negating prefix: "unfold"); one noun may stand for another, and a compound
+for a shorter name ("the microwave oven" / "the microwave"). State particles give a class with any
+verb outside put/take ("shut off the stove", "flip the stove on"); a position word after its noun
+is a part of it ("the stove top"). :func:`same_content` is stricter (object words equal) and
 :func:`simplifies` allows attributes and the hand to be dropped, for augmentation.
 """
 
@@ -496,7 +503,7 @@ def _phrases_agree(pa: Phrase, pb: Phrase, sense: Sense | None) -> bool:
         short, long = (pa, pb) if na < nb else (pb, pa)
         return sense.same_phrase(short.nouns, long.nouns)
     only_a, only_b = na - nb, nb - na
-    if len(only_a) == 1 == len(only_b):  # one noun for another: "the coffee mug", "the cup"
+    if len(only_a) == 1 == len(only_b):  # one noun for another: "the fridge", "the refrigerator"
         return sense.same_noun(only_a.pop(), only_b.pop())
     return False
 

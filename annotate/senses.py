@@ -22,7 +22,14 @@ its tables. With a :class:`EmbeddingSense` it also compares, by all-MiniLM-L6-v2
 Colours, sides, positions, relations, counts and the hand stay exact words (``frames``): the model
 cannot be trusted with them.
 
-Thresholds: see :mod:`annotate.textsim` (chosen on the labelled set and the first held-out set).
+Thresholds, chosen on the labelled set and the first held-out set (``annotate.textsim``; each swept
+with the others fixed; precision / recall / merges across tasks on labelled | first held-out):
+``VERB_FIT`` 0.6 to 0.85 all 1.000 / 0.997 / 0 | 1.000 / 1.000 / 0, 0.9 loses held-out recall
+(0.953); ``NOUN_SAME`` 0.6 to 0.8 the same, 0.5 merges 2 ("the cookies box" = "the stove", 0.77)
+and 0.4 merges 12; ``PHRASE_SAME`` 0.82 the same, 0.78 and below merge "the cabinet shelf" with "the
+cabinet" (3), 0.85 loses held-out recall (0.972). Those sets have no verb outside the table with an
+opposite, so ``VERB_MARGIN`` comes from the probes named above. The second held-out set measured
+the whole (``annotate.textsim``).
 """
 
 from __future__ import annotations

@@ -20,8 +20,10 @@ Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match
 - :class:`SemanticMatcher`: same meaning with the same object and action. The action classes,
   attribute, object and hand words of both sentences must agree (``annotate.frames.agree``: a
   verb-synonym table and the object words in order, so "open"/"close the drawer" or "the red"/"the
-  blue block" never match), and then either the lexical rule holds or the cosine similarity of
-  their all-MiniLM-L6-v2 embeddings (``annotate.embed``, extra ``umi-pipeline[semantic]``) is at
+  blue block" never match; what the tables lack, verbs outside them, one noun for another and
+  compounds, is compared by the model's word and phrase embeddings, ``annotate.senses``, behind
+  an explicit list of opposites), and then either the lexical rule holds or the cosine similarity
+  of their all-MiniLM-L6-v2 embeddings (``annotate.embed``, extra ``umi-pipeline[semantic]``) is at
   least ``SEMANTIC_THRESHOLD``.
 
 ``SEMANTIC_THRESHOLD`` = 0.70 was chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
@@ -32,10 +34,25 @@ precision at 1.0 for any threshold from 0.5 up; a high threshold keeps a say for
 that check errs). There, on all 41,041 pairs (309 same-task): precision 1.000, recall 0.997, 0 pairs
 of different tasks matched (recall about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85). The lexical
 rule on the same pairs: recall 0.026.
-The verb table and object rules were written with that set in view, so it flatters them: on the
-held-out paraphrases (``instruction_paraphrases_heldout.tsv``, written after, scored once) the
-semantic matcher has precision 1.000 and recall 0.729 (107 same-task pairs; misses are verbs and
-nouns outside the tables: "hit", "fire up", "shut off", "microwave oven", "stove top").
+The verb table and object rules were written with that set in view, so it flatters them. The first
+held-out set (``instruction_paraphrases_heldout.tsv``, 107 same-task pairs) scored 0.729 recall with
+the tables alone and was then examined while the word-similarity rules of ``annotate.senses`` were
+made (1.000 / 1.000 now: examined, not held out). The second
+(``instruction_paraphrases_heldout2.tsv``: 227 crowd-style paraphrases and 40 hard negatives,
+written before those rules, scored once) is the held-out figure: precision 0.953, recall 0.797, 33
+merges across tasks at its one scoring (842 same-task pairs of 119,616); with two of its labels
+corrected after that (its header says which) 0.962 / 0.798 / 27 (848 pairs), where the tables alone,
+without annotate.senses, give 0.967 / 0.748 / 22 (the 5 more merges: the compound rule, 3, and "the
+stove top" read as the stove, 2). Both are under the targets (recall >= 0.9 at precision >= 0.95, 0
+merges). What it found: merges through count words ("the pair of moka pots" = "the moka pot"), "in"
+against "on top of" the cabinet (prepositions are not compared), a word dropped that names another
+object ("the white mug to the front of the yellow and white mug" reversed), a word outside the
+position list ("the lowest drawer" = "the drawer"), the compound rule for "X of Y" ("the shelf of
+the cabinet" = "the cabinet"), and two labels of the set itself (6 merges, corrected); misses
+through framing words ("for me", "go ahead and"), nouns the model puts apart ("section" /
+"compartment" 0.43, "coffee pot" / "moka pot"), "on" read as a state particle in "press on the
+button", short sentences under 0.70 ("light the burner"), and two verbs both outside the table
+("tap" / "hit").
 ``benchmarks/annotate.py --language-only`` prints all of these.
 """
 
