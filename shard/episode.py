@@ -13,10 +13,12 @@ has, and a frame is kept only when both masks are all true. Invalid poses and wi
 episode; they are replaced by identity / 0 before chunking, which only ever reaches frames that are
 dropped. An absent arm (single-arm episode) gets ``schemas.actions``' filler and no mask.
 
-Images: one streaming decode pass per camera (``iter_camera_frames`` over the kept frames, each in
-its own thread: ``shard/prefetch.py``), the optional ``image_transform(side, rgb)`` hook, a resize
-to 384 x 384 with ``cv2.INTER_AREA``, left | right, JPEG at ``jpeg_quality``. A missing camera is a
-black half.
+Images: one streaming decode pass per camera (``iter_camera_frames`` over the kept frames), the
+resize to 384 x 384 with ``cv2.INTER_AREA``, in that camera's own thread (``shard/prefetch.py``);
+then left | right, JPEG at ``jpeg_quality``, in one more thread, while the caller tars the samples
+before. The optional ``image_transform(side, rgb)`` hook runs before the resize, which then moves
+to the JPEG's thread: the hook is called from one thread, in frame order, left then right. A missing
+camera is a black half.
 
 Every episode leaves ``SPOOL/E.actions.npy`` (its chunks, for the statistics) and ``SPOOL/E.json``
 (its account, written last). With ``--jobs N > 1`` or ``--executor ray`` a worker (a task of
@@ -29,7 +31,7 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,6 +62,8 @@ __all__ = [
     "failed_account",
     "spool_paths",
     "encode_image",
+    "encode_halves",
+    "resize_half",
 ]
 
 DROP_REASONS = (
@@ -99,25 +103,40 @@ def _npy(a: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def encode_image(
-    images: dict[str, np.ndarray | None], quality: int, transform: ImageTransform | None = None
-) -> bytes:
-    """left | right, each (transformed, then) resized to 384 x 384, as JPEG bytes (RGB content)."""
+def resize_half(side: str, rgb: np.ndarray, transform: ImageTransform | None = None) -> np.ndarray:
+    """One camera's frame (transformed, then) resized to 384 x 384 with ``INTER_AREA`` (RGB)."""
+    if transform is not None:
+        rgb = transform(side, rgb)
     size = S.CAMERA_SIZE_PX
-    halves = []
-    for side in S.IMAGE_SIDE_ORDER:
-        rgb = images.get(side)
-        if rgb is None:
-            halves.append(np.zeros((size, size, 3), np.uint8))
-            continue
-        if transform is not None:
-            rgb = transform(side, rgb)
-        halves.append(cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA))
-    bgr = cv2.cvtColor(np.hstack(halves), cv2.COLOR_RGB2BGR)  # cv2 encodes BGR
+    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def encode_halves(halves: Sequence[np.ndarray | None], quality: int) -> bytes:
+    """Resized halves (RGB, :data:`S.IMAGE_SIDE_ORDER`; None: a black half) -> the sample's JPEG.
+
+    Each half is colour-converted straight into its place in the image (cv2 encodes BGR): one
+    pass over the pixels instead of a stack and then a conversion of the stacked copy.
+    """
+    size = S.CAMERA_SIZE_PX
+    bgr = np.zeros((size, size * len(halves), 3), np.uint8)
+    for i, half in enumerate(halves):
+        if half is not None:
+            cv2.cvtColor(half, cv2.COLOR_RGB2BGR, dst=bgr[:, i * size : (i + 1) * size])
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("JPEG encoding failed")
     return buf.tobytes()
+
+
+def encode_image(
+    images: dict[str, np.ndarray | None], quality: int, transform: ImageTransform | None = None
+) -> bytes:
+    """left | right, each (transformed, then) resized to 384 x 384, as JPEG bytes (RGB content)."""
+    halves = []
+    for side in S.IMAGE_SIDE_ORDER:
+        rgb = images.get(side)
+        halves.append(None if rgb is None else resize_half(side, rgb, transform))
+    return encode_halves(halves, quality)
 
 
 def _step_per_frame(labels: LabelsDocument, n: int) -> np.ndarray:
@@ -284,26 +303,50 @@ def plan_episode(job: EpisodeJob) -> EpisodePlan | dict:
     return EpisodePlan(job, ep, keep, chunks, metas, result)
 
 
+def _frames(plan: EpisodePlan, side: str, keep: np.ndarray) -> Iterator[tuple[int, np.ndarray]]:
+    """(frame, image) of one camera, for its own thread: decoded, and resized there too unless
+    there is an ``image_transform`` (a user's hook, called from one thread in frame order)."""
+    ep = plan.episode
+    resize = plan.job.image_transform is None
+    for k, rgb in iter_camera_frames(ep.path, side, ep.t_ns, keep):
+        yield k, resize_half(side, rgb) if resize else rgb
+
+
+def _jpegs(plan: EpisodePlan, keep: np.ndarray) -> Iterator[bytes]:
+    """The JPEG of each frame of ``keep``, in order (the halves of every camera, black where the
+    episode has no such camera)."""
+    ep, transform = plan.episode, plan.job.image_transform
+    streams = {s: prefetched(_frames(plan, s, keep)) for s in S.IMAGE_SIDE_ORDER if s in ep.cameras}
+    for t in keep.tolist():
+        halves: list[np.ndarray | None] = []
+        for s in S.IMAGE_SIDE_ORDER:
+            if s not in streams:
+                halves.append(None)
+                continue
+            got = next(streams[s], None)
+            if got is None or got[0] != t:
+                raise EpisodeReadError(f"{ep.path}: {s} camera has no image for frame {t}")
+            halves.append(got[1] if transform is None else resize_half(s, got[1], transform))
+        yield encode_halves(halves, plan.job.jpeg_quality)
+
+
 def plan_samples(plan: EpisodePlan, skip: int = 0) -> Iterator[dict]:
     """The plan's samples from the ``skip``-th on, images decoded in one streaming pass per camera
-    (the skipped frames' images are never converted or encoded)."""
-    ep, job = plan.episode, plan.job
+    (the skipped frames' images are never converted or encoded).
+
+    Three stages overlap (each of OpenCV's and PyAV's calls releases the GIL): every camera
+    decodes (and resizes) in its own thread, one more thread JPEG-encodes the frames, and the
+    caller builds and tars the samples; the bytes are the same as one thread doing it all in turn.
+    """
+    ep = plan.episode
     keep = plan.keep[skip:]
-    sides = [s for s in S.IMAGE_SIDE_ORDER if s in ep.cameras]
-    streams = {s: prefetched(iter_camera_frames(ep.path, s, ep.t_ns, keep)) for s in sides}
-    for j, t in enumerate(keep.tolist(), start=skip):
-        images: dict[str, np.ndarray | None] = {}
-        for s, stream in streams.items():
-            k, img = next(stream, (None, None))
-            if k != t:
-                raise EpisodeReadError(f"{ep.path}: {s} camera has no image for frame {t}")
-            images[s] = img
-        meta = plan.metas[j]
+    jpegs = prefetched(_jpegs(plan, keep))
+    for (j, t), jpeg in zip(enumerate(keep.tolist(), start=skip), jpegs, strict=True):
         yield {
             "__key__": S.sample_key(ep.episode_id, t),
-            S.IMAGE_EXT: encode_image(images, job.jpeg_quality, job.image_transform),
+            S.IMAGE_EXT: jpeg,
             S.ACTION_EXT: _npy(plan.chunks[j]),
-            S.META_EXT: json.dumps(meta, sort_keys=True, separators=(",", ":")).encode(),
+            S.META_EXT: json.dumps(plan.metas[j], sort_keys=True, separators=(",", ":")).encode(),
         }
 
 

@@ -1,9 +1,9 @@
 """Run an iterator in a background thread, a bounded queue ahead of its consumer.
 
-Each camera's stream (MCAP read, H.264 decode, RGB conversion) runs in its own thread while the
-writer resizes, JPEG-encodes and tars: PyAV and OpenCV release the GIL, so the work overlaps on
-several cores. Errors in the producer are raised in the consumer; closing the consumer stops the
-producer.
+Each camera's stream (MCAP read, H.264 decode, RGB conversion, resize) runs in its own thread,
+the JPEG encoding of the frames in one more, while the writer tars: PyAV and OpenCV release the
+GIL, so the work overlaps on several cores. Errors in the producer are raised in the consumer;
+closing the consumer stops the producer.
 """
 
 from __future__ import annotations

@@ -35,6 +35,7 @@ import json
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from datetime import UTC, datetime
 from fnmatch import fnmatch
@@ -316,7 +317,9 @@ def episode_groups(
 class _Runner:
     """Hands out each episode's account, then its samples, in the shard order: spooled by the
     executor's tasks (``--jobs N > 1`` or ``--executor ray``), left in the spool by an earlier run,
-    or (one local job) planned right here."""
+    or (one local job) planned right here. In-process, the next episode is planned (its file read,
+    its chunks computed) in a thread while this one's images are encoded: one plan ahead, so memory
+    stays that of two episodes however many there are."""
 
     def __init__(
         self,
@@ -326,18 +329,39 @@ class _Runner:
         frames: Callable[[str], int | None],
     ):
         self.jobs = jobs
+        self.after = dict(zip(order, order[1:], strict=False))  # the next episode in shard order
         # In-process: the plan behind an account just made.
         self.plans: dict[str, EpisodePlan | dict] = {}
         self.ready: dict[str, dict] = {}  # accounts from the executor, not yet handed out
         pending = [e for e in order if not spool_paths(jobs[e].spool, e)[2].exists()]
         self.by_task = set() if executor.in_process else set(pending)
         self.pool: Executor | None = None
+        self.planner: ThreadPoolExecutor | None = None
+        self.ahead: dict[str, Future] = {}  # in-process: the next episode's plan, being made
         if self.by_task:
             self.pool = Executor(executor).__enter__()
             groups = episode_groups(pending, frames, executor.jobs)
             self.accounts = self.pool.map(
                 encode_group, (tuple(jobs[e] for e in g) for g in groups), ordered=True
             )
+        elif pending:
+            self.planner = ThreadPoolExecutor(1, thread_name_prefix="plan")
+
+    def _plan(self, episode_id: str) -> EpisodePlan | dict:
+        planned = self.ahead.pop(episode_id, None)
+        return planned.result() if planned is not None else plan_episode(self.jobs[episode_id])
+
+    def _plan_next(self, episode_id: str) -> None:
+        """Start planning the episode after ``episode_id`` if this process will plan it."""
+        if self.planner is None:
+            return
+        e = self.after.get(episode_id)
+        if (
+            e is not None
+            and e not in self.ahead
+            and not spool_paths(self.jobs[e].spool, e)[2].exists()
+        ):
+            self.ahead[e] = self.planner.submit(plan_episode, self.jobs[e])
 
     def result(self, episode_id: str) -> dict:
         """The episode's account; with tasks, its spool is written (or there from a past run)."""
@@ -353,7 +377,7 @@ class _Runner:
         result = _load_result(spool_paths(job.spool, episode_id)[2])
         if result is not None:
             return result
-        plan = plan_episode(job)
+        plan = self._plan(episode_id)
         if not isinstance(plan, dict):
             self.plans[episode_id] = plan
         return save_account(plan)
@@ -362,10 +386,11 @@ class _Runner:
         """The episode's samples from the ``skip``-th: from its spool, else encoded right here."""
         tar_path = spool_paths(self.jobs[episode_id].spool, episode_id)[0]
         plan = self.plans.pop(episode_id, None)
+        self._plan_next(episode_id)
         if tar_path.exists():
             yield from islice(iter_samples(tar_path), skip, None)
             return
-        plan = plan if plan is not None else plan_episode(self.jobs[episode_id])
+        plan = plan if plan is not None else self._plan(episode_id)
         if not isinstance(plan, dict):
             yield from plan_samples(plan, skip)
 
@@ -375,6 +400,8 @@ class _Runner:
     def close(self) -> None:
         if self.pool is not None:
             self.pool.close()
+        if self.planner is not None:
+            self.planner.shutdown(wait=True, cancel_futures=True)
 
 
 def run_shard(

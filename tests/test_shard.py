@@ -25,9 +25,10 @@ from test_shard_support import (  # noqa: F401 (fixtures)
 
 from schemas import shard_format as S
 from schemas.actions import compute_action_stats, decode_action_chunk
-from schemas.episode_read import read_episode
+from schemas.episode_read import iter_camera_frames, read_episode
 from schemas.labels import load_labels, save_labels
 from schemas.shard_manifest import read_manifest
+from shard.episode import encode_image
 from shard.inputs import InputError, parse_where
 from shard.run import ShardOptions, run_shard
 from shard.stats import HIST_BINS
@@ -226,6 +227,34 @@ def test_jobs_and_resumed_runs_give_identical_shards(written_shards, labelled_ep
     assert again.up_to_date and {p: p.stat().st_mtime_ns for p in all_shards(resumed)} == before
 
 
+def one_thread_jpegs(mcap: Path, frames: list[int], quality: int = 90, transform=None) -> list:
+    """The images of those frames decoded, resized and encoded in one thread, one after another
+    (what the writer's overlapped stages must reproduce byte for byte)."""
+    t_ns = read_episode(mcap).t_ns
+    decoded = {s: dict(iter_camera_frames(mcap, s, t_ns, frames)) for s in S.IMAGE_SIDE_ORDER}
+    return [
+        encode_image({s: decoded[s][k] for s in S.IMAGE_SIDE_ORDER}, quality, transform)
+        for k in frames
+    ]
+
+
+def shard_images(out: Path, episode: str) -> tuple[list[int], list[bytes]]:
+    """(frames, image bytes) of one episode's samples in a shard folder, in shard order."""
+    mine = [s for s in raw_samples(out) if s["__key__"].rsplit("_", 1)[0] == episode]
+    return [int(s["__key__"].rsplit("_", 1)[1]) for s in mine], [s[S.IMAGE_EXT] for s in mine]
+
+
+def test_overlapped_image_stages_give_the_one_thread_bytes(written_shards, labelled_episodes):
+    out, account = written_shards
+    _, episodes, _ = labelled_episodes
+    entry = next(e for e in account.manifest.episodes if e.samples)
+    frames, images = shard_images(out, entry.episode)
+    assert len(frames) == entry.samples > 10
+    pick = [0, 1, len(frames) // 2, len(frames) - 1]  # a few, decoding stays cheap
+    expected = one_thread_jpegs(episodes / entry.file, [frames[i] for i in pick])
+    assert [images[i] for i in pick] == expected
+
+
 def blacken_left(side: str, rgb: np.ndarray) -> np.ndarray:
     return np.zeros_like(rgb) if side == "left" else rgb
 
@@ -247,6 +276,10 @@ def test_where_filter_image_transform_and_bad_labels(labelled_episodes, tmp_path
     s = raw_samples(out)[0]
     img = cv2.imdecode(np.frombuffer(s[S.IMAGE_EXT], np.uint8), cv2.IMREAD_COLOR)
     assert img[:, :384].mean() < 3 and img[:, 384:].mean() > 20  # left half went through the hook
+    first = acc.manifest.episodes[0]
+    frames, images = shard_images(out, first.episode)
+    expected = one_thread_jpegs(episodes / first.file, frames[:2], transform=blacken_left)
+    assert images[:2] == expected  # the hook and resize in the JPEG's thread: the same bytes
 
     # a broken sidecar fails its episode (named, counted), the others are still written
     bad_labels = tmp_path / "labels"
