@@ -87,7 +87,7 @@ import logging
 import mmap
 import os
 import random
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from os import PathLike
@@ -281,17 +281,21 @@ class ThreadedDecode:
         if self.threads == 1:
             yield from (s for s in map(self.decoder, src) if s is not None)
             return
+        # A sliding window: a new sample goes in as soon as the oldest comes out, so the threads
+        # never wait for a whole window to drain (and for the consumer) before the next starts.
+        ahead = 4 * self.threads
         with ThreadPoolExecutor(self.threads, thread_name_prefix="decode") as pool:
-            window: list[dict] = []
+            pending: deque = deque()
             for raw in src:
-                window.append(raw)
-                if len(window) == 4 * self.threads:
-                    yield from self._texts(pool.map(self.decoder.decode, window))
-                    window = []
-            yield from self._texts(pool.map(self.decoder.decode, window))
+                pending.append(pool.submit(self.decoder.decode, raw))
+                if len(pending) >= ahead:
+                    yield from self._text(pending.popleft().result())
+            while pending:
+                yield from self._text(pending.popleft().result())
 
-    def _texts(self, decoded):
-        return (self.decoder.add_text(s) for s in decoded if s is not None)
+    def _text(self, decoded: dict | None) -> Iterator[dict]:
+        if decoded is not None:
+            yield self.decoder.add_text(decoded)
 
 
 def _npy(data, bad, ext: str) -> np.ndarray:

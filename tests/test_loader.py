@@ -47,6 +47,29 @@ def test_batches_have_the_documented_keys_shapes_and_dtypes(written_shards):
     assert texts[False] > 0 and texts[True] > 0  # variants drawn, not only the sentence
 
 
+def test_threaded_decode_keeps_the_order_and_the_seeded_texts(written_shards):
+    out, _ = written_shards
+
+    def first(threads: int) -> list:
+        ds = make_train_dataset(
+            out,
+            batch_size=None,
+            shuffle=0,
+            resampled=False,
+            augment_instructions=True,
+            seed=11,
+            decode_threads=threads,
+        )
+        return [
+            (s["__key__"], s["instruction"], s["image"].numpy().tobytes())
+            for s, _ in zip(ds, range(40), strict=False)
+        ]
+
+    one = first(1)
+    assert len(one) == 40 and len({key for key, _, _ in one}) == 40
+    assert first(3) == one
+
+
 def test_two_shard_sets_mix_in_the_asked_proportion(written_shards):
     out, _ = written_shards
     n, p = 600, 0.25
