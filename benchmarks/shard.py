@@ -3,28 +3,34 @@
     python benchmarks/shard.py --json out.json [--minutes 1] [--seed 21] [--task B012]
 
 On one simulated two-camera session (a seed and task the tests do not use), ingested, with labels
-from its ground-truth steps, measured in the same run (these machines are noisy; best of
-``--repeats``):
+from its ground-truth steps, measured in the same run (these machines are noisy and shared: best
+of ``--repeats`` / ``--loader-repeats``, the sides alternating and their order reversed every
+other repeat, CPU time beside wall time):
 
 - ``write_floor_ratio``: samples/s of ``run_shard`` / samples/s of the floor: decoding the same
   frames (``iter_camera_frames``, both cameras, each in its own thread as ``run_shard`` decodes
   them: ``shard/prefetch.py``; the floor's threads are written here, not taken from there),
-  resizing to 384 x 384 with ``INTER_AREA`` and JPEG-encoding them (``shard.episode.encode_image``),
-  nothing else (no episode read, actions, tar, hashing, stats);
+  resizing to 384 x 384 with ``INTER_AREA`` and JPEG-encoding them (``shard.episode.encode_image``,
+  in the main thread), nothing else (no episode read, actions, tar, hashing, stats);
+  ``write_floor_cpu_ratio`` the same with CPU seconds (every thread of the process) in place of
+  wall seconds: what the writer costs beyond the floor whatever the machine's load;
   ``write_floor_ratio_sequential`` against the floor decoding the cameras one after the other in
   one thread (this benchmark's floor before: it flatters the writer), and ``write_parallel_speedup``
   = threaded floor samples/s / sequential floor samples/s;
 - ``loader_ratio``: samples/s of ``shard.loader.make_train_dataset`` (resampled, shuffle buffer
   8192, batches of 32, ``decode_threads`` 2) in steady state (buffer full) / samples/s of a bare
-  ``wds.WebDataset(urls)`` over the same shards with the same decoder run in as many threads
-  (``SampleDecoder.decode`` in a 2-thread pool, order kept, the text added in order), both in
-  this process, interleaved; ``loader_ratio_cold_start`` the same from a fresh loader (buffer
-  filling); ``loader_ratio_single_thread`` against the bare one-thread ``.map(decoder)`` (the
-  baseline before), and ``loader_parallel_speedup`` = threaded bare / one-thread bare;
-- ``*_spread``: min / median / max over the ``--repeats`` (each ratio from one repeat's
-  interleaved runs); ``floor_threads`` / ``measured_threads`` (and ``*_sequential``,
-  ``*_single_thread``): camera or decode threads, the codec's threading, and the most OS threads
-  seen at once (FFmpeg's and OpenCV's workers included) on each side;
+  ``wds.WebDataset(urls).repeat()`` over the same shards with the same decoder run in as many
+  threads (``SampleDecoder.decode`` in a 2-thread pool, order kept, the text added in order), both
+  in this process, each an endless stream measured in interleaved blocks of ``--loader-samples``
+  (a stream that runs dry raises: it must not count as a fast one); ``loader_cpu_ratio`` the same
+  with CPU ms per sample; ``loader_ratio_cold_start`` from a fresh loader (buffer filling);
+  ``loader_ratio_single_thread`` against the bare one-thread decode (the baseline before), and
+  ``loader_parallel_speedup`` = threaded bare / one-thread bare;
+- ``*_spread``: min / median / max over the repeats (each ratio from one repeat's interleaved
+  runs); ``floor_threads`` / ``measured_threads`` (and ``*_sequential``, ``*_single_thread``):
+  camera, JPEG, planning or decode threads, where the resize and JPEG run, the codec's threading,
+  OpenCV's thread count (``cv2.getNumThreads()``, the default, the same on both sides) and the most
+  OS threads seen at once (FFmpeg's and OpenCV's workers included) on each side;
 - ``peak_rss_mb``: peak resident memory of a fresh process writing the shards of the largest
   single episode, and of all episodes; it must not grow with the number of episodes.
 """
@@ -33,12 +39,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import shutil
 import subprocess
 import sys
 import tarfile
 import tempfile
 import time
+from collections.abc import Iterator
+from itertools import islice
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -88,14 +97,21 @@ def frames_written(shards_dir: Path) -> dict[str, list[int]]:
 DECODE_THREADS = 2  # make_train_dataset's default decode_threads
 
 
+def cpu_s() -> float:
+    """CPU seconds of this process so far, every thread (user + system)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
 def floor(
     episodes: Path, frames: dict[str, list[int]], quality: int, threaded: bool = True
-) -> tuple[float, Peak]:
-    """(seconds, peak OS threads) to decode, resize and JPEG-encode exactly those frames; with
-    ``threaded`` each camera's stream runs in its own thread (as ``run_shard``'s do)."""
+) -> tuple[float, float, Peak]:
+    """(seconds, CPU seconds, peak OS threads) to decode, resize and JPEG-encode exactly those
+    frames; with ``threaded`` each camera's stream runs in its own thread (as ``run_shard``'s do),
+    the resize and JPEG in this one."""
     times = {e: read_episode(episodes / f"{e}.mcap").t_ns for e in frames}  # not timed
     with PeakThreads() as peak:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         for e, ks in frames.items():
             path = episodes / f"{e}.mcap"
             streams = [iter_camera_frames(path, s, times[e], ks) for s in S.IMAGE_SIDE_ORDER]
@@ -104,47 +120,62 @@ def floor(
             for pair in zip(*streams, strict=True):
                 images = {s: img for s, (_, img) in zip(S.IMAGE_SIDE_ORDER, pair, strict=True)}
                 encode_image(images, quality)
-        seconds = time.perf_counter() - t0
-    return seconds, (peak.peak, peak.added)
+        seconds, cpu = time.perf_counter() - t0, cpu_s() - c0
+    return seconds, cpu, (peak.peak, peak.added)
 
 
-def _rate(it, n: int, per: int = 1) -> tuple[float, Peak]:
-    with PeakThreads() as peak:
-        t0 = time.perf_counter()
-        for _, _ in zip(it, range(n // per), strict=False):
-            pass
-        rate = (n // per) * per / (time.perf_counter() - t0)
-    return rate, (peak.peak, peak.added)
+class Block:
+    """One side's samples/s and CPU ms per sample over one block of ``n`` samples."""
+
+    def __init__(self, it: Iterator, n: int, per: int = 1):
+        with PeakThreads() as peak:
+            t0, c0 = time.perf_counter(), cpu_s()
+            got = sum(per for _ in islice(it, n // per))
+            seconds, cpu = time.perf_counter() - t0, cpu_s() - c0
+        if got < n // per * per:  # a stream that ran dry must not count as a fast one
+            raise RuntimeError(f"the stream ended after {got} of {n} samples")
+        self.rate, self.cpu_ms = got / seconds, 1e3 * cpu / got
+        self.peak: Peak = (peak.peak, peak.added)
 
 
 def loader_rates(shards_dir: Path, n: int, repeats: int) -> dict:
-    """Samples/s of each repeat, A/B interleaved: bare webdataset with the loader's threaded
-    decode, bare webdataset decoding in one thread, the loader from a cold start (its shuffle
-    buffer filling: two raw reads per sample out), and the loader once warm (after 4200 samples,
-    when the 8192-sample buffer is full and it reads one per sample out); and the peak OS
-    threads of each."""
+    """Per repeat, each side's block of ``n`` samples, the sides interleaved and their order
+    reversed every other repeat (a machine that gets busier or quieter favours neither):
+
+    - ``bare``: bare webdataset (``.repeat()``: endless, like the loader's resampled stream) with
+      the loader's threaded decode; ``bare_single`` the same decoding in one thread;
+    - ``warm``: the loader with its 8192-sample shuffle buffer full (one raw read per sample out);
+    - ``cold``: a fresh loader's first ``n`` samples (the buffer filling: two raw reads per
+      sample out), measured after the others.
+
+    Every stream but ``cold`` is made once and runs on from block to block, so a block measures
+    steady state, not start-up (pools, shard opening)."""
     decoder = SampleDecoder([load_instructions(shards_dir)])
     urls = shard_urls(shards_dir)
-    rates: dict[str, list[float]] = {"bare": [], "bare_single": [], "cold": [], "warm": []}
-    peaks: dict[str, list[Peak]] = {k: [] for k in rates}
 
-    def note(name: str, got: tuple[float, Peak]) -> None:
-        rates[name].append(got[0])
-        peaks[name].append(got[1])
-
-    for _ in range(repeats):
-        ds = wds.WebDataset(urls, shardshuffle=False, repeat=True)
+    def bare_stream(threads: int) -> Iterator:
+        raw = iter(wds.WebDataset(urls, shardshuffle=False).repeat())
         # ThreadedDecode's work split: decode in the pool, the text in stream order.
-        threaded = ordered_map(decoder.decode, iter(ds), DECODE_THREADS)
-        note("bare", _rate(map(decoder.add_text, threaded), n))
-        threaded.close()  # its pool shut down before the next side runs
-        ds = wds.WebDataset(urls, shardshuffle=False, repeat=True).map(decoder)
-        note("bare_single", _rate(iter(ds), n))
-        it = iter(make_train_dataset(shards_dir, batch_size=32, seed=0))
-        note("cold", _rate(it, n, 32))
-        _rate(it, 4200 - n, 32)  # fill the shuffle buffer
-        note("warm", _rate(it, n, 32))
-    return {"rates": rates, "peaks": peaks}
+        return map(decoder.add_text, ordered_map(decoder.decode, raw, threads))
+
+    streams = {"bare": bare_stream(DECODE_THREADS), "bare_single": bare_stream(1)}
+    warm = iter(make_train_dataset(shards_dir, batch_size=32, seed=0))
+    for _ in islice(warm, 4200 // 32):  # fill the shuffle buffer
+        pass
+    for it in streams.values():  # its pool and first shards opened, as the loader's are
+        for _ in islice(it, 256):
+            pass
+    blocks: dict[str, list[Block]] = {"bare": [], "bare_single": [], "warm": [], "cold": []}
+    for r in range(repeats):
+        order = ["bare", "warm", "bare_single"]
+        for name in order if r % 2 == 0 else order[::-1]:
+            it, per = (warm, 32) if name == "warm" else (streams[name], 1)
+            blocks[name].append(Block(it, n, per))
+    for _ in range(repeats):
+        blocks["cold"].append(
+            Block(iter(make_train_dataset(shards_dir, batch_size=32, seed=0)), n, 32)
+        )
+    return blocks
 
 
 def peak_rss(labels: Path, out: Path, episodes: list[Path]) -> dict:
@@ -159,8 +190,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=21)
     ap.add_argument("--task", default="B012")
-    ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--loader-samples", type=int, default=1024)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--loader-samples", type=int, default=2048)
+    ap.add_argument("--loader-repeats", type=int, default=5)
     ap.add_argument("--keep", type=Path, help="Keep the work folder here instead of a temp one.")
     args = ap.parse_args()
 
@@ -178,49 +210,80 @@ def main() -> None:
             write_truth_labels(session, episodes, labels)
         options = ShardOptions(labels_dir=labels, val_fraction=0, shard_samples=200)
 
-        write_s, floor_s, seq_s, n_samples = [], [], [], 0
-        write_peaks, floor_peaks, seq_peaks = [], [], []
+        # seconds, CPU seconds and peak threads of each side, per repeat; the sides' order is
+        # reversed every other repeat (the first run writes first: the floor needs its frames).
+        runs: dict[str, list[tuple[float, float, Peak]]] = {"write": [], "floor": [], "seq": []}
+        kept: dict[str, list[int]] = {}
+        n_samples = 0
         for r in range(args.repeats):
-            out = work / f"shards{r}"
-            shutil.rmtree(out, ignore_errors=True)
-            with PeakThreads() as peak:
-                t0 = time.perf_counter()
-                acc = run_shard([episodes], out, options)
-                write_s.append(time.perf_counter() - t0)
-            write_peaks.append((peak.peak, peak.added))
-            n_samples = sum(acc.samples.values())
-            kept = frames_written(out)
-            for times, peaks, threaded in ((floor_s, floor_peaks, True), (seq_s, seq_peaks, False)):
-                seconds, p = floor(episodes, kept, options.jpeg_quality, threaded)
-                times.append(seconds)
-                peaks.append(p)
+            order = ["write", "floor", "seq"] if r % 2 == 0 else ["seq", "floor", "write"]
+            for side in order:
+                if side == "write":
+                    out = work / f"shards{r}"
+                    shutil.rmtree(out, ignore_errors=True)
+                    with PeakThreads() as peak:
+                        t0, c0 = time.perf_counter(), cpu_s()
+                        acc = run_shard([episodes], out, options)
+                        runs["write"].append(
+                            (time.perf_counter() - t0, cpu_s() - c0, (peak.peak, peak.added))
+                        )
+                    n_samples = sum(acc.samples.values())
+                    kept = frames_written(out)
+                else:
+                    runs[side].append(floor(episodes, kept, options.jpeg_quality, side == "floor"))
+            w, f, q = (runs[k][-1] for k in ("write", "floor", "seq"))
             print(
-                f"  write {write_s[-1]:.2f} s, floor {floor_s[-1]:.2f} s (cameras in threads),"
-                f" {seq_s[-1]:.2f} s (one after the other)",
+                f"  write {w[0]:.2f} s ({w[1]:.2f} s CPU), floor {f[0]:.2f} s ({f[1]:.2f} s CPU,"
+                f" cameras in threads), {q[0]:.2f} s ({q[1]:.2f} s CPU, one after the other)",
                 flush=True,
             )
+        write_s, floor_s, seq_s = ([x[0] for x in runs[k]] for k in ("write", "floor", "seq"))
+        write_cpu, floor_cpu = ([x[1] for x in runs[k]] for k in ("write", "floor"))
         write_rate, floor_rate = n_samples / min(write_s), n_samples / min(floor_s)
         seq_rate = n_samples / min(seq_s)
 
-        loader = loader_rates(work / "shards0", args.loader_samples, args.repeats)
-        lr, lp = loader["rates"], loader["peaks"]
+        blocks = loader_rates(work / "shards0", args.loader_samples, args.loader_repeats)
+        lr = {k: [b.rate for b in v] for k, v in blocks.items()}
+        lc = {k: [b.cpu_ms for b in v] for k, v in blocks.items()}
         rates = {k: max(v) for k, v in lr.items()}
+        cpu_ms = {k: min(v) for k, v in lc.items()}
+
+        def lpeaks(*names: str) -> dict:
+            return peak_of(b.peak for n in names for b in blocks[n])
 
         mcaps = sorted(episodes.glob("*.mcap"), key=lambda p: p.stat().st_size)
         one = peak_rss(labels, work / "rss1", [mcaps[-1]])
         every = peak_rss(labels, work / "rssN", mcaps)
         result = {
             "write_floor_ratio": write_rate / floor_rate,
-            "write_samples_per_s": write_rate,
-            "floor_samples_per_s": floor_rate,
-            "loader_ratio": rates["warm"] / rates["bare"],
-            "loader_ratio_cold_start": rates["cold"] / rates["bare"],
-            "loader_samples_per_s": rates["warm"],
-            "loader_cold_start_samples_per_s": rates["cold"],
-            "bare_webdataset_samples_per_s": rates["bare"],
             "write_floor_ratio_spread": spread(
                 f / w for w, f in zip(write_s, floor_s, strict=True)
             ),
+            "write_floor_cpu_ratio": min(floor_cpu) / min(write_cpu),
+            "write_floor_cpu_ratio_spread": spread(
+                f / w for w, f in zip(write_cpu, floor_cpu, strict=True)
+            ),
+            "write_samples_per_s": write_rate,
+            "floor_samples_per_s": floor_rate,
+            "write_cpu_ms_per_sample": 1e3 * min(write_cpu) / n_samples,
+            "floor_cpu_ms_per_sample": 1e3 * min(floor_cpu) / n_samples,
+            "loader_ratio": rates["warm"] / rates["bare"],
+            "loader_ratio_spread": spread(
+                w / b for w, b in zip(lr["warm"], lr["bare"], strict=True)
+            ),
+            "loader_cpu_ratio": cpu_ms["bare"] / cpu_ms["warm"],
+            "loader_cpu_ratio_spread": spread(
+                b / w for w, b in zip(lc["warm"], lc["bare"], strict=True)
+            ),
+            "loader_ratio_cold_start": rates["cold"] / rates["bare"],
+            "loader_ratio_cold_start_spread": spread(
+                c / b for c, b in zip(lr["cold"], lr["bare"], strict=True)
+            ),
+            "loader_samples_per_s": rates["warm"],
+            "loader_cold_start_samples_per_s": rates["cold"],
+            "bare_webdataset_samples_per_s": rates["bare"],
+            "loader_cpu_ms_per_sample": cpu_ms["warm"],
+            "bare_webdataset_cpu_ms_per_sample": cpu_ms["bare"],
             "write_floor_ratio_sequential": write_rate / seq_rate,
             "write_floor_ratio_sequential_spread": spread(
                 q / w for w, q in zip(write_s, seq_s, strict=True)
@@ -233,12 +296,8 @@ def main() -> None:
             "write_runs_s": write_s,
             "floor_runs_s": floor_s,
             "floor_sequential_runs_s": seq_s,
-            "loader_ratio_spread": spread(
-                w / b for w, b in zip(lr["warm"], lr["bare"], strict=True)
-            ),
-            "loader_ratio_cold_start_spread": spread(
-                c / b for c, b in zip(lr["cold"], lr["bare"], strict=True)
-            ),
+            "write_runs_cpu_s": write_cpu,
+            "floor_runs_cpu_s": floor_cpu,
             "loader_ratio_single_thread": rates["warm"] / rates["bare_single"],
             "loader_parallel_speedup": rates["bare"] / rates["bare_single"],
             "loader_parallel_speedup_spread": spread(
@@ -246,35 +305,42 @@ def main() -> None:
             ),
             "bare_webdataset_single_thread_samples_per_s": rates["bare_single"],
             "loader_runs_samples_per_s": lr,
+            "loader_runs_cpu_ms_per_sample": lc,
             "floor_threads": {
                 "camera_threads": len(S.IMAGE_SIDE_ORDER),
                 "h264_decoder": "iter_camera_frames: av.CodecContext h264, PyAV default threading",
-                "resize": "cv2.resize INTER_AREA to 384x384",
+                "resize": "cv2.resize INTER_AREA to 384x384, in the main thread",
+                "jpeg": "shard.episode.encode_image, in the main thread",
                 "cv2_threads": cv2.getNumThreads(),
-                **peak_of(floor_peaks),
+                **peak_of(x[2] for x in runs["floor"]),
             },
             "floor_sequential_threads": {
                 "camera_threads": 1,
-                **peak_of(seq_peaks),
+                **peak_of(x[2] for x in runs["seq"]),
             },
             "measured_threads": {
                 "camera_threads": len(S.IMAGE_SIDE_ORDER),
                 "h264_decoder": "iter_camera_frames (same)",
+                "resize": "cv2.resize INTER_AREA to 384x384, in each camera's thread",
+                "jpeg_threads": 1,
+                "plan_threads": 1,
                 "jobs": options.jobs,
                 "cv2_threads": cv2.getNumThreads(),
-                **peak_of(write_peaks),
+                **peak_of(x[2] for x in runs["write"]),
             },
             "loader_floor_threads": {
                 "decode_threads": DECODE_THREADS,
-                **peak_of(lp["bare"]),
+                "stream": "wds.WebDataset(urls, shardshuffle=False).repeat(), no shuffle, no batching",
+                **lpeaks("bare"),
             },
             "loader_floor_single_thread_threads": {
                 "decode_threads": 1,
-                **peak_of(lp["bare_single"]),
+                **lpeaks("bare_single"),
             },
             "loader_measured_threads": {
                 "decode_threads": DECODE_THREADS,
-                **peak_of(lp["cold"] + lp["warm"]),
+                "stream": "make_train_dataset: resampled, shuffle 8192, batches of 32",
+                **lpeaks("cold", "warm"),
             },
             "codec": {"camera_video": "h264", "sample_image": "jpeg"},
             "peak_rss_mb": {
@@ -291,6 +357,8 @@ def main() -> None:
                 "minutes": args.minutes,
                 "resolution": "480x360",
                 "repeats": args.repeats,
+                "loader_repeats": args.loader_repeats,
+                "loader_samples_per_block": args.loader_samples,
                 "jpeg_quality": options.jpeg_quality,
             },
         }
