@@ -1,34 +1,43 @@
-"""QC detector benchmark: recall, precision and false-positive rate per detector.
+"""QC detector benchmark: detection near each threshold, false positives, recall, precision.
 
-    python benchmarks/qc.py --json qc.json [--work DIR] [--build-only]
+    python benchmarks/qc.py --json qc.json [--work DIR] [--realism human] [--build-only]
 
-Data (320x240, seeds and tasks other than the tests'; cached under ``--work``):
+Printed first: the real recordings of ``../shared/fixtures`` (``qc_real.py``: the VIVE tracks'
+jitter and jumps, the webcam photos' exposure and blur near the thresholds). Then, on simulated
+data (cached under ``--work``; seeds and tasks other than the tests'):
 
-- clean sessions (``CLEAN_SEEDS``, 1 min each): ``fpr`` is the share of their episodes a detector
-  flags (about 60 episodes, so one flag is under 2 %);
-- simulator faults (``FAULT_SESSIONS``): the right camera frozen / over- / under-exposed at fixed
-  shares of a session, a stuck right gripper; sessions with swapped trackers (``SWAP_SEEDS``). The
-  simulator places its frame faults at fixed shares of the session, so the seeds were chosen from
-  the task script alone (``placed()``, before any rendering and without running a detector) so that
-  those shares fall inside operator episodes. Faults whose frames ingest never wrote (outside the
-  episodes, or dropped: motion blur and tag occlusion hide the finger tags, so ingest drops those
-  frames as invalid width; a 3 s tracking loss splits the episode) are reported as
-  ``outside_episodes`` and not scored;
-- the same recording twice (a relabelled copy of a clean session ingested beside it);
-- on copies of every clean episode in memory: pose faults (a 2-8 cm step, a 0.5-1.5 s tracking loss,
-  3-6 mm jitter over 1.5 s, the gripper's heading turned 45-80 deg away from its usual heading for
-  0.5 s), a 1.5 s stretch where the finger tags are found in 1 of 3 frames (ingest bridges the
-  rest), left and right swapped (arrays and extrinsics), and one image fault per episode on one
-  camera's decoded frames (the simulator's own 25 px motion blur, x2.6 or x0.25 gain, or a frozen
-  image, 0.5-1.5 s).
+- the clean population (``--realism``, ``human`` by default: human-like motion and sensor effects
+  of ``umi simulate --realism``): 3-minute sessions at 320x240 (``POP_*``) until at least
+  ``MIN_CLEAN`` episodes. ``fpr`` is the share of them a detector flags; ``clean_episodes`` their
+  number;
+- ``sweeps``: every detector's fault injected in memory into each clean episode at 0.25x..4x of
+  its threshold (``qc_sweep.py`` says what x means per detector), with the detection rate at each;
+- simulator faults (``FAULT_SESSIONS``, clean realism, 320x240): the right camera frozen / over- /
+  under-exposed at fixed shares of a session, a stuck right gripper; sessions with swapped trackers
+  (``SWAP_SEEDS``). The simulator places its frame faults at fixed shares of the session, so the
+  seeds were chosen from the task script alone (``placed()``, before any rendering and without
+  running a detector) so that those shares fall inside operator episodes. Faults whose frames
+  ingest never wrote (outside the episodes, or dropped: motion blur and tag occlusion hide the
+  finger tags, so ingest drops those frames as invalid width; a 3 s tracking loss splits the
+  episode) are reported as ``outside_episodes`` and not scored;
+- the same recording twice (a relabelled copy of a population session ingested beside it);
+- on copies of every clean episode in memory, far beyond the thresholds (``recall``): pose faults
+  (a 2-8 cm step, a 0.5-1.5 s tracking loss, 3-6 mm jitter over 1.5 s, the gripper's heading
+  turned 45-80 deg away from its usual heading for 0.5 s), a 1.5 s stretch where the finger tags
+  are found in 1 of 3 frames (ingest bridges the rest), left and right swapped (arrays and
+  extrinsics), and one image fault per episode on one camera's decoded frames (the simulator's own
+  25 px motion blur, x2.6 or x0.25 gain, or a frozen image, 0.5-1.5 s).
 
 A fault is found when a flag of its detector overlaps its frames (within 3 frames); precision counts
-every flag of a detector against the faults of that kind. A frozen camera that did not move is a
-still camera: such a freeze (the camera moved less than 2 mm / 0.3 deg per frame on fewer than 3 of
-its frames, from the episode's poses) is ``unobservable`` and not scored, and so is an image fault
-of which fewer than 5 frames fall inside an episode (under every image detector's floor). The swap
-detector answers ``swapped``, ``consistent`` or ``undecided``; an undecided swap counts as a miss
-unless neither camera moved (fewer than 15 such frames): then it is ``unobservable``.
+every flag of a detector on those faulted copies and simulator sessions against the faults of that
+kind. A frozen camera that did not move is a still camera: such a freeze (the camera moved less
+than 2 mm / 0.3 deg per frame on fewer than 3 of its frames, from the episode's poses) is
+``unobservable`` and not scored, and so is an image fault of which fewer than 5 frames fall inside
+an episode (under every image detector's floor). The swap detector answers ``swapped``,
+``consistent`` or ``undecided``; an undecided swap counts as a miss unless neither camera moved
+(fewer than 15 such frames): then it is ``unobservable``. Baselines beside the figures: flagging
+every episode (detection 1 at every severity, fpr 1, precision = the share of faulted frames) and
+flagging none (detection 0, fpr 0).
 """
 
 from __future__ import annotations
@@ -39,6 +48,7 @@ import shutil
 import sys
 import time
 from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -47,14 +57,20 @@ from scipy.spatial.transform import Rotation
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import qc_real  # noqa: E402  (this script's folder)
+import qc_sweep  # noqa: E402
+
 from curate.detect import DETECTOR_NAMES, catalog_flags, check_episode  # noqa: E402
+from curate.detect_swap import swap_evidence  # noqa: E402
 from curate.episode_view import EpisodeView  # noqa: E402
-from curate.flags import EPISODE_DETECTORS  # noqa: E402
+from curate.flags import EPISODE_DETECTORS, Flag  # noqa: E402
 from schemas import catalog  # noqa: E402
 
 RESOLUTION = (320, 240)
-CLEAN_SEEDS = (331, 332, 333, 334)
-CLEAN_MINUTES = 1.0
+POP_RESOLUTION = (320, 240)
+POP_MINUTES = 3.0
+POP_SEED0 = 1101
+MIN_CLEAN = 150
 FAULT_MINUTES = 0.75
 IMAGE_FAULTS = ("frozen_frames", "overexposure", "underexposure", "motion_blur", "tag_occlusion")
 FAULT_SESSIONS = {
@@ -62,13 +78,6 @@ FAULT_SESSIONS = {
     518: (*IMAGE_FAULTS, "long_tracking_loss"),
     528: (*IMAGE_FAULTS, "stuck_gripper"),
     509: IMAGE_FAULTS,
-}
-# Sessions of the first version of this benchmark (480x360, 0.75 min), kept: more clean episodes.
-LEGACY = {
-    **{f"c{s}": (s, ()) for s in (301, 302, 303, 304)},
-    "f311": (311, (*IMAGE_FAULTS, "stuck_gripper", "long_tracking_loss")),
-    "f312": (312, (*IMAGE_FAULTS, "stuck_gripper")),
-    "f313": (313, IMAGE_FAULTS),
 }
 SWAP_SEEDS = (321, 322)
 DETECTOR_OF = {
@@ -125,36 +134,66 @@ def placed(seed: int, minutes: float) -> list[str]:
     ]
 
 
-def build(work: Path) -> dict[str, Path]:
+def _sim_ingest(sess: Path, eps: Path, cfg) -> Path:
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
-    from umi_sim.session import SimConfig, simulate
+    from umi_sim.session import simulate
 
-    out = {}
-    specs = [(f"c{s}", s, CLEAN_MINUTES, ()) for s in CLEAN_SEEDS]
-    specs += [(f"f{s}", s, FAULT_MINUTES, f) for s, f in FAULT_SESSIONS.items()]
-    specs += [(f"w{s}", s, FAULT_MINUTES, ("swapped_trackers",)) for s in SWAP_SEEDS]
-    specs += [(n, s, FAULT_MINUTES, f) for n, (s, f) in LEGACY.items()]
-    for name, seed, minutes, faults in specs:
-        res = RESOLUTION if name not in LEGACY and not name.startswith("w") else (480, 360)
-        sess, eps = work / "sessions" / name, work / "episodes" / name
-        if not (sess / "session.json").exists():
-            shutil.rmtree(sess, ignore_errors=True)
-            cfg = SimConfig(seed=seed, minutes=minutes, resolution=res, faults=tuple(faults))
-            simulate(sess, cfg)
-        if not (eps / catalog.EPISODES_FILE).exists():
-            ingest_many([sess], eps, IngestOptions())
-        print(f"built {name}", flush=True)
+    if not (sess / "session.json").exists():
+        shutil.rmtree(sess, ignore_errors=True)
+        simulate(sess, cfg)
+    if not (eps / catalog.EPISODES_FILE).exists():
+        ingest_many([sess], eps, IngestOptions())
+    return eps
+
+
+def sim_config(realism: str, **kw):
+    from umi_sim.session import SimConfig
+
+    if realism != "clean":
+        kw["realism"] = realism  # SimConfig has no such field before realism levels existed
+    return SimConfig(**kw)
+
+
+def build_population(work: Path, realism: str, min_episodes: int) -> dict[str, Path]:
+    """Clean sessions of ``realism`` until they hold ``min_episodes`` episodes (cached)."""
+    out: dict[str, Path] = {}
+    total, seed = 0, POP_SEED0
+    while total < min_episodes:
+        name = f"p{seed}"
+        cfg = sim_config(realism, seed=seed, minutes=POP_MINUTES, resolution=POP_RESOLUTION)
+        eps = _sim_ingest(
+            work / realism / "sessions" / name, work / realism / "episodes" / name, cfg
+        )
         out[name] = eps
+        total += len(episode_rows(eps))
+        print(f"built {realism} {name}: {total} clean episodes", file=sys.stderr, flush=True)
+        seed += 1
+    return out
+
+
+def build_faults(work: Path, population: dict[str, Path], realism: str) -> dict[str, Path]:
+    out = {}
+    specs = [(f"f{s}", s, RESOLUTION, f) for s, f in FAULT_SESSIONS.items()]
+    specs += [(f"w{s}", s, (480, 360), ("swapped_trackers",)) for s in SWAP_SEEDS]
+    for name, seed, res, faults in specs:
+        cfg = sim_config("clean", seed=seed, minutes=FAULT_MINUTES, resolution=res, faults=faults)
+        out[name] = _sim_ingest(work / "sessions" / name, work / "episodes" / name, cfg)
+        print(f"built {name}", file=sys.stderr, flush=True)
     # The same recording twice: a copy of a clean session under another id, into its catalog.
-    src, copy = work / "sessions" / f"c{CLEAN_SEEDS[0]}", work / "sessions" / "copy"
+    first = next(iter(population))
+    src = work / realism / "sessions" / first
+    copy = work / realism / "sessions" / "copy"
     if not copy.exists():
         shutil.copytree(src, copy)
         doc = json.loads((copy / "session.json").read_text())
         doc["session_id"] = doc["session_id"] + "-copy"
         (copy / "session.json").write_text(json.dumps(doc, indent=2))
-    dup_eps = work / "episodes" / "dup"
+    dup_eps = work / realism / "episodes" / "dup"
     if not (dup_eps / catalog.EPISODES_FILE).exists():
+        from umi_ingest.run import ingest_many
+        from umi_ingest.session import IngestOptions
+
         ingest_many([src, copy], dup_eps, IngestOptions())
     out["dup"] = dup_eps
     return out
@@ -287,6 +326,27 @@ class Score:
         self.misses: list[str] = []
         self.false_alarms: list[str] = []
         self.where = ""
+        self.verdicts: dict[str, int] = defaultdict(int)
+
+    _COUNTS = ("found", "unobservable", "outside", "flags", "true_flags", "neg", "verdicts")
+
+    def state(self) -> dict:
+        """Plain counts (to hand from a worker process back to the parent)."""
+        out: dict = {k: {d: v for d, v in getattr(self, k).items()} for k in self._COUNTS}
+        out["misses"], out["false_alarms"] = self.misses, self.false_alarms
+        return out
+
+    def merge(self, state: dict) -> None:
+        for k in self._COUNTS:
+            mine = getattr(self, k)
+            for d, v in state[k].items():
+                if isinstance(v, list):
+                    mine[d][0] += v[0]
+                    mine[d][1] += v[1]
+                else:
+                    mine[d] += v
+        self.misses += state["misses"]
+        self.false_alarms += state["false_alarms"]
 
     def instance(self, det: str, hit: bool, what: str = "") -> None:
         self.found[det][1] += 1
@@ -366,26 +426,98 @@ def judge(score: Score, kind, s, e, flags, v, side="right", verdict=None) -> Non
     score.instance(det, overlaps(flags, det, s, e), f"{kind} {s}..{e} {verdict or ''}")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--json", type=Path)
-    ap.add_argument("--work", type=Path, default=Path("/tmp/umi-qc-bench"))
-    ap.add_argument("--build-only", action="store_true")
-    args = ap.parse_args()
-    t0 = time.time()
-    folders = build(args.work)
-    t_build = time.time() - t0
-    if args.build_only:
+def inject_defaults(score: Score, v: EpisodeView, eps: Path, rng, n_image: int) -> None:
+    """The far-beyond-threshold faults of ``recall``, each into a fresh copy of episode ``v``."""
+    for kind in ("jump", "loss", "jitter", "yaw", "tags"):
+        vi = EpisodeView.open(eps / v.row["path"], v.row)
+        s, e = inject_pose(vi, kind, rng)
+        fl = EPISODE_DETECTORS[DETECTOR_OF[kind]](vi)
+        judge(score, kind, s, e, fl, vi)
+        score.precision(fl, [(kind, s, e)])
+    vi = EpisodeView.open(eps / v.row["path"], v.row)
+    vi._images = dict(v._images)  # the same frames: only the arms change
+    swap_arms(vi)
+    fl = EPISODE_DETECTORS["swapped_grippers"](vi)
+    vd = swap_evidence(vi)["verdict"]
+    score.verdicts[f"injected {vd}"] += 1
+    judge(score, "swap", 0, vi.n, fl, vi, verdict=vd)
+    score.precision(fl, [("swap", 0, vi.n)])
+    kind = ("blur", "over", "under", "freeze")[n_image % 4]
+    cam = list(v.episode.cameras)[int(rng.integers(len(v.episode.cameras)))]
+    length = min(int(rng.uniform(0.5, 1.5) * v.fps), v.n - 12)
+    if length < 5:
         return
-    score = Score()
-    rng = np.random.default_rng(2024)
-    verdicts = defaultdict(int)
-    n_image = 0
+    s = int(rng.integers(5, v.n - length - 5))
+    vi = EpisodeView.open(eps / v.row["path"], v.row, image_hook(kind, cam, s, s + length, rng))
+    vi._images = {c: im for c, im in v._images.items() if c != cam}
+    # Every image detector runs on the faulted camera: an exposure fault that the blur detector
+    # also flags counts against the blur detector's precision.
+    fl = [
+        f
+        for det in ("motion_blur", "exposure", "frozen_frames")
+        for f in EPISODE_DETECTORS[det](vi)
+    ]
+    judge(score, kind, s, s + length, fl, vi, side=cam)
+    score.precision(fl, [(kind, s, s + length)])
+
+
+def score_session(task: tuple[int, int, str]) -> dict:
+    """One clean session (a worker process's task): its episodes' flags and features, the default
+    faults and the sweeps on them; plain counts back."""
+    si, first, eps_s = task
+    eps = Path(eps_s)
+    score, sweeps = Score(), qc_sweep.Sweeps()
+    rng = np.random.default_rng([2024, si])
+    features, flagged, views = {}, {}, []
+    for j, row in enumerate(episode_rows(eps)):
+        index = first + j
+        v = EpisodeView.open(eps / row["path"], row)
+        keeper = qc_sweep.FrameKeeper(qc_sweep.swept_camera(v.episode.cameras, index))
+        v.frame_hook = keeper
+        res = check_episode(v)
+        features[res.episode_id], flagged[res.episode_id] = res.features, res.flags
+        score.where = res.episode_id
+        inject_defaults(score, v, eps, rng, index)
+        qc_sweep.sweep_pose(v, index, sweeps)
+        qc_sweep.sweep_images(v, index, sweeps, keeper.frames)
+        views.append(v)
+        print(f"  {res.episode_id}: {len(res.flags)} flag(s)", file=sys.stderr, flush=True)
+    qc_sweep.sweep_catalog(views, si, sweeps)
+    return {
+        "score": score.state(),
+        "sweeps": sweeps.state(),
+        "features": features,
+        "flags": {e: [f.as_dict() for f in fl] for e, fl in flagged.items()},
+    }
+
+
+def score_population(score: Score, sweeps, population: dict[str, Path], jobs: int) -> int:
+    """False positives, default faults and sweeps on the clean population; its episode count."""
+    tasks, first = [], 0
+    for si, eps in enumerate(population.values()):
+        tasks.append((si, first, str(eps)))
+        first += len(episode_rows(eps))
+    features: dict[str, dict] = {}
+    flagged: dict[str, list] = {}
+    with ProcessPoolExecutor(jobs) as pool:
+        for out in pool.map(score_session, tasks):
+            score.merge(out["score"])
+            sweeps.merge(out["sweeps"])
+            features.update(out["features"])
+            flagged.update({e: [Flag(**f) for f in fl] for e, fl in out["flags"].items()})
+    cat = catalog_flags(features)  # duplicates and stuck grippers across the whole population
+    for eid, flags in flagged.items():
+        score.where = eid
+        score.negatives(flags + cat.get(eid, []), [])
+    return first
+
+
+def score_fault_sessions(score: Score, folders: dict[str, Path], work: Path) -> None:
     for name, eps in folders.items():
         truth = {}
         if name != "dup":
             truth = json.loads(
-                (args.work / "sessions" / name / "ground_truth" / "truth.json").read_text()
+                (work / "sessions" / name / "ground_truth" / "truth.json").read_text()
             )
         results, views = {}, {}
         for row in episode_rows(eps):
@@ -407,43 +539,68 @@ def main() -> None:
             for kind, s, e in truths:
                 judge(score, kind, s, e, flags, v, verdict=verdict)
                 if kind == "swapped_trackers":
-                    verdicts[verdict] += 1
+                    score.verdicts[verdict] += 1
             score.precision(flags, truths)
-            score.negatives(flags, truths)
-            if not name.startswith("c"):
-                continue
-            # Faults injected into fresh copies of this clean episode.
-            for kind in ("jump", "loss", "jitter", "yaw", "tags"):
-                vi = EpisodeView.open(eps / v.row["path"], v.row)
-                s, e = inject_pose(vi, kind, rng)
-                fl = EPISODE_DETECTORS[DETECTOR_OF[kind]](vi)
-                judge(score, kind, s, e, fl, vi)
-                score.precision(fl, [(kind, s, e)])
-            vi = EpisodeView.open(eps / v.row["path"], v.row)
-            vi._images = dict(v._images)  # the same frames: only the arms change
-            swap_arms(vi)
-            fl = EPISODE_DETECTORS["swapped_grippers"](vi)
-            from curate.detect_swap import swap_evidence
-
-            vd = swap_evidence(vi)["verdict"]
-            verdicts[f"injected {vd}"] += 1
-            judge(score, "swap", 0, vi.n, fl, vi, verdict=vd)
-            score.precision(fl, [("swap", 0, vi.n)])
-            kind = ("blur", "over", "under", "freeze")[n_image % 4]
-            n_image += 1
-            cam = list(v.episode.cameras)[int(rng.integers(len(v.episode.cameras)))]
-            length = min(int(rng.uniform(0.5, 1.5) * v.fps), v.n - 12)
-            s = int(rng.integers(5, v.n - length - 5))
-            vi = EpisodeView.open(
-                eps / v.row["path"], v.row, image_hook(kind, cam, s, s + length, rng)
-            )
-            vi._images = {c: im for c, im in v._images.items() if c != cam}
-            fl = EPISODE_DETECTORS[DETECTOR_OF[kind]](vi)
-            judge(score, kind, s, s + length, fl, vi, side=cam)
-            score.precision(fl, [(kind, s, s + length)])
         for i, f in enumerate(truth.get("faults", [])):
             if i not in seen and f["name"] not in ("swapped_trackers",):
                 score.outside[f["name"]] += 1
+
+
+def near_threshold_targets(sweeps: dict[str, list[dict]]) -> dict[str, dict]:
+    out = {}
+    for det, rows in sweeps.items():
+        at = {r["severity_x"]: r["detection_rate"] for r in rows}
+        hi, lo = at.get(1.5), at.get(0.5)
+        out[det] = {
+            "at_1.5x": hi,
+            "at_0.5x": lo,
+            "met": hi is not None and lo is not None and hi >= 0.9 and lo <= 0.1,
+        }
+    return out
+
+
+def print_table(real: dict, sweeps: dict, per: dict) -> None:
+    print("real recordings (../shared/fixtures):")
+    for line in qc_real.summary_lines(real):
+        print(f"  {line}")
+    xs = qc_sweep.SEVERITIES
+    print("\ndetection rate by fault severity (x = multiples of the detector's threshold):")
+    print(f"  {'detector':<16}" + "".join(f"{x:>7g}x" for x in xs) + "      n   fpr  precision")
+    for det, rows in sweeps.items():
+        rates = "".join(
+            f"{r['detection_rate']:>8.2f}" if r["detection_rate"] is not None else f"{'-':>8}"
+            for r in rows
+        )
+        n = min(r["injections"] for r in rows)
+        d = per.get(det, {})
+        fpr = f"{d['fpr']:.3f}" if d.get("fpr") is not None else "-"
+        prec = f"{d['precision']:.2f}" if d.get("precision") is not None else "-"
+        print(f"  {det:<16}{rates}{n:>7}  {fpr:>5}  {prec:>9}")
+        for kind in rows[0].get("by_kind", {}):
+            print(f"    {kind:<14}" + "".join(f"{r['by_kind'][kind]:>8.2f}" for r in rows))
+    print("  (flag every episode: 1.00 at every severity, fpr 1; flag none: 0.00, fpr 0)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--json", type=Path)
+    ap.add_argument("--work", type=Path, default=Path("/tmp/umi-qc-bench"))
+    ap.add_argument("--realism", default="human", help="clean population: clean or human")
+    ap.add_argument("--min-clean", type=int, default=MIN_CLEAN, help="clean episodes at least")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes for the clean sessions")
+    ap.add_argument("--build-only", action="store_true")
+    args = ap.parse_args()
+    t0 = time.time()
+    population = build_population(args.work, args.realism, args.min_clean)
+    folders = build_faults(args.work, population, args.realism)
+    t_build = time.time() - t0
+    if args.build_only:
+        return
+    real = qc_real.measure()
+    score = Score()
+    sweeps = qc_sweep.Sweeps()
+    n_clean = score_population(score, sweeps, population, args.jobs)
+    score_fault_sessions(score, folders, args.work)
     per = {}
     for det in DETECTOR_NAMES:
         fd, inst = score.found.get(det, [0, 0])
@@ -461,24 +618,53 @@ def main() -> None:
         }
     recalls = [d["recall"] for d in per.values() if d["recall"] is not None]
     fprs = [d["fpr"] for d in per.values() if d["fpr"] is not None]
+    table = sweeps.table()
     out = {
+        "realism": args.realism,
         "recall_min": min(recalls) if recalls else None,
         "fpr_max": max(fprs) if fprs else None,
-        "clean_episodes": min(d["clean_episodes"] for d in per.values()),
+        "clean_episodes": n_clean,
+        "sweeps": table,
+        "sweep_unobservable": dict(sweeps.unobservable),
+        "near_threshold": near_threshold_targets(table),
+        "precision": {d: v["precision"] for d, v in per.items()},
+        "fpr": {d: v["fpr"] for d, v in per.items()},
         "per_detector": per,
-        "swap_verdicts": dict(verdicts),
+        "real_recordings": real,
+        "baselines": {
+            "flag_every_episode": {"detection_rate": 1.0, "fpr": 1.0},
+            "flag_none": {"detection_rate": 0.0, "fpr": 0.0},
+        },
+        "swap_verdicts": dict(score.verdicts),
         "sim_faults_outside_episodes": dict(score.outside),
         "misses": score.misses,
         "false_alarms_on_clean": score.false_alarms,
+        "data": {
+            "population": f"{len(population)} sessions of {POP_MINUTES} min at "
+            f"{POP_RESOLUTION[0]}x{POP_RESOLUTION[1]}, realism {args.realism}",
+            "fault_sessions": sorted(folders),
+        },
         "build_s": round(t_build, 1),
         "total_s": round(time.time() - t0, 1),
-        "targets": {"recall_min": 0.95, "fpr_max": 0.02},
+        "targets": {
+            "recall_min": 0.95,
+            "fpr_max": 0.02,
+            "detection_at_1.5x_min": 0.9,
+            "detection_at_0.5x_max": 0.1,
+            "precision_motion_blur_min": 0.9,
+        },
     }
     text = json.dumps(out, indent=2)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(text)
-    print(text)
+    print_table(real, table, per)
+    print(
+        f"\nclean episodes {n_clean} ({args.realism}); recall_min {out['recall_min']}; "
+        f"fpr_max {out['fpr_max']}"
+    )
+    if not args.json:
+        print(text)
 
 
 if __name__ == "__main__":

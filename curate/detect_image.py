@@ -1,10 +1,14 @@
 """Detectors on the camera images: motion blur, over- and under-exposure, frozen frames.
 
 Measured by :mod:`curate.image_pass` on every camera of the episode. Thresholds:
-- blur: sharpness (variance of the Laplacian) under a quarter of the episode's 90th percentile for
-  at least 5 frames (1/6 s): the scene is the same, so a sharp frame and a smeared one of it differ
-  by far more than that, and the reference survives blur over up to 9/10 of the episode (a short
-  episode can be mostly blurred).
+- blur: contrast-normalised sharpness (variance of the Laplacian over the squared mean grey level,
+  :func:`relative_sharpness`) under a quarter of the episode's 90th percentile for at least 5
+  frames (1/6 s): the scene is the same, so a sharp frame and a smeared one of it differ by far
+  more than that, and the reference survives blur over up to 9/10 of the episode (a short episode
+  can be mostly blurred). Normalised because the Laplacian's variance scales with the square of
+  the exposure: a frame at half the light has a quarter of it and is no blurrier. Frames the
+  exposure detector flags are left out (neither blurred nor part of the reference): clipped
+  highlights and crushed shadows lose their texture too, and that fault is the exposure's.
 - over-exposure: a quarter or more of the pixels saturated (>= 250), or a tenth of them with a mean
   grey level over 160: auto-exposure aims the mean near mid-grey (~118), so a mean that high with
   clipped highlights is over half a stop too much light and the bright surfaces' texture is gone
@@ -23,6 +27,7 @@ import numpy as np
 
 from curate.episode_view import EpisodeView
 from curate.flags import ERROR, WARNING, Flag, episode_detector, feature, merge_close, runs
+from curate.image_pass import ImageStats
 from schemas import qc as Q
 
 BLUR_RATIO = 0.25
@@ -40,16 +45,45 @@ def _sides(view: EpisodeView) -> list[str]:
     return [s for s in view.episode.cameras]
 
 
+def relative_sharpness(im: ImageStats) -> np.ndarray:
+    """Per frame, the Laplacian's variance over the squared mean grey level: unchanged by a
+    change of exposure (both scale with the gain squared), lowered by blur (which keeps the mean)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(im.brightness > 0, im.sharpness / im.brightness**2, np.nan)
+
+
+def exposure_masks(im: ImageStats) -> tuple[np.ndarray, np.ndarray]:
+    """bool per frame: (over-exposed, under-exposed), before the 5-frame minimum."""
+    sat, mean = np.nan_to_num(im.saturated), np.nan_to_num(im.brightness)
+    over = (sat >= SATURATED_SHARE) | ((sat >= BRIGHT_SATURATED_SHARE) & (mean > BRIGHT_MEAN))
+    under = (np.nan_to_num(im.p99, nan=255) < DARK_P99) | (
+        np.nan_to_num(im.brightness, nan=255) < DARK_MEAN
+    )
+    return over, under
+
+
+def blur_ratio(im: ImageStats) -> np.ndarray:
+    """Per frame, :func:`relative_sharpness` over the episode's 90th percentile of it; NaN on the
+    frames flagged for exposure (and everywhere when no frame has a usable reference)."""
+    over, under = exposure_masks(im)
+    s_ = np.where(over | under, np.nan, relative_sharpness(im))
+    ref = np.nanpercentile(s_, SHARP_REF_PCT) if np.isfinite(s_).any() else np.nan
+    if not np.isfinite(ref) or ref <= 0:
+        return np.full(len(s_), np.nan)
+    return np.asarray(s_ / ref)
+
+
+def blurred_spans(ratio: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open runs of :func:`blur_ratio` under ``BLUR_RATIO`` for ``MIN_FRAMES`` or more."""
+    return merge_close(runs(np.nan_to_num(ratio, nan=1) < BLUR_RATIO, MIN_FRAMES), 5)
+
+
 @episode_detector(Q.MOTION_BLUR, images=True)
 def motion_blur(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
-        s_ = view.images(side).sharpness
-        ref = np.nanpercentile(s_, SHARP_REF_PCT) if np.isfinite(s_).any() else np.nan
-        if not np.isfinite(ref) or ref <= 0:
-            continue
-        ratio = s_ / ref
-        for s, e in merge_close(runs(np.nan_to_num(ratio, nan=1) < BLUR_RATIO, MIN_FRAMES), 5):
+        ratio = blur_ratio(view.images(side))
+        for s, e in blurred_spans(ratio):
             r = float(np.nanmin(ratio[s:e]))
             flags.append(
                 Flag(
@@ -69,11 +103,7 @@ def exposure(view: EpisodeView) -> list[Flag]:
     flags = []
     for side in _sides(view):
         im = view.images(side)
-        sat, mean = np.nan_to_num(im.saturated), np.nan_to_num(im.brightness)
-        over = (sat >= SATURATED_SHARE) | ((sat >= BRIGHT_SATURATED_SHARE) & (mean > BRIGHT_MEAN))
-        under = (np.nan_to_num(im.p99, nan=255) < DARK_P99) | (
-            np.nan_to_num(im.brightness, nan=255) < DARK_MEAN
-        )
+        over, under = exposure_masks(im)
         for mask, what, values in ((over, "over", im.saturated), (under, "under", im.p99)):
             for s, e in merge_close(runs(mask, MIN_FRAMES), 5):
                 v = float(np.nanmax(values[s:e]) if what == "over" else np.nanmin(values[s:e]))

@@ -76,6 +76,17 @@ def _flow(prev: np.ndarray, cur: np.ndarray, K: np.ndarray):
     return x0, u, float(np.median(np.linalg.norm(p1 - p0, axis=1)))
 
 
+def frame_measures(small: np.ndarray) -> dict[str, float]:
+    """The per-frame measures of one :func:`schemas.qc.qc_image` copy (all but those that compare
+    it with the previous frame)."""
+    return {
+        "sharpness": float(cv2.Laplacian(small, cv2.CV_32F).var()),
+        "brightness": float(small.mean()),
+        "saturated": float(np.mean(small >= 250)),
+        "p99": float(np.percentile(small, 99)),
+    }
+
+
 def image_stats(
     path,
     side: str,
@@ -103,10 +114,8 @@ def image_stats(
         small = qc_image(gray)
         if Ks is None:
             Ks = _camera_matrix(K, SMALL_WIDTH_PX / (full_width or w), small.shape)
-        out["sharpness"][k] = cv2.Laplacian(small, cv2.CV_32F).var()
-        out["brightness"][k] = small.mean()
-        out["saturated"][k] = np.mean(small >= 250)
-        out["p99"][k] = np.percentile(small, 99)
+        for name, value in frame_measures(small).items():
+            out[name][k] = value
         dh[k] = dhash64(small)
         if prev is not None and prev_k == k - 1:
             out["change"][k] = frame_change(prev, small)

@@ -330,3 +330,166 @@ def test_real_vive_tracks_fused_at_frame_times_raise_no_jitter():
         j = Q.jitter_per_frame(fused.T, fused.valid, fps)
         assert Q.jitter_spans(j, fps) == [], (name, device)
         assert jitter_mm(fused.T, fused.valid, fps) < share * Q.JITTER_MAX_MM, (name, device)
+
+
+PHOTOS = FIXTURES.parent / "aruco_photos"
+
+
+def _photo_stats(frames) -> detect_image.ImageStats:
+    """Image statistics of a list of frames, measured as ``curate.image_pass`` measures them."""
+    from curate.image_pass import frame_measures
+
+    n = len(frames)
+    cols = {k: np.full(n, np.nan) for k in ("sharpness", "brightness", "saturated", "p99")}
+    for k, rgb in enumerate(frames):
+        for name, value in frame_measures(
+            Q.qc_image(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        ).items():
+            cols[name][k] = value
+    empty = np.full((n, 1, 2), np.nan)
+    return detect_image.ImageStats(
+        **cols,
+        change=np.full(n, np.nan),
+        dhash=np.zeros(n, np.uint64),
+        flow_px=np.full(n, np.nan),
+        flow_x=empty,
+        flow_u=empty,
+    )
+
+
+def _blur_to(rgb, ratio: float, angle: float = 0.7):
+    """``rgb`` motion-blurred until its Laplacian variance is ``ratio`` of its own."""
+    from umi_sim.render import _motion_blur
+
+    def sharp(img):
+        return cv2.Laplacian(Q.qc_image(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)), cv2.CV_32F).var()
+
+    target, lo, hi = ratio * sharp(rgb), 0.0, 0.3 * rgb.shape[1]
+    for _ in range(14):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if sharp(_motion_blur(rgb, mid, angle)) > target else (lo, mid)
+    return _motion_blur(rgb, hi, angle)
+
+
+@pytest.mark.skipif(not PHOTOS.is_dir(), reason="real fixtures (../shared/fixtures) not present")
+def test_blur_detector_on_real_photos_near_threshold():
+    """A clip of a real webcam photo (sub-pixel shifts): ten frames blurred to just above the
+    threshold's sharpness are not flagged, just below are; ten frames a stop darker are no blur
+    (the Laplacian alone falls to 25 % there), and over-exposed ones are the exposure's."""
+    rng = np.random.default_rng(1)
+    rgb = cv2.cvtColor(cv2.imread(str(PHOTOS / "img_01.jpg")), cv2.COLOR_BGR2RGB)
+    h, w = rgb.shape[:2]
+    clip = [
+        cv2.warpAffine(rgb, np.float32([[1, 0, dx], [0, 1, dy]]), (w, h))
+        for dx, dy in rng.uniform(-0.5, 0.5, (30, 2))
+    ]
+    mid = range(10, 20)
+
+    def spans_with(fn):
+        frames = [fn(c) if k in mid else c for k, c in enumerate(clip)]
+        return detect_image.blurred_spans(detect_image.blur_ratio(_photo_stats(frames)))
+
+    assert spans_with(lambda c: c) == []
+    assert spans_with(lambda c: _blur_to(c, detect_image.BLUR_RATIO / 0.8)) == []
+    assert spans_with(lambda c: _blur_to(c, detect_image.BLUR_RATIO * 0.8)) == [(10, 20)]
+    darker = [cv2.convertScaleAbs(c, alpha=0.5) if k in mid else c for k, c in enumerate(clip)]
+    raw = _photo_stats(darker).sharpness
+    assert np.median(raw[10:20]) < 0.3 * np.median(raw[:10])  # the old measure: at the threshold
+    assert spans_with(lambda c: cv2.convertScaleAbs(c, alpha=0.5)) == []
+    brighter = _photo_stats(
+        [cv2.convertScaleAbs(c, alpha=3.0) if k in mid else c for k, c in enumerate(clip)]
+    )
+    assert detect_image.exposure_masks(brighter)[0][10:20].all()
+    assert detect_image.blurred_spans(detect_image.blur_ratio(brighter)) == []
+
+
+def test_exposure_faults_are_not_blur(episode_path, decoded):
+    """On a simulated camera: frames a stop and a half darker (not under-exposed) and frames
+    clipped by over-exposure raise no motion-blur flag; real blur still does."""
+    dark, over, blur = (20, 40), (60, 75), (100, 115)
+
+    def hook(side, k, rgb):
+        if side != "right":
+            return rgb
+        if dark[0] <= k < dark[1]:
+            return cv2.convertScaleAbs(rgb, alpha=2**-1.5)
+        if over[0] <= k < over[1]:
+            return cv2.convertScaleAbs(rgb, alpha=3.0)
+        if blur[0] <= k < blur[1]:
+            return cv2.GaussianBlur(rgb, (0, 0), 8)
+        return rgb
+
+    v = fresh(episode_path, hook, images=decoded, skip=("right",))
+    assert spans(detect_image.motion_blur(v), "motion_blur") == [blur]
+    assert spans(detect_image.exposure(v), "exposure") == [over]
+
+
+def _synthetic(episode_path) -> EpisodeView:
+    """The shared episode with both arms on a synthetic track (reaches that start and stop
+    abruptly, the approach axis level: a heading is defined everywhere)."""
+    v = fresh(episode_path)
+    up = v.world_up()
+    level = Rotation.align_vectors(
+        [[1.0, 0, 0] if abs(up[0]) < 0.9 else [0, 1.0, 0]], [[0, 0, 1.0]]
+    )[0]
+    for i, arm in enumerate(v.episode.arms.values()):
+        arm.T_world_tcp[:] = _reach_and_stop(v.n, v.fps, seed=i)
+        arm.T_world_tcp[:, :3, :3] = level.as_matrix()
+        arm.pose_valid[:] = True
+    return v
+
+
+@pytest.mark.parametrize("x", [0.9, 1.1])
+def test_pose_detectors_near_threshold(episode_path, x):
+    """Faults at 0.9x of a detector's threshold are not flagged, at 1.1x they are."""
+    base = _synthetic(episode_path)
+    assert not any(
+        fn(base) for fn in (detect_pose.tracking_loss, detect_pose.pose_jump, detect_pose.yaw)
+    )
+    k, above = base.n // 2, x > 1
+
+    v = copy.deepcopy(base)
+    loss = int(round(x * detect_pose.LOSS_MIN_S * v.fps))
+    v.episode.arms["right"].pose_valid[k : k + loss] = False
+    assert bool(detect_pose.tracking_loss(v)) == above
+
+    v = copy.deepcopy(base)
+    v.episode.arms["right"].T_world_tcp[k:, :3, 3] += np.array([0.6, 0.0, 0.8]) * x * Q.JUMP_M
+    assert bool(detect_pose.pose_jump(v)) == above
+
+    v = copy.deepcopy(base)
+    T = v.episode.arms["left"].T_world_tcp
+    turn = Rotation.from_rotvec(v.world_up() * np.deg2rad(x * detect_pose.YAW_DEG)).as_matrix()
+    T[k : k + 15, :3, :3] = turn @ T[k : k + 15, :3, :3]
+    assert bool(detect_pose.yaw(v)) == above
+
+
+@pytest.mark.parametrize("x", [0.8, 1.2])
+def test_gripper_and_catalog_detectors_near_threshold(episode_path, x):
+    """Finger tags missed in 0.8x / 1.2x of the 10 % an episode may miss (scattered: no window
+    under 50 %); a session's width spanning 3 mm / x; a copy's path 5 mm / x away."""
+    from curate import detect_duplicate
+
+    above = x > 1
+    v = fresh(episode_path)
+    gap = v.episode.arms["right"].width_gap_ms
+    assert detect_gripper.tag_detection(v) == [] and not np.nan_to_num(gap).any()
+    missed = np.arange(v.n)[:: int(round(1 / (x * (1 - Q.TAG_DETECTION_MIN))))]
+    gap[missed] = 1000.0 / v.fps
+    assert (missed.size / v.n > 1 - Q.TAG_DETECTION_MIN) == above  # the share meant
+    assert bool(detect_gripper.tag_detection(v)) == above
+
+    res = check_episode(fresh(episode_path), ["tracking_loss"])
+    stuck = copy.deepcopy(res.features)
+    for g in stuck["gripper"].values():
+        g["width_p1_m"], g["width_p99_m"] = 0.05, 0.05 + detect_gripper.STUCK_SPAN_M / x
+    assert bool(catalog_flags({"a": stuck})) == above
+
+    twin = copy.deepcopy(res.features)
+    twin["session_id"] = "another"
+    off = detect_duplicate.TRACE_RMS_M / x
+    twin["trace"] = {
+        s: [None if p is None else [p[0] + off, p[1], p[2]] for p in pts]
+        for s, pts in twin["trace"].items()
+    }
+    assert bool(detect_duplicate.duplicates({"a": res.features, "b": twin})) == above
