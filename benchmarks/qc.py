@@ -10,8 +10,9 @@ data (cached under ``--work``; seeds and tasks other than the tests'):
   of ``umi simulate --realism``): 3-minute sessions at 320x240 (``POP_*``) until at least
   ``MIN_CLEAN`` episodes. ``fpr`` is the share of them a detector flags; ``clean_episodes`` their
   number;
-- ``sweeps``: every detector's fault injected in memory into each clean episode at 0.25x..4x of
-  its threshold (``qc_sweep.py`` says what x means per detector), with the detection rate at each;
+- ``sweeps``: every detector's fault injected in memory into each clean episode (the image faults
+  into every second one) at 0.25x..4x of its threshold (``qc_sweep.py`` says what x means per
+  detector), with the detection rate at each;
 - simulator faults (``FAULT_SESSIONS``, clean realism, 320x240): the right camera frozen / over- /
   under-exposed at fixed shares of a session, a stuck right gripper; sessions with swapped trackers
   (``SWAP_SEEDS``). The simulator places its frame faults at fixed shares of the session, so the
@@ -21,7 +22,7 @@ data (cached under ``--work``; seeds and tasks other than the tests'):
   finger tags, so ingest drops those frames as invalid width; a 3 s tracking loss splits the
   episode) are reported as ``outside_episodes`` and not scored;
 - the same recording twice (a relabelled copy of a population session ingested beside it);
-- on copies of every clean episode in memory, far beyond the thresholds (``recall``): pose faults
+- on copies of every third clean episode in memory, far beyond the thresholds (``recall``): pose faults
   (a 2-8 cm step, a 0.5-1.5 s tracking loss, 3-6 mm jitter over 1.5 s, the gripper's heading
   turned 45-80 deg away from its usual heading for 0.5 s), a 1.5 s stretch where the finger tags
   are found in 1 of 3 frames (ingest bridges the rest), left and right swapped (arrays and
@@ -43,6 +44,7 @@ flagging none (detection 0, fpr 0).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shutil
 import sys
@@ -71,6 +73,10 @@ POP_RESOLUTION = (320, 240)
 POP_MINUTES = 3.0
 POP_SEED0 = 1101
 MIN_CLEAN = 150
+# Of the clean episodes, those that get the image sweeps (decoding and re-measuring frames at
+# seven severities is the slow part) and the far-beyond-threshold faults of ``recall``.
+IMAGE_SWEEP_EVERY = 2
+DEFAULTS_EVERY = 3
 FAULT_MINUTES = 0.75
 IMAGE_FAULTS = ("frozen_frames", "overexposure", "underexposure", "motion_blur", "tag_occlusion")
 FAULT_SESSIONS = {
@@ -102,6 +108,9 @@ DETECTOR_OF = {
     "freeze": "frozen_frames",
 }
 SLACK = 3
+# The swap detector's second flag (a camera no tracker explains) has no fault of its own here: it
+# is scored on the clean episodes only.
+SCORED = (*DETECTOR_NAMES, "camera_tracker_mismatch")
 # Where the simulator puts its frame faults (umi_sim.session.write_camera): share, length s.
 SIM_FAULT_AT = {
     "frozen_frames": (0.3, 1.5),
@@ -155,16 +164,28 @@ def sim_config(realism: str, **kw):
     return SimConfig(**kw)
 
 
+def sim_tag() -> str:
+    """A digest of the simulator's code: a cached population is reused only while it is unchanged."""
+    root = Path(__file__).resolve().parents[1] / "umi_sim"
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.relative_to(root).as_posix().encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:10]
+
+
+def population_dir(work: Path, realism: str) -> Path:
+    return work / f"{realism}-{sim_tag()}"
+
+
 def build_population(work: Path, realism: str, min_episodes: int) -> dict[str, Path]:
     """Clean sessions of ``realism`` until they hold ``min_episodes`` episodes (cached)."""
     out: dict[str, Path] = {}
     total, seed = 0, POP_SEED0
+    root = population_dir(work, realism)
     while total < min_episodes:
         name = f"p{seed}"
         cfg = sim_config(realism, seed=seed, minutes=POP_MINUTES, resolution=POP_RESOLUTION)
-        eps = _sim_ingest(
-            work / realism / "sessions" / name, work / realism / "episodes" / name, cfg
-        )
+        eps = _sim_ingest(root / "sessions" / name, root / "episodes" / name, cfg)
         out[name] = eps
         total += len(episode_rows(eps))
         print(f"built {realism} {name}: {total} clean episodes", file=sys.stderr, flush=True)
@@ -181,15 +202,15 @@ def build_faults(work: Path, population: dict[str, Path], realism: str) -> dict[
         out[name] = _sim_ingest(work / "sessions" / name, work / "episodes" / name, cfg)
         print(f"built {name}", file=sys.stderr, flush=True)
     # The same recording twice: a copy of a clean session under another id, into its catalog.
-    first = next(iter(population))
-    src = work / realism / "sessions" / first
-    copy = work / realism / "sessions" / "copy"
+    root = population_dir(work, realism)
+    src = root / "sessions" / next(iter(population))
+    copy = root / "sessions" / "copy"
     if not copy.exists():
         shutil.copytree(src, copy)
         doc = json.loads((copy / "session.json").read_text())
         doc["session_id"] = doc["session_id"] + "-copy"
         (copy / "session.json").write_text(json.dumps(doc, indent=2))
-    dup_eps = work / realism / "episodes" / "dup"
+    dup_eps = root / "episodes" / "dup"
     if not (dup_eps / catalog.EPISODES_FILE).exists():
         from umi_ingest.run import ingest_many
         from umi_ingest.session import IngestOptions
@@ -307,14 +328,6 @@ def swap_arms(view: EpisodeView) -> None:
         cal[f"right.{key}"], cal[f"left.{key}"] = cal[f"left.{key}"], cal[f"right.{key}"]
 
 
-# Session-wide faults and the detectors they may legitimately trip: their episodes still count as
-# clean for every other detector.
-SESSION_WIDE = {
-    "swapped_trackers": {"swapped_grippers"},
-    "stuck_gripper": {"gripper_stuck", "tag_detection"},
-}
-
-
 class Score:
     def __init__(self):
         self.found = defaultdict(lambda: [0, 0])  # detector -> [found, instances]
@@ -366,13 +379,9 @@ class Score:
                 for k, s, e in truths
             )
 
-    def negatives(self, flags, truths) -> None:
-        tripped = set()
-        for k, _, _ in truths:
-            tripped |= SESSION_WIDE.get(k, set(DETECTOR_NAMES))
-        for det in DETECTOR_NAMES:
-            if det in tripped:
-                continue
+    def negatives(self, flags) -> None:
+        """A clean episode: each detector that flags it counts one false positive."""
+        for det in SCORED:
             self.neg[det][1] += 1
             mine = [f for f in flags if f.detector == det]
             self.neg[det][0] += bool(mine)
@@ -472,14 +481,18 @@ def score_session(task: tuple[int, int, str]) -> dict:
     for j, row in enumerate(episode_rows(eps)):
         index = first + j
         v = EpisodeView.open(eps / row["path"], row)
-        keeper = qc_sweep.FrameKeeper(qc_sweep.swept_camera(v.episode.cameras, index))
+        keeper = qc_sweep.FrameKeeper(
+            qc_sweep.swept_camera(v.episode.cameras, index // IMAGE_SWEEP_EVERY)
+        )
         v.frame_hook = keeper
         res = check_episode(v)
         features[res.episode_id], flagged[res.episode_id] = res.features, res.flags
         score.where = res.episode_id
-        inject_defaults(score, v, eps, rng, index)
+        if index % DEFAULTS_EVERY == 0:
+            inject_defaults(score, v, eps, rng, index // DEFAULTS_EVERY)
         qc_sweep.sweep_pose(v, index, sweeps)
-        qc_sweep.sweep_images(v, index, sweeps, keeper.frames)
+        if index % IMAGE_SWEEP_EVERY == 0:
+            qc_sweep.sweep_images(v, index // IMAGE_SWEEP_EVERY, sweeps, keeper.frames)
         views.append(v)
         print(f"  {res.episode_id}: {len(res.flags)} flag(s)", file=sys.stderr, flush=True)
     qc_sweep.sweep_catalog(views, si, sweeps)
@@ -508,7 +521,7 @@ def score_population(score: Score, sweeps, population: dict[str, Path], jobs: in
     cat = catalog_flags(features)  # duplicates and stuck grippers across the whole population
     for eid, flags in flagged.items():
         score.where = eid
-        score.negatives(flags + cat.get(eid, []), [])
+        score.negatives(flags + cat.get(eid, []))
     return first
 
 
@@ -589,10 +602,13 @@ def main() -> None:
     ap.add_argument("--min-clean", type=int, default=MIN_CLEAN, help="clean episodes at least")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes for the clean sessions")
     ap.add_argument("--build-only", action="store_true")
+    ap.add_argument(
+        "--no-sim-faults", action="store_true", help="the clean population only (a quick look)"
+    )
     args = ap.parse_args()
     t0 = time.time()
     population = build_population(args.work, args.realism, args.min_clean)
-    folders = build_faults(args.work, population, args.realism)
+    folders = {} if args.no_sim_faults else build_faults(args.work, population, args.realism)
     t_build = time.time() - t0
     if args.build_only:
         return
@@ -602,7 +618,7 @@ def main() -> None:
     n_clean = score_population(score, sweeps, population, args.jobs)
     score_fault_sessions(score, folders, args.work)
     per = {}
-    for det in DETECTOR_NAMES:
+    for det in SCORED:
         fd, inst = score.found.get(det, [0, 0])
         neg_f, neg_n = score.neg.get(det, [0, 0])
         per[det] = {
