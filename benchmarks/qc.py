@@ -7,7 +7,7 @@ jitter and jumps, the webcam photos' exposure and blur near the thresholds). The
 data (cached under ``--work``; seeds and tasks other than the tests'):
 
 - the clean population (``--realism``, ``human`` by default: human-like motion and sensor effects
-  of ``umi simulate --realism``): 3-minute sessions at 320x240 (``POP_*``) until at least
+  of ``umi simulate --realism``): 2-minute sessions at 160x120 (``POP_*``) until at least
   ``MIN_CLEAN`` episodes. ``fpr`` is the share of them a detector flags; ``clean_episodes`` their
   number;
 - ``sweeps``: every detector's fault injected in memory into each clean episode (the image faults
@@ -66,11 +66,12 @@ from curate.detect import DETECTOR_NAMES, catalog_flags, check_episode  # noqa: 
 from curate.detect_swap import swap_evidence  # noqa: E402
 from curate.episode_view import EpisodeView  # noqa: E402
 from curate.flags import EPISODE_DETECTORS, Flag  # noqa: E402
+from curate.image_pass import image_stats  # noqa: E402
 from schemas import catalog  # noqa: E402
 
 RESOLUTION = (320, 240)
-POP_RESOLUTION = (320, 240)
-POP_MINUTES = 3.0
+POP_RESOLUTION = (160, 120)
+POP_MINUTES = 2.0
 POP_SEED0 = 1101
 MIN_CLEAN = 150
 # Of the clean episodes, those that get the image sweeps (decoding and re-measuring frames at
@@ -457,8 +458,12 @@ def inject_defaults(score: Score, v: EpisodeView, eps: Path, rng, n_image: int) 
     if length < 5:
         return
     s = int(rng.integers(5, v.n - length - 5))
-    vi = EpisodeView.open(eps / v.row["path"], v.row, image_hook(kind, cam, s, s + length, rng))
+    vi = EpisodeView.open(eps / v.row["path"], v.row)
     vi._images = {c: im for c, im in v._images.items() if c != cam}
+    K, width = vi.intrinsics(cam)
+    hook = image_hook(kind, cam, s, s + length, rng)
+    # No optical flow: no image detector uses it (the swap detector, which does, is not run here).
+    vi._images[cam] = image_stats(vi.episode.path, cam, vi.t_ns, K, width, hook, motion=False)
     # Every image detector runs on the faulted camera: an exposure fault that the blur detector
     # also flags counts against the blur detector's precision.
     fl = [

@@ -20,6 +20,8 @@ Thresholds are physical, not fitted to the simulator:
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -71,17 +73,24 @@ def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
         rel = np.einsum("nji,njk->nik", R[idx], R[idx + 1])  # R_k^T R_k+1, in the TCP frame
         w[idx] = Rotation.from_matrix(rel).as_rotvec() * scale[idx, None]
     n = v.shape[0]
-    dp, dr = np.zeros(n), np.zeros(n)
-    for k in np.flatnonzero(ok).tolist():
-        before = [j for j in range(max(0, k - half), k) if ok[j]]
-        after = [j for j in range(k + 1, min(n, k + half + 1)) if ok[j]]
-        if len(before) < 2 or len(after) < 2:
-            continue
-        dp[k] = min(np.linalg.norm(v[k] - np.median(v[nb], axis=0)) for nb in (before, after))
-        dr[k] = np.rad2deg(
-            min(np.linalg.norm(w[k] - np.median(w[nb], axis=0)) for nb in (before, after))
-        )
-    return dp, dr
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+
+    def departure(x: np.ndarray) -> np.ndarray:
+        # The ``half`` steps before and after each step (valid ones only: NaN elsewhere, which
+        # the median skips), as windows over a NaN-padded copy.
+        pad = np.full((half, 3), np.nan)
+        xs = np.concatenate([pad, np.where(ok[:, None], x, np.nan), pad])
+        win = np.lib.stride_tricks.sliding_window_view(xs, half, axis=0)  # (n + half + 1, 3, half)
+        before, after = win[:n], win[half + 1 : half + 1 + n]
+        counts = [np.isfinite(b[:, 0, :]).sum(axis=1) for b in (before, after)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # windows without a valid step
+            dev = [np.linalg.norm(x - np.nanmedian(b, axis=2), axis=1) for b in (before, after)]
+        enough = ok & (counts[0] >= 2) & (counts[1] >= 2)
+        return np.where(enough, np.minimum(dev[0], dev[1]), 0.0)
+
+    return departure(v), np.rad2deg(departure(w))
 
 
 def _fusion_note(arm, s: int, e: int) -> str:

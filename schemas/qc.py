@@ -205,9 +205,10 @@ def jitter_per_frame(
     for s, e in runs(valid, win + 2):
         p = T_world_tcp[s:e, :3, 3]
         sq = np.sum((p - savgol_filter(p, win, 2, axis=0)) ** 2, axis=1)
-        for k in range(e - s):
-            a, b = max(0, k - half), min(e - s, k + half + 1)
-            out[s + k] = np.sqrt(np.median(sq[a:b]) * 3 / 2.366) * 1e3
+        # Each frame's window, cut at the run's ends (NaN padding, which the median skips).
+        padded = np.concatenate([np.full(half, np.nan), sq, np.full(half, np.nan)])
+        windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
+        out[s:e] = np.sqrt(np.nanmedian(windows, axis=1) * 3 / 2.366) * 1e3
     return out
 
 

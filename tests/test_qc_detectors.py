@@ -486,7 +486,7 @@ def test_gripper_and_catalog_detectors_near_threshold(episode_path, x):
     assert bool(catalog_flags({"a": stuck})) == above
 
     twin = copy.deepcopy(res.features)
-    twin["session_id"] = "another"
+    twin["session_id"], twin["input_hash"] = "another", "another"  # not the same file
     off = detect_duplicate.TRACE_RMS_M / x
     twin["trace"] = {
         s: [None if p is None else [p[0] + off, p[1], p[2]] for p in pts]
