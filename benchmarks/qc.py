@@ -68,6 +68,7 @@ from curate.episode_view import EpisodeView  # noqa: E402
 from curate.flags import EPISODE_DETECTORS, Flag  # noqa: E402
 from curate.image_pass import image_stats  # noqa: E402
 from schemas import catalog  # noqa: E402
+from schemas.atomic import open_atomic  # noqa: E402
 
 RESOLUTION = (320, 240)
 POP_RESOLUTION = (160, 120)
@@ -509,16 +510,44 @@ def score_session(task: tuple[int, int, str]) -> dict:
     }
 
 
+def code_tag() -> str:
+    """A digest of the detectors' and this benchmark's code: a session's cached scores are reused
+    only while it is unchanged."""
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / "curate").glob("*.py")) + [root / "schemas" / "qc.py"]
+    files += sorted((root / "benchmarks").glob("qc*.py"))
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return h.hexdigest()[:10]
+
+
+def score_session_cached(task: tuple[int, int, str, str]) -> dict:
+    """:func:`score_session`, its result kept as JSON at ``task[3]`` (a rerun with more sessions,
+    or after a crash, scores only what is new)."""
+    si, first, eps_s, cache_s = task
+    cache = Path(cache_s)
+    if cache.exists():
+        return json.loads(cache.read_text())
+    out = score_session((si, first, eps_s))
+    with open_atomic(cache) as f:
+        f.write(json.dumps(out).encode())
+    return out
+
+
 def score_population(score: Score, sweeps, population: dict[str, Path], jobs: int) -> int:
     """False positives, default faults and sweeps on the clean population; its episode count."""
     tasks, first = [], 0
-    for si, eps in enumerate(population.values()):
-        tasks.append((si, first, str(eps)))
+    tag = code_tag()
+    for si, (name, eps) in enumerate(population.items()):
+        cache = eps.parent.parent / "scores" / f"{name}-{si}-{first}-{tag}.json"
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tasks.append((si, first, str(eps), str(cache)))
         first += len(episode_rows(eps))
     features: dict[str, dict] = {}
     flagged: dict[str, list] = {}
     with ProcessPoolExecutor(jobs) as pool:
-        for out in pool.map(score_session, tasks):
+        for out in pool.map(score_session_cached, tasks):
             score.merge(out["score"])
             sweeps.merge(out["sweeps"])
             features.update(out["features"])
@@ -617,7 +646,13 @@ def main() -> None:
     t_build = time.time() - t0
     if args.build_only:
         return
-    real = qc_real.measure()
+    real_cache = args.work / f"real-{code_tag()}.json"
+    if real_cache.exists():
+        real = json.loads(real_cache.read_text())
+    else:
+        real = qc_real.measure()
+        with open_atomic(real_cache) as f:
+            f.write(json.dumps(real).encode())
     score = Score()
     sweeps = qc_sweep.Sweeps()
     n_clean = score_population(score, sweeps, population, args.jobs)

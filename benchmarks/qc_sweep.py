@@ -85,13 +85,14 @@ class Sweeps:
         }
 
     def merge(self, state: dict) -> None:
+        # Severities may come back as JSON keys (strings).
         for d, xs in state["hits"].items():
             for x, (f, n) in xs.items():
-                self.hits[d][x][0] += f
-                self.hits[d][x][1] += n
-        for k, (f, n) in state["kinds"]:
-            self.kinds[tuple(k)][0] += f
-            self.kinds[tuple(k)][1] += n
+                self.hits[d][float(x)][0] += f
+                self.hits[d][float(x)][1] += n
+        for (d, kind, x), (f, n) in state["kinds"]:
+            self.kinds[(d, kind, float(x))][0] += f
+            self.kinds[(d, kind, float(x))][1] += n
         for d, n in state["unobservable"].items():
             self.unobservable[d] += n
 

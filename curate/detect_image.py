@@ -9,10 +9,15 @@ Measured by :mod:`curate.image_pass` on every camera of the episode. Thresholds:
   the exposure: a frame at half the light has a quarter of it and is no blurrier. Frames the
   exposure detector flags are left out (neither blurred nor part of the reference): clipped
   highlights and crushed shadows lose their texture too, and that fault is the exposure's.
-- over-exposure: a quarter or more of the pixels saturated (>= 250), or a tenth of them with a mean
-  grey level over 160: auto-exposure aims the mean near mid-grey (~118), so a mean that high with
-  clipped highlights is over half a stop too much light and the bright surfaces' texture is gone
-  (a window or a lamp in view saturates a tenth of the image without lifting the mean that far).
+- over-exposure: a quarter or more of the pixels saturated (>= 250), or a mean grey level over 160
+  with the highlights clipped (the brightest 1 % saturated): auto-exposure aims the mean near
+  mid-grey (~118), so a mean that high is over half a stop too much light, and the clipping says
+  texture is lost. The mean measures the exposure; how much of the image then clips depends on
+  how much of the scene is bright, so it only confirms (asking a tenth of the image to clip, as
+  before, let a scene with few bright surfaces stay unflagged at twice the light). A window or a
+  lamp in view saturates part of the image without lifting the mean that far; the real webcam
+  photos of fixtures/aruco_photos (mean 140-173, under 0.3 % saturated as taken) are not flagged,
+  and are from a quarter to three eighths of a stop brighter.
   Under-exposure: the brightest 1 % of pixels below 64, a quarter of the range (two bits of signal
   lost), or a mean under 25. Both for at least 5 frames.
 - frozen: a frame whose image barely changed (``schemas.qc.frozen``: mean absolute difference
@@ -34,7 +39,7 @@ BLUR_RATIO = 0.25
 SHARP_REF_PCT = 90
 MIN_FRAMES = 5
 SATURATED_SHARE = 0.25
-BRIGHT_SATURATED_SHARE = 0.10
+BRIGHT_SATURATED_SHARE = 0.01
 BRIGHT_MEAN = 160.0
 DARK_P99 = 64.0
 DARK_MEAN = 25.0
