@@ -396,6 +396,14 @@ def test_blur_detector_on_real_photos_near_threshold():
     raw = _photo_stats(darker).sharpness
     assert np.median(raw[10:20]) < 0.3 * np.median(raw[:10])  # the old measure: at the threshold
     assert spans_with(lambda c: cv2.convertScaleAbs(c, alpha=0.5)) == []
+    # Exposure near its bounds (this photo is taken a third of a stop above mid-grey): an eighth
+    # of a stop brighter (mean just under 160) and one stop darker are fine, a quarter stop
+    # brighter (mean 172, highlights clipped) and two and a half stops darker are not.
+    cases = [(1.0, False, False), (2**0.125, False, False), (2**0.25, True, False)]
+    cases += [(0.5, False, False), (2**-2.5, False, True)]
+    for gain, over, under in cases:
+        o, u = detect_image.exposure_masks(_photo_stats([cv2.convertScaleAbs(rgb, alpha=gain)]))
+        assert (bool(o[0]), bool(u[0])) == (over, under), gain
     brighter = _photo_stats(
         [cv2.convertScaleAbs(c, alpha=3.0) if k in mid else c for k, c in enumerate(clip)]
     )
