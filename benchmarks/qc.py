@@ -146,13 +146,13 @@ def placed(seed: int, minutes: float) -> list[str]:
 
 
 def _sim_ingest(sess: Path, eps: Path, cfg) -> Path:
+    from umi.wiring import simulate_session  # at human, extrinsics from umi calibrate
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
-    from umi_sim.session import simulate
 
     if not (sess / "session.json").exists():
         shutil.rmtree(sess, ignore_errors=True)
-        simulate(sess, cfg)
+        simulate_session(sess, cfg)
     if not (eps / catalog.EPISODES_FILE).exists():
         ingest_many([sess], eps, IngestOptions())
     return eps
@@ -511,28 +511,32 @@ def score_session(task: tuple[int, int, str]) -> dict:
 
 
 def code_tag() -> str:
-    """A digest of the detectors' and this benchmark's code: a session's cached scores are reused
-    only while it is unchanged."""
+    """A digest of the detectors' code and of the injections' (``qc_sweep.py``, ``qc_real.py``): a
+    session's cached scores are reused only while it is unchanged (delete ``scores/`` after
+    changing how this file scores a session)."""
     root = Path(__file__).resolve().parents[1]
     files = sorted((root / "curate").glob("*.py")) + [root / "schemas" / "qc.py"]
-    files += sorted((root / "benchmarks").glob("qc*.py"))
+    files += [root / "benchmarks" / "qc_sweep.py", root / "benchmarks" / "qc_real.py"]
     h = hashlib.sha256()
     for f in files:
         h.update(f.name.encode() + b"\0" + f.read_bytes())
     return h.hexdigest()[:10]
 
 
-def score_session_cached(task: tuple[int, int, str, str]) -> dict:
-    """:func:`score_session`, its result kept as JSON at ``task[3]`` (a rerun with more sessions,
-    or after a crash, scores only what is new)."""
-    si, first, eps_s, cache_s = task
-    cache = Path(cache_s)
+def _cached(cache: Path, compute) -> dict:
+    """``compute()``, kept as JSON at ``cache`` (a rerun with more sessions, or after a crash,
+    computes only what is new)."""
     if cache.exists():
         return json.loads(cache.read_text())
-    out = score_session((si, first, eps_s))
+    out = compute()
     with open_atomic(cache) as f:
         f.write(json.dumps(out).encode())
     return out
+
+
+def score_session_cached(task: tuple[int, int, str, str]) -> dict:
+    si, first, eps_s, cache_s = task
+    return _cached(Path(cache_s), lambda: score_session((si, first, eps_s)))
 
 
 def score_population(score: Score, sweeps, population: dict[str, Path], jobs: int) -> int:
@@ -559,13 +563,14 @@ def score_population(score: Score, sweeps, population: dict[str, Path], jobs: in
     return first
 
 
-def score_fault_sessions(score: Score, folders: dict[str, Path], work: Path) -> None:
-    for name, eps in folders.items():
-        truth = {}
-        if name != "dup":
-            truth = json.loads(
-                (work / "sessions" / name / "ground_truth" / "truth.json").read_text()
-            )
+def score_fault_session(task: tuple[str, str, str, str]) -> dict:
+    """One simulator-fault session, or the duplicate pair (a worker process's task); its counts
+    kept as JSON at ``task[3]``."""
+    name, eps_s, truth_s, cache_s = task
+
+    def compute() -> dict:
+        score, eps = Score(), Path(eps_s)
+        truth = json.loads(Path(truth_s).read_text()) if truth_s else {}
         results, views = {}, {}
         for row in episode_rows(eps):
             v = EpisodeView.open(eps / row["path"], row)
@@ -591,6 +596,22 @@ def score_fault_sessions(score: Score, folders: dict[str, Path], work: Path) -> 
         for i, f in enumerate(truth.get("faults", [])):
             if i not in seen and f["name"] not in ("swapped_trackers",):
                 score.outside[f["name"]] += 1
+        print(f"  scored {name}", file=sys.stderr, flush=True)
+        return score.state()
+
+    return _cached(Path(cache_s), compute)
+
+
+def fault_tasks(folders: dict[str, Path], work: Path) -> list[tuple[str, str, str, str]]:
+    tag, tasks = code_tag(), []
+    for name, eps in folders.items():
+        truth = (
+            "" if name == "dup" else str(work / "sessions" / name / "ground_truth" / "truth.json")
+        )
+        cache = eps.parent.parent / "scores" / f"{name}-{tag}.json"
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tasks.append((name, str(eps), truth, str(cache)))
+    return tasks
 
 
 def near_threshold_targets(sweeps: dict[str, list[dict]]) -> dict[str, dict]:
@@ -656,7 +677,9 @@ def main() -> None:
     score = Score()
     sweeps = qc_sweep.Sweeps()
     n_clean = score_population(score, sweeps, population, args.jobs)
-    score_fault_sessions(score, folders, args.work)
+    with ProcessPoolExecutor(args.jobs) as pool:
+        for state in pool.map(score_fault_session, fault_tasks(folders, args.work)):
+            score.merge(state)
     per = {}
     for det in SCORED:
         fd, inst = score.found.get(det, [0, 0])
