@@ -33,8 +33,10 @@ A fault is found when a flag of its detector overlaps its frames (within 3 frame
 every flag of a detector on those faulted copies and simulator sessions against the faults of that
 kind. A frozen camera that did not move is a still camera: such a freeze (the camera moved less
 than 2 mm / 0.3 deg per frame on fewer than 3 of its frames, from the episode's poses) is
-``unobservable`` and not scored, and so is an image fault of which fewer than 5 frames fall inside
-an episode (under every image detector's floor). The swap detector answers ``swapped``,
+``unobservable`` and not scored, and so is a heading turned where the gripper points straight
+down (it has no heading on 0.2 s of the span, ``detect_pose.yaw_deg``), and an image fault of
+which fewer than 5 frames fall inside an episode (under every image detector's floor). The swap
+detector answers ``swapped``,
 ``consistent`` or ``undecided``; an undecided swap counts as a miss unless neither camera moved
 (fewer than 15 such frames): then it is ``unobservable``. Baselines beside the figures: flagging
 every episode (detection 1 at every severity, fpr 1, precision = the share of faulted frames) and
@@ -62,6 +64,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import qc_real  # noqa: E402  (this script's folder)
 import qc_sweep  # noqa: E402
 
+from curate import detect_pose  # noqa: E402
 from curate.detect import DETECTOR_NAMES, catalog_flags, check_episode  # noqa: E402
 from curate.detect_swap import swap_evidence  # noqa: E402
 from curate.episode_view import EpisodeView  # noqa: E402
@@ -257,7 +260,8 @@ def wrap(a):
     return (np.asarray(a) + 180) % 360 - 180
 
 
-def inject_pose(view: EpisodeView, kind: str, rng) -> tuple[int, int]:
+def inject_pose(view: EpisodeView, kind: str, rng) -> tuple[int, int, str]:
+    """Fault ``kind`` into one arm of ``view``: its frames ``(start, end)`` and the arm."""
     n, fps = view.n, view.fps
     side = list(view.episode.arms)[int(rng.integers(len(view.episode.arms)))]
     arm = view.episode.arms[side]
@@ -273,21 +277,21 @@ def inject_pose(view: EpisodeView, kind: str, rng) -> tuple[int, int]:
     if kind == "jump":
         d = rng.normal(size=3)
         arm.T_world_tcp[k:, :3, 3] += d / np.linalg.norm(d) * rng.uniform(0.02, 0.08)
-        return k - 1, k + 1
+        return k - 1, k + 1, side
     if kind == "loss":
         arm.pose_valid[k : k + length] = False
-        return k, k + length
+        return k, k + length, side
     if kind == "jitter":
         arm.T_world_tcp[k : k + length, :3, 3] += rng.normal(
             0, rng.uniform(3, 6) / 1000 / 3**0.5, (length, 3)
         )
-        return k, k + length
+        return k, k + length, side
     if kind == "tags":
         # Tags found in 1 frame of 3: ingest bridges the others (gap = 2 frames to the farther).
         gap = arm.width_gap_ms
         missed = np.arange(k, k + length)[np.arange(length) % 3 != 0]
         gap[missed] = np.maximum(gap[missed], 2000.0 / fps)
-        return k, k + length
+        return k, k + length, side
     # Yaw: the span turned about the vertical so that its heading sits 45-80 deg off the arm's
     # usual heading (the median over the episode).
     up = view.world_up()
@@ -301,7 +305,7 @@ def inject_pose(view: EpisodeView, kind: str, rng) -> tuple[int, int]:
     a = np.deg2rad(wrap(target - np.median(h[k : k + length])))
     turn = Rotation.from_rotvec(up * a).as_matrix()
     arm.T_world_tcp[k : k + length, :3, :3] = turn @ arm.T_world_tcp[k : k + length, :3, :3]
-    return k, k + length
+    return k, k + length, side
 
 
 def image_hook(kind: str, cam: str, s: int, e: int, rng):
@@ -437,12 +441,23 @@ def judge(score: Score, kind, s, e, flags, v, side="right", verdict=None) -> Non
     score.instance(det, overlaps(flags, det, s, e), f"{kind} {s}..{e} {verdict or ''}")
 
 
+def heading_defined(v: EpisodeView, side: str, s: int, e: int) -> bool:
+    """Whether arm ``side`` has a heading (its approach axis off the vertical, ``yaw_deg``) on at
+    least ``YAW_MIN_S`` of frames ``s..e``: a gripper pointing straight down has none to turn."""
+    arm = v.episode.arms[side]
+    y = detect_pose.yaw_deg(arm.T_world_tcp, arm.pose_valid, v.world_up())[s:e]
+    return int(np.isfinite(y).sum()) >= round(detect_pose.YAW_MIN_S * v.fps)
+
+
 def inject_defaults(score: Score, v: EpisodeView, eps: Path, rng, n_image: int) -> None:
     """The far-beyond-threshold faults of ``recall``, each into a fresh copy of episode ``v``."""
     for kind in ("jump", "loss", "jitter", "yaw", "tags"):
         vi = EpisodeView.open(eps / v.row["path"], v.row)
-        s, e = inject_pose(vi, kind, rng)
+        s, e, side = inject_pose(vi, kind, rng)
         fl = EPISODE_DETECTORS[DETECTOR_OF[kind]](vi)
+        if kind == "yaw" and not heading_defined(v, side, s, e):
+            score.unobservable["yaw"] += 1
+            continue
         judge(score, kind, s, e, fl, vi)
         score.precision(fl, [(kind, s, e)])
     vi = EpisodeView.open(eps / v.row["path"], v.row)
