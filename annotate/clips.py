@@ -1,14 +1,18 @@
-"""Stage 1: task-level clips of an episode, from operator events, still periods and tracking gaps.
+"""Stage 1: task-level clips of an episode, found from what the hands do.
 
-An episode is already one operator START..STOP span (or a piece of one, cut by ingest at invalid
-frames), so the operator events bound every clip. Inside it a clip is a run of activity:
-- leading and trailing stillness is trimmed (the operator presses START before moving and STOP after
-  finishing);
-- a pause with both hands still for ``Params.idle_s`` or more separates two clips;
-- a tracking gap (an arm's pose invalid for ``Params.gap_s`` or more) ends a clip;
-- a stroke still under way at the episode's last frame that began less than ``Params.leave_max_s``
-  before is the hand leaving for rest as STOP is pressed, not a step: the clip ends at the speed
-  minimum where it began (a longer one is a step cut short by the end of the episode, and stays).
+An episode is one operator START..STOP span (or a piece of one, cut by ingest at invalid frames),
+but operators press START and STOP anywhere from a fraction of a second to seconds away from the
+task, and one recording may hold several tasks; so the operator events bound the clips but do not
+make them. A clip is a run of *acting*: the strokes and gripper actions the step labeller counts as
+work (``annotate.steps.acting_spans``: a free hand's movement counts only when it heads for a
+contact, so fidgeting, drift and going back to rest after the task do not):
+- a clip starts at the first acting of either hand and ends at the last one;
+- a pause of ``Params.idle_s`` or more in which neither hand acts separates two clips (people
+  pause between tasks; within a task the hands hand over to each other without such a pause);
+- so does a shorter pause in which a hand *withdraws* (an idle movement of ``Params.withdraw_m`` or
+  more: going back towards rest, not a fidget) while neither hand holds anything: nobody puts
+  everything down and withdraws a hand in the middle of a task;
+- a tracking gap (an arm's pose invalid for ``Params.gap_s`` or more) ends a clip.
 Each clip gets the session's task id and an instruction made from its brief.
 """
 
@@ -19,8 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from annotate.motion import runs, split_at_dips
+from annotate.motion import runs
 from annotate.signals import Params, Signals
+from annotate.steps import arm_activity
 
 __all__ = ["ClipSpan", "find_clips", "brief_instruction"]
 
@@ -37,39 +42,42 @@ def _considered_arms(sig: Signals) -> list[str]:
 
 
 def find_clips(sig: Signals, params: Params = Params()) -> list[ClipSpan]:
-    arms = [sig.arms[s] for s in _considered_arms(sig)]
-    if sig.n < 2 or not arms:
+    sides = _considered_arms(sig)
+    if sig.n < 2 or not sides:
         return []
-    valid = np.logical_and.reduce([a.valid for a in arms])
-    activity = np.max([a.activity_mps for a in arms], axis=0)
-    grip = np.max([np.abs(a.width_rate_mps) for a in arms], axis=0)
-    active = ((activity > params.moving_mps) | (grip > params.grip_rate_mps)) & valid
-    gap_frames = sig.frames(params.gap_s)
+    valid = np.logical_and.reduce([sig.arms[s].valid for s in sides])
     pieces, start = [], 0
-    for a, b in runs(~valid, gap_frames):
+    for a, b in runs(~valid, sig.frames(params.gap_s)):
         pieces.append((start, a))
         start = b
     pieces.append((start, sig.n))
     clips = []
     for lo, hi in pieces:
-        act = runs(active[lo:hi], sig.frames(params.min_stroke_s))
-        if not act:
+        if hi - lo < 2:
             continue
-        groups = [[act[0]]]
-        for r in act[1:]:
-            if r[0] - groups[-1][-1][1] >= sig.frames(params.idle_s):
-                groups.append([r])
+        found = [arm_activity(sig, s, lo, hi, params) for s in sides]
+        acts = sorted(sp for f in found for sp in f.acting)
+        # A hand going back to rest while no hand holds anything: the task is over.
+        holding = [h for f in found for h in f.holding]
+        withdrawals = [
+            (ws, we)
+            for f in found
+            for ws, we in f.withdrawals
+            if not any(hs < we and ws < he for hs, he in holding)
+        ]
+        if not acts:
+            continue
+        groups = [list(acts[0])]
+        for a, b in acts[1:]:
+            end = groups[-1][1]
+            # (A withdrawal that begins before the next acting does: that acting may be the
+            # other hand coming back part-way too, and belongs to the next task at the earliest.)
+            withdrawn = any(end <= ws <= a for ws, _ in withdrawals)
+            if a - end >= sig.frames(params.idle_s) or (a > end and withdrawn):
+                groups.append([a, b])
             else:
-                groups[-1].append(r)
-        for g in groups:
-            s, e = g[0][0] + lo, g[-1][1] + lo
-            if e == sig.n and hi == sig.n:
-                # Still moving at the last frame: a stroke that began less than leave_max_s before
-                # is the hand leaving; cut at the speed minimum where it began.
-                dips = split_at_dips(activity, g[-1][0] + lo, e, params)
-                begun = dips[-1] if dips else g[-1][0] + lo
-                if e - begun <= sig.frames(params.leave_max_s):
-                    e = begun if dips or len(g) == 1 else g[-2][1] + lo
+                groups[-1][1] = max(end, b)
+        for s, e in groups:
             if e - s >= sig.frames(params.min_stroke_s):
                 clips.append(ClipSpan(int(s), int(e)))
     return clips

@@ -1,9 +1,17 @@
-"""Motion cues shared by both stages: active runs, strokes split at speed minima, gripper actions.
+"""Motion cues shared by both stages: sub-movements of each arm, and gripper actions.
 
-A *stroke* is one movement of one arm from rest (or a pronounced speed minimum) to rest: people move
-a hand-held tool in such strokes, and step boundaries fall between them. A *gripper action* is a run
-where the width changes faster than ``Params.grip_rate_mps`` by at least ``Params.grip_change_m``.
-Ranges are half-open episode frame ranges ``[start, end)``.
+People move a hand-held tool as a chain of *sub-movements*, each a bell-shaped speed profile aimed at
+one goal; successive ones overlap in time (co-articulation), so the speed between them need not fall
+to rest (Flash & Henis 1991; Meyer et al. 1988). A stroke here is one sub-movement, found by three
+cues, none of them a fixed speed level that drift could cross:
+- it contains a speed peak of at least ``Params.purposeful_mps`` (slower bumps are drift, fidget);
+- it is separated from its neighbours by a pronounced speed minimum (below ``dip_ratio`` of both
+  peaks) *or* by a turn of the direction of motion (the 6-D twist turning by ``turn_rad`` between
+  the ``turn_window_s`` before and after), which is where one goal hands over to the next;
+- its ends are where the speed crosses ``onset_frac`` of its peak, the movement onset / offset rule
+  of kinematic analysis, so a drifting hand's slow creep is not counted as part of the step.
+A *gripper action* is a run where the width changes faster than ``Params.grip_rate_mps`` by at
+least ``Params.grip_change_m``. Ranges are half-open episode frame ranges ``[start, end)``.
 """
 
 from __future__ import annotations
@@ -45,15 +53,65 @@ def split_at_dips(a: np.ndarray, lo: int, hi: int, params: Params) -> list[int]:
 
 
 def strokes(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> list[tuple]:
-    """Strokes of one arm inside ``[lo, hi)``: active runs split at pronounced speed minima."""
+    """Sub-movements of one arm inside ``[lo, hi)`` (see the module's docstring)."""
     a = arm.activity_mps
     active = (a > params.moving_mps) & arm.valid
     out = []
     for s, e in runs(active[lo:hi], sig.frames(params.min_stroke_s)):
         s, e = s + lo, e + lo
         cuts = [s, *split_at_dips(a, s, e, params), e]
-        out += [(x, y) for x, y in zip(cuts[:-1], cuts[1:], strict=False) if y - x >= 2]
+        for x, y in zip(cuts[:-1], cuts[1:], strict=False):
+            sub = [x, *split_at_turns(sig, arm, x, y, params), y]
+            for u, w in zip(sub[:-1], sub[1:], strict=False):
+                piece = _trim(a, u, w, params)
+                if piece is not None:
+                    out.append(piece)
     return out
+
+
+def _trim(a: np.ndarray, s: int, e: int, params: Params) -> tuple[int, int] | None:
+    """``[s, e)`` cut to its movement: from where the speed starts its rise into the first hump
+    to where it ends its fall out of the last one, and above ``onset_frac`` of its peak; None for
+    drift. A drifting hand creeps at a few cm/s before and after it moves; that creep is flat or
+    wanders, while a movement's own speed rises and falls steadily, so the rise and fall bound it.
+    """
+    if e - s < 2:
+        return None
+    seg = a[s:e]
+    peak = float(seg.max())
+    if peak < params.purposeful_mps:
+        return None
+    humps = find_peaks(np.r_[0.0, seg, 0.0], height=0.5 * peak)[0] - 1
+    first, last = (int(humps[0]), int(humps[-1])) if humps.size else (int(np.argmax(seg)),) * 2
+    floor = params.onset_frac * peak
+    i = first
+    while i > 0 and floor <= seg[i - 1] < seg[i]:
+        i -= 1
+    j = last
+    while j < len(seg) - 1 and floor <= seg[j + 1] < seg[j]:
+        j += 1
+    return (s + i, s + j + 1) if j + 1 - i >= 2 else None
+
+
+def split_at_turns(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> list[int]:
+    """Frames inside ``[lo, hi)`` where the direction of the twist turns by ``turn_rad``: the mean
+    twist over ``turn_window_s`` before and after, at the frame where the turn is sharpest."""
+    w = sig.frames(params.turn_window_s)
+    if hi - lo < 2 * w + 2:
+        return []
+    c = np.cumsum(np.vstack([np.zeros(6), arm.twist[lo:hi]]), axis=0)
+    idx = np.arange(w, hi - lo - w + 1)
+    before = c[idx] - c[idx - w]
+    after = c[idx + w] - c[idx]
+    nb, na = np.linalg.norm(before, axis=1), np.linalg.norm(after, axis=1)
+    ok = (nb > 1e-9) & (na > 1e-9)
+    cos = np.where(ok, (before * after).sum(axis=1) / np.maximum(nb * na, 1e-18), 1.0)
+    angle = np.arccos(np.clip(cos, -1.0, 1.0))
+    # Both sides must move on purpose, or a wobble at the start or end of a stroke would count.
+    moving = (nb / w >= params.purposeful_mps / 2) & (na / w >= params.purposeful_mps / 2)
+    score = np.where(moving, angle, 0.0)
+    peaks = find_peaks(score, height=params.turn_rad, distance=w)[0]
+    return [int(lo + idx[p]) for p in peaks]
 
 
 @dataclass(frozen=True)

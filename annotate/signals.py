@@ -7,7 +7,15 @@ reference tracker (it lies flat on the table, z up, as rigs mount it), ``+y`` fo
 
 *Activity* is the speed of a point 10 cm ahead of the TCP (``|v| + r |w|``, ``r`` = 0.1 m): one
 number in m/s that rises for translations and for rotations in place (pouring, tilting), so the same
-thresholds serve both.
+thresholds serve both. ``twist`` is the same motion as a 6-vector ``(v, r w)`` (world frame), whose
+direction says *where* the hand goes: a turn of that direction is where one sub-movement hands over
+to the next even when the speed never dips (co-articulated human movements).
+
+The thresholds are physical, not fitted to any simulator: a hand-held tool moved on purpose peaks
+at 0.15-1.5 m/s (reaching and transport, Flash & Hogan 1985; the real handheld VIVE tracks in
+``shared/fixtures`` move at 0.6-1.4 m/s at their 90th percentile), while a hand held "still" drifts
+at a few cm/s (the still devices of those recordings stay under 3 cm/s at their 99th percentile,
+and postural sway of an unsupported arm is of the same order).
 """
 
 from __future__ import annotations
@@ -30,6 +38,10 @@ class Params:
     smooth_s: float = 0.05  # Gaussian sigma on positions, widths and rotations
     lever_m: float = 0.1  # activity = |v| + lever * |omega|
     moving_mps: float = 0.03  # activity above this: the arm moves
+    purposeful_mps: float = 0.1  # a sub-movement peaking below this is drift or fidget, no step
+    onset_frac: float = 0.05  # a movement starts / ends where it crosses this share of its peak
+    turn_rad: float = 1.0  # the twist's direction turning this much (~57 deg) starts a sub-move
+    turn_window_s: float = 0.15  # ... compared over this long before and after
     dip_ratio: float = 0.4  # a speed minimum below this fraction of both neighbouring peaks splits
     min_stroke_s: float = 0.1  # shorter active runs are noise
     grip_rate_mps: float = 0.01  # |d width / dt| above this: the gripper moves
@@ -46,8 +58,11 @@ class Params:
     place_settle_s: float = 0.3  # holding still this long before opening is setting down
     tail_max_s: float = 0.2  # a step keeps at most this much of the pause after it (settling) ...
     # ... the rest of the pause prepares the arm's next step
+    correction_m: float = 0.03  # a sub-move this small right after a larger one corrects it
+    hesitation_s: float = 0.8  # a stop mid-move up to this long is a hesitation, not a new step
+    regrasp_s: float = 1.0  # opening and closing again this soon, on the spot: a re-grasp
+    withdraw_m: float = 0.05  # an idle hand moving this far goes back to rest (a fidget is less)
     open_width_m: float = 0.07  # a gripper at least this wide (or its widest seen) is open
-    leave_max_s: float = 0.5  # a last stroke this short, under way at STOP, is the hand leaving
     idle_s: float = 2.0  # both hands still this long: a pause between task clips
     gap_s: float = 0.5  # invalid poses this long: a tracking gap, which ends a clip
     up: tuple[float, float, float] | None = None  # world vertical; None: from the world frame
@@ -59,6 +74,7 @@ class ArmSignals:
     rotvec: np.ndarray  # (n, 3) orientation relative to frame 0, rotation vectors (unwrapped)
     R: np.ndarray  # (n, 3, 3) smoothed orientation
     activity_mps: np.ndarray  # (n,)
+    twist: np.ndarray  # (n, 6) (v m/s, lever * omega m/s), world frame
     width_m: np.ndarray  # (n,) smoothed, interpolated
     width_rate_mps: np.ndarray  # (n,)
     valid: np.ndarray  # (n,) pose valid
@@ -118,14 +134,15 @@ def compute_signals(episode: Episode, params: Params = Params()) -> Signals:
         R = (R0 * Rotation.from_rotvec(rv)).as_matrix()
         if n >= 2:
             v = np.gradient(pos, axis=0) * fps
-            omega = _angular_speed(R) * fps
+            w_vec = _angular_velocity(R) * fps
         else:
-            v, omega = np.zeros((n, 3)), np.zeros(n)
-        activity = np.linalg.norm(v, axis=1) + params.lever_m * omega
+            v, w_vec = np.zeros((n, 3)), np.zeros((n, 3))
+        activity = np.linalg.norm(v, axis=1) + params.lever_m * np.linalg.norm(w_vec, axis=1)
+        twist = np.concatenate([v, params.lever_m * w_vec], axis=1)
         wok = arm.width_valid & np.isfinite(arm.width_m)
         width = gaussian_filter1d(_interp(np.nan_to_num(arm.width_m), wok), sigma)
         wrate = np.gradient(width) * fps if n >= 2 else np.zeros(n)
-        arms[side] = ArmSignals(pos, rv, R, activity, width, wrate, ok)
+        arms[side] = ArmSignals(pos, rv, R, activity, twist, width, wrate, ok)
     return Signals(fps=fps, n=n, up=_up_vector(episode, params), arms=arms)
 
 
@@ -140,11 +157,12 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
     return out
 
 
-def _angular_speed(R: np.ndarray) -> np.ndarray:
-    """Per-frame rotation angle between neighbours (rad per frame), central where possible."""
-    rel = Rotation.from_matrix(R[:-1]).inv() * Rotation.from_matrix(R[1:])
-    step = np.linalg.norm(rel.as_rotvec(), axis=1)
-    out = np.empty(len(R))
+def _angular_velocity(R: np.ndarray) -> np.ndarray:
+    """Per-frame rotation between neighbours as a world-frame rotation vector (rad per frame),
+    central where possible."""
+    rots = Rotation.from_matrix(R)
+    step = (rots[1:] * rots[:-1].inv()).as_rotvec()  # world frame: R_{k+1} = exp(step) R_k
+    out = np.empty((len(R), 3))
     out[0], out[-1] = step[0], step[-1]
     out[1:-1] = 0.5 * (step[:-1] + step[1:])
     return out

@@ -35,7 +35,7 @@ from annotate.motion import gripper_actions, strokes
 from annotate.signals import ArmSignals, Params, Signals
 from schemas.labels import UNKNOWN_OBJECT
 
-__all__ = ["StepSpan", "find_steps", "ARTICULATED", "DEFORMABLE"]
+__all__ = ["StepSpan", "find_steps", "arm_activity", "ArmActivity", "ARTICULATED", "DEFORMABLE"]
 
 ARTICULATED = ("drawer", "door", "lid", "cabinet", "fridge", "microwave", "oven", "cupboard")
 DEFORMABLE = ("towel", "cloth", "shirt", "napkin", "rag", "blanket", "sheet", "garment", "sock")
@@ -51,6 +51,7 @@ AFFINITY = {
     "fold": DEFORMABLE,
 }
 BOTH_SHARE = 0.3
+_REGRASP = "(regrasp)"  # a placeholder label until the step around it is known
 
 
 @dataclass(frozen=True)
@@ -88,15 +89,16 @@ def _rot(arm: ArmSignals, s: int, e: int) -> float:
 def _atoms(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> list[_Atom]:
     grips = gripper_actions(sig, arm, lo, hi, params)
     atoms = [_Atom(g.start, g.end, "close" if g.closing else "open") for g in grips]
+    moves: list[_Atom] = []
     for s, e in strokes(sig, arm, lo, hi, params):
         # A stroke inside a gripper action is the hand's tremor while squeezing: skip it.
         inside = [g for g in grips if min(e, g.end) - max(s, g.start) > 0.5 * (e - s)]
         if inside:
             continue
-        d = _disp(arm, s, e)
-        if np.linalg.norm(d) < params.act_path_m and _rot(arm, s, e) < params.act_rot_rad:
-            continue
-        atoms.append(_Atom(s, e, "stroke", d, _rot(arm, s, e)))
+        moves.append(_Atom(s, e, "stroke", _disp(arm, s, e), _rot(arm, s, e)))
+    for m in moves:
+        if np.linalg.norm(m.disp) >= params.act_path_m or m.rot_rad >= params.act_rot_rad:
+            atoms.append(m)
     atoms.sort(key=lambda a: a.start)
     return atoms
 
@@ -113,11 +115,18 @@ def _vertical(d: np.ndarray, up: np.ndarray, params: Params) -> int:
 def _label_arm(
     sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, ctx: dict
 ) -> list[_Atom]:
+    """Every atom of one arm labelled; those left with label ``""`` are idle motion."""
     up = sig.up
     w_open = max(float(np.max(arm.width_m)) if arm.width_m.size else 0.0, params.open_width_m)
     held = bool(arm.width_m[atoms[0].start] < w_open - 2 * params.grip_change_m) if atoms else False
     just_released = False
-    for a in atoms:
+    retry = _regrasps(sig, arm, atoms, params)
+    adjusting = False  # from a re-grasp's opening to its closing
+    for i, a in enumerate(atoms):
+        if adjusting or (a.kind == "open" and i in retry):
+            a.label, a.held = _REGRASP, True
+            adjusting = a.kind != "close"
+            continue
         if a.kind == "close":
             a.label, held, just_released = "grasp", True, False
         elif a.kind == "open":
@@ -144,7 +153,107 @@ def _label_arm(
     if ctx["deformable"] and ctx["bimanual"]:
         _folds(atoms)
     _settles(sig, atoms, params)
-    return atoms
+    _reaches(sig, arm, atoms, params, ctx["hi"])
+    _corrections(sig, atoms, params)
+    # A re-grasp, from its opening to its closing, is one atom of the step it interrupts (a failed
+    # grasp: the grasp), so the hand's short shift between goes with it.
+    out: list[_Atom] = []
+    for a in atoms:
+        if a.label == _REGRASP and out and out[-1].label == _REGRASP and out[-1].kind != "close":
+            out[-1].end, out[-1].kind = max(out[-1].end, a.end), a.kind
+            continue
+        out.append(a)
+    for i, a in enumerate(out):
+        if a.label == _REGRASP:
+            a.label = (
+                next((b.label for b in out[i - 1 :: -1] if b.label), "grasp") if i else "grasp"
+            )
+    return out
+
+
+def _regrasps(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params) -> set[int]:
+    """Openings that are not a release: the same hand closes again within ``regrasp_s`` having
+    moved (net) less than ``correction_m`` meanwhile. Letting go of an object means opening and
+    withdrawing; a hand that opens and closes again on the spot is re-trying a grasp that did
+    not take, or shifting its hold on the object it keeps."""
+    out = set()
+    for i, a in enumerate(atoms):
+        if a.kind != "open":
+            continue
+        nxt = next((j for j in range(i + 1, len(atoms)) if atoms[j].kind != "stroke"), None)
+        if nxt is None or atoms[nxt].kind != "close":
+            continue
+        if atoms[nxt].start - a.end > sig.frames(params.regrasp_s):
+            continue
+        # Net travel, not path length: a hand drifts a few cm/s meanwhile and still stays put.
+        moved = np.linalg.norm(arm.pos_m[atoms[nxt].start] - arm.pos_m[a.start])
+        if float(moved) < params.correction_m:
+            out.add(i)
+    return out
+
+
+def _reaches(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, hi: int) -> None:
+    """A free hand's stroke is a reach only when it leads into where the hand next makes contact
+    (its next grasp, or the start of its next press): a chain of strokes back from the contact,
+    each heading towards it, none separated by more than a hesitation (``hesitation_s``). A hand
+    that moves without aiming at anything is idle (fidgeting, drifting, steadying the work
+    without taking hold, going back to rest after the task): it acts in no step."""
+    pause = sig.frames(params.hesitation_s)
+    reach = [i for i, a in enumerate(atoms) if a.label == "reach"]
+    keep: set[int] = set()
+    for j, c in enumerate(atoms):
+        if not (
+            c.kind == "close" or (c.label == "press" and (j == 0 or atoms[j - 1].label != "press"))
+        ):
+            continue
+        target = arm.pos_m[c.start]
+        nxt_start = c.start
+        for i in range(j - 1, -1, -1):
+            a = atoms[i]
+            if a.label != "reach" or nxt_start - a.end > pause:
+                break
+            d0 = np.linalg.norm(arm.pos_m[a.start] - target)
+            d1 = np.linalg.norm(arm.pos_m[min(a.end, sig.n - 1)] - target)
+            # A stroke still going as the fingers close is the approach into the contact, and a
+            # small one (a correction of where the hand was going) may point any way.
+            small = np.linalg.norm(a.disp) <= params.correction_m
+            if a.end <= c.start and not small and d0 - d1 < 0.5 * np.linalg.norm(a.disp):
+                break
+            keep.add(i)
+            nxt_start = a.start
+    # The hand's last movements, the last ending too close to the end of the recording (under a
+    # tracking gap's length) to see their contact, still are a reach, unless the hand already let
+    # go of something here (then it is going back to rest).
+    if reach and reach[-1] == len(atoms) - 1 and hi - atoms[-1].end < sig.frames(params.gap_s):
+        if not any(b.kind == "open" for b in atoms):
+            nxt_start = hi
+            for i in range(len(atoms) - 1, -1, -1):
+                if atoms[i].label != "reach" or nxt_start - atoms[i].end > pause:
+                    break
+                keep.add(i)
+                nxt_start = atoms[i].start
+    for i in reach:
+        if i not in keep:
+            atoms[i].label = ""
+
+
+def _corrections(sig: Signals, atoms: list[_Atom], params: Params) -> None:
+    """A small stroke right after a larger one of the same hand is a corrective sub-movement of
+    the same aim (the primary movement overshoots or falls short and a short correction follows;
+    Meyer et al. 1988): it takes that step's label."""
+    for i in range(1, len(atoms)):
+        a, prev = atoms[i], atoms[i - 1]
+        if (
+            a.kind == prev.kind == "stroke"
+            and prev.label
+            and a.group < 0
+            and prev.group < 0
+            and np.linalg.norm(a.disp) <= params.correction_m
+            and np.linalg.norm(a.disp) < 0.5 * np.linalg.norm(prev.disp)
+            and a.start - prev.end <= sig.frames(params.hesitation_s)
+            and a.rot_rad < params.pour_rot_rad
+        ):
+            a.label = prev.label
 
 
 def _open_or_close(arm: ArmSignals, a: _Atom, up: np.ndarray) -> str:
@@ -213,6 +322,11 @@ def _presses(sig: Signals, atoms: list[_Atom], params: Params, ctx: dict) -> Non
                 prev.label, prev.group = "press", gid  # closing the fingers to press
             elif prev is not None and a.start - prev.end <= pause:
                 a.prep_start = prev.end  # the pause before pressing again
+            # Fingers closed to press hold nothing: the hand's next strokes are a free hand's.
+            for c in atoms[i + 2 :]:
+                if c.kind != "stroke" or c.group >= 0:
+                    break
+                c.held, c.label = False, "reach"
             i += 2
         else:
             i += 1
@@ -227,10 +341,12 @@ def _pours(atoms: list[_Atom]) -> None:
 
 
 def _folds(atoms: list[_Atom]) -> None:
-    lifted = False
+    # Holding already where the range begins: the cloth was taken up before it (an episode that
+    # starts mid-fold), so its first transport is folding too.
+    lifted = bool(atoms) and atoms[0].held
     for a in atoms:
         if a.kind != "stroke" or not a.held:
-            lifted = False if a.kind == "open" else lifted
+            lifted = False if a.kind == "open" and a.label == "release" else lifted
             continue
         if a.label == "lift" and not lifted:
             lifted = True
@@ -241,13 +357,58 @@ def _folds(atoms: list[_Atom]) -> None:
 def _settles(sig: Signals, atoms: list[_Atom], params: Params) -> None:
     settle = sig.frames(params.place_settle_s)
     for i, a in enumerate(atoms):
-        if a.kind == "open" and i > 0:
+        if a.kind == "open" and a.label == "release" and i > 0:
             prev = atoms[i - 1]
             if prev.label != "place" and (
                 prev.kind == "stroke" and prev.held or prev.kind == "close"
             ):
                 if a.start - prev.end >= settle:
                     a.prep_start, a.prep_label = prev.end, "place"
+
+
+def _context(sig: Signals, sides: list[str], objects: list[str], family: str, hi: int) -> dict:
+    return {
+        "hi": hi,
+        "articulated": any(w in o for o in objects for w in ARTICULATED),
+        "deformable": family == "deformable" or any(w in o for o in objects for w in DEFORMABLE),
+        "bimanual": len(sides) == 2,
+        "next_group": 0,
+    }
+
+
+@dataclass(frozen=True)
+class ArmActivity:
+    """What one arm does in a range: where it acts, where it holds something (from a grasp to
+    its release), and its idle movements that travel at least ``Params.withdraw_m``."""
+
+    acting: list[tuple[int, int]]
+    holding: list[tuple[int, int]]
+    withdrawals: list[tuple[int, int]]
+
+
+def arm_activity(sig: Signals, side: str, lo: int, hi: int, params: Params) -> ArmActivity:
+    """For finding task clips: one arm's acting, holding and withdrawals inside ``[lo, hi)``."""
+    arm = sig.arms[side]
+    ctx = _context(sig, list(sig.arms), [], "", hi)
+    atoms = _label_arm(sig, arm, _atoms(sig, arm, lo, hi, params), params, ctx)
+    holding, since = [], (lo if atoms and atoms[0].held else None)
+    for a in atoms:
+        if a.kind == "close" and a.label == "grasp" and since is None:
+            since = a.start
+        elif a.kind == "open" and a.label == "release" and since is not None:
+            holding.append((since, a.end))
+            since = None
+    if since is not None:
+        holding.append((since, hi))
+    return ArmActivity(
+        [(a.start, a.end) for a in atoms if a.label],
+        holding,
+        [
+            (a.start, a.end)
+            for a in atoms
+            if not a.label and a.kind == "stroke" and np.linalg.norm(a.disp) >= params.withdraw_m
+        ],
+    )
 
 
 def find_steps(
@@ -260,12 +421,7 @@ def find_steps(
 ) -> list[StepSpan]:
     """Steps tiling the clip ``[lo, hi)``; ``objects``: the session's object list (may be empty)."""
     sides = [s for s, a in sig.arms.items() if a.valid[lo:hi].mean() >= 0.5] or list(sig.arms)
-    ctx = {
-        "articulated": any(w in o for o in objects for w in ARTICULATED),
-        "deformable": family == "deformable" or any(w in o for o in objects for w in DEFORMABLE),
-        "bimanual": len(sides) == 2,
-        "next_group": 0,
-    }
+    ctx = _context(sig, sides, objects, family, hi)
     n = hi - lo
     # Per frame and arm: the label of the arm's atom covering the frame ("core"), and of the
     # pause it claims ("tail": the step before it; "prep": the step after it).
@@ -275,7 +431,11 @@ def find_steps(
     soft_prio = {s: np.zeros(n) for s in sides}
     for s in sides:
         arm = sig.arms[s]
-        atoms = _label_arm(sig, arm, _atoms(sig, arm, lo, hi, params), params, ctx)
+        atoms = [
+            a
+            for a in _label_arm(sig, arm, _atoms(sig, arm, lo, hi, params), params, ctx)
+            if a.label
+        ]
         for k, a in enumerate(atoms):
             core[s][a.start - lo : a.end - lo] = a.label
             grp[s][a.start - lo : a.end - lo] = a.group

@@ -53,24 +53,43 @@ from annotate.textsim import near_duplicate, normalize  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
 from schemas.labels import LabelsDocument, load_labels  # noqa: E402
 
-SESSIONS = [(31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012")]
+SESSIONS = [
+    (31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012"),
+    (51, "A038"), (53, "C021"), (54, "D007"), (57, "F010"),
+]  # fmt: skip
+LEVELS = ("human", "clean")  # human first: the level the targets are for
 FAULTY = [(41, "A038", ("tag_occlusion", "long_tracking_loss")), (42, "D007", ("universe_shift",))]
 MINUTES = 0.8
-TARGETS = {"clip_iou": 0.9, "boundary_f1": 0.9, "primitive_acc": 0.9}
+RESOLUTION = (480, 360)
+TARGETS = {"clip_iou": 0.85, "boundary_f1": 0.8, "primitive_acc": 0.85, "hand_acc": 0.85}
+MARGIN = 0.1  # at human level each figure must beat its trivial baseline by this much
 
 
-def _session(data: Path, seed: int, task: str, faults=()) -> tuple[Path, Path]:
+def _session(data: Path, seed: int, task: str, level: str, faults=()) -> tuple[Path, Path]:
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
-    name = f"s{seed}_{task}" + "".join(f"_{f}" for f in faults)
+    name = f"{level}_s{seed}_{task}" + "".join(f"_{f}" for f in faults)
     session, episodes = data / name / "session", data / name / "episodes"
     if not (episodes / "episodes.parquet").exists():
         if not session.exists():
-            simulate(session, SimConfig(seed=seed, minutes=MINUTES, task_id=task, faults=faults))
+            cfg = SimConfig(
+                seed=seed, minutes=MINUTES, task_id=task, faults=faults, resolution=RESOLUTION
+            )
+            simulate(session, _with_realism(cfg, level))
         ingest_many([session], episodes, IngestOptions())
     return session, episodes
+
+
+def _with_realism(cfg, level: str):
+    from dataclasses import fields, replace
+
+    if "realism" in {f.name for f in fields(cfg)}:
+        return replace(cfg, realism=level)
+    if level != "clean":
+        raise SystemExit("this umi_sim has no realism levels; run with --levels clean")
+    return cfg
 
 
 def _variant_stats(doc: LabelsDocument) -> tuple[int, int]:
@@ -199,28 +218,16 @@ def _print_language(lang: dict) -> None:
         print(f"{k}: {v}")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", type=Path, required=True, help="write the results here")
-    ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
-    ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
-    ap.add_argument("--language-only", action="store_true", help="only the language figures")
-    ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
-    args = ap.parse_args()
-    lang = _language(args.llm)
-    _print_language(lang)
-    if args.language_only:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"language": lang}, indent=2) + "\n")
-        return 0
-    data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
-    data.mkdir(parents=True, exist_ok=True)
-    total, per_task, rows = Scorer(tol=5), {}, []
-    worst, dups, labels_n = 10**9, 0, 0
-    t_label = 0.0
+def _label_level(data: Path, level: str, stats: dict) -> dict:
+    """Simulate, ingest and label every session of ``SESSIONS`` at ``level``; score the labels and
+    the trivial baselines on the same episodes."""
+    from annotate.signals import compute_signals
+
+    total, per_task, rows, t_label = Scorer(tol=5), {}, [], 0.0
+    scored = []  # (truth, t_ns, signals) per episode, for the baselines
     for seed, task in SESSIONS:
-        session, episodes = _session(data, seed, task)
-        out = data / f"labels_s{seed}_{task}"
+        session, episodes = _session(data, seed, task, level)
+        out = data / f"labels_{level}_s{seed}_{task}"
         t0 = time.perf_counter()
         account = label_folder(episodes, out, seed=0)
         t_label += time.perf_counter() - t0
@@ -232,28 +239,105 @@ def main() -> int:
             doc = load_labels(out / f"{ep.episode_id}.labels.json")
             for s in (total, sc, one):
                 s.add(truth, ep.t_ns, doc)
+            scored.append((truth, ep.t_ns, compute_signals(ep)))
             if doc.steps:
                 w, d = _variant_stats(doc)
-                worst, dups = min(worst, w), dups + d
-                labels_n += len(doc.steps)
+                stats["worst"], stats["dups"] = min(stats["worst"], w), stats["dups"] + d
+                stats["labels"] += len(doc.steps)
         r = one.result()
-        rows.append({"seed": seed, "task": task, "episodes": account["episodes_in"], **r})
+        clips_per_episode = [
+            len(_metrics.truth_ranges(truth, read_episode(m).t_ns)[0])
+            for m in sorted(episodes.glob("*.mcap"))
+        ]
+        rows.append(
+            {"seed": seed, "task": task, "episodes": account["episodes_in"],
+             "truth_clips_per_episode": clips_per_episode, **r}
+        )  # fmt: skip
+    common = _metrics.most_common_primitive([(t, ts) for t, ts, _ in scored])
+    base = {k: Scorer(tol=5) for k in _metrics.BASELINES}
+    for truth, t_ns, sig in scored:
+        for k, doc in _metrics.baseline_docs(sig, common).items():
+            base[k].add(truth, t_ns, doc)
     result = total.result()
+    result["baselines"] = {k: base[k].result()[k] for k in _metrics.BASELINES}
+    result["baselines_did"] = dict(_metrics.BASELINES, primitive_acc=f"every frame {common!r}")
     result.update(
-        min_variants_per_label=worst if labels_n else 0,
-        duplicate_variants=dups,
-        labels=labels_n,
+        episodes=len(scored),
         label_seconds=round(t_label, 2),
         sessions=rows,
         per_task={k: v.result() for k, v in per_task.items()},
-        minutes_per_session=MINUTES,
-        resolution=[480, 360],
-        language=lang,
+        confusion=total.confusion_table(),
     )
+    return result
+
+
+def _print_level(level: str, r: dict) -> None:
+    print(f"== level {level}: {len(r['sessions'])} sessions, {r['episodes']} episodes")
+    print(
+        f"{'seed':>4} {'task':>5} {'eps':>4} {'clips':>5} "
+        f"{'clip_iou':>9} {'bnd_f1':>7} {'prim':>6} {'hand':>6}"
+    )
+    for x in r["sessions"]:
+        if not x["episodes"]:
+            print(
+                f"{x['seed']:>4} {x['task']:>5}    0  no episodes (ingest quarantined the session)"
+            )
+            continue
+        print(
+            f"{x['seed']:>4} {x['task']:>5} {x['episodes']:>4} "
+            f"{sum(x['truth_clips_per_episode']):>5} {x['clip_iou']:9.3f} "
+            f"{x['boundary_f1']:7.3f} {x['primitive_acc']:6.3f} {x['hand_acc']:6.3f}"
+        )
+    print(f"{'figure':>14} {'value':>7} {'baseline':>9} {'margin':>7} {'target':>7}")
+    for k, target in TARGETS.items():
+        v, b = r[k], r["baselines"][k]
+        ok = v >= target and v - b >= MARGIN
+        print(
+            f"{k:>14} {v:7.3f} {b:9.3f} {v - b:+7.3f} {'>= ' + str(target):>7} "
+            f"{'ok' if ok else 'MISS'}"
+        )
+    print(
+        f"{'':>14} boundary precision {r['boundary_precision']:.3f}, "
+        f"recall {r['boundary_recall']:.3f}; {r['truth_clips']} truth clips"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, required=True, help="write the results here")
+    ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
+    ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
+    ap.add_argument("--language-only", action="store_true", help="only the language figures")
+    ap.add_argument(
+        "--no-language", action="store_true", help="skip the language figures (development runs)"
+    )
+    ap.add_argument("--levels", default=",".join(LEVELS), help="realism levels, comma-separated")
+    ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
+    args = ap.parse_args()
+    lang = {} if args.no_language else _language(args.llm)
+    _print_language(lang)
+    if args.language_only:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"language": lang}, indent=2) + "\n")
+        return 0
+    data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
+    data.mkdir(parents=True, exist_ok=True)
+    stats = {"worst": 10**9, "dups": 0, "labels": 0}
+    levels = {lv: _label_level(data, lv, stats) for lv in args.levels.split(",") if lv}
+    result: dict = {
+        "levels": levels,
+        "targets": {"at_level": "human", **TARGETS, "margin_over_baseline": MARGIN},
+        "min_variants_per_label": stats["worst"] if stats["labels"] else 0,
+        "duplicate_variants": stats["dups"],
+        "labels": stats["labels"],
+        "minutes_per_session": MINUTES,
+        "resolution": list(RESOLUTION),
+        "language": lang,
+    }
     if args.with_faults:
         faulty = []
         for seed, task, faults in FAULTY:
-            _, episodes = _session(data, seed, task, faults)
+            _, episodes = _session(data, seed, task, next(iter(levels)), faults)
             acc = label_folder(episodes, data / f"labels_s{seed}_{task}_faults", seed=0)
             faulty.append(
                 {
@@ -269,31 +353,12 @@ def main() -> int:
                 }
             )
         result["faulty_sessions"] = faulty
-    print(
-        f"{'seed':>4} {'task':>5} {'eps':>4} {'clip_iou':>9} {'bnd_f1':>7} {'prim':>6} {'hand':>6}"
-    )
-    for r in rows:
-        if not r["episodes"]:
-            print(
-                f"{r['seed']:>4} {r['task']:>5}    0  no episodes (ingest quarantined the session)"
-            )
-            continue
-        print(
-            f"{r['seed']:>4} {r['task']:>5} {r['episodes']:>4} {r['clip_iou']:9.3f} "
-            f"{r['boundary_f1']:7.3f} {r['primitive_acc']:6.3f} {r['hand_acc']:6.3f}"
-        )
-    print(
-        f"{'all':>10} {'':>4} {result['clip_iou']:9.3f} {result['boundary_f1']:7.3f} "
-        f"{result['primitive_acc']:6.3f} {result['hand_acc']:6.3f}"
-    )
+    for lv, r in levels.items():
+        _print_level(lv, r)
     print(
         f"min_variants_per_label {result['min_variants_per_label']} (target >= 19), "
-        f"duplicate_variants {dups} (target 0), {labels_n} labels"
+        f"duplicate_variants {stats['dups']} (target 0), {stats['labels']} labels"
     )
-    for k, target in TARGETS.items():
-        print(
-            f"{k}: {result[k]:.3f} (target >= {target}) {'ok' if result[k] >= target else 'MISS'}"
-        )
     for f in result.get("faulty_sessions", []):
         print(
             f"faults {f['faults']}: {f['episodes_in']} in, {f['episodes_labelled']} labelled, "

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -103,9 +103,82 @@ class Scorer:
             "truth_boundaries": self.n_true,
         }
 
+    def confusion_table(self) -> dict[str, dict[str, int]]:
+        """Frames per truth primitive and predicted primitive (``-``: no predicted step)."""
+        out: dict[str, dict[str, int]] = {}
+        for (t, p), k in sorted(self.confusion.items()):
+            out.setdefault(t, {})[p] = k
+        return out
+
 
 def load_truth(session_dir: Path) -> dict:
     return json.loads((Path(session_dir) / "ground_truth" / "truth.json").read_text())
+
+
+# ---- trivial baselines: each scores one figure; the labeller must beat each by a margin ----
+
+BASELINES = {
+    "clip_iou": "the whole START..STOP episode as one clip",
+    "boundary_f1": "steps split only where a gripper starts or stops opening or closing",
+    "primitive_acc": "every frame the most common primitive of the level's truth",
+    "hand_acc": "every frame the hand that moves faster (activity, annotate.signals)",
+}
+
+
+class Span(NamedTuple):
+    """What the scorer reads of a clip or step (a NamedTuple: this file is loaded by path)."""
+
+    frame_start: int
+    frame_end: int
+    primitive: str = ""
+    hand: str = ""
+
+
+class Doc(NamedTuple):
+    clips: tuple[Span, ...]
+    steps: tuple[Span, ...]
+
+
+def most_common_primitive(episodes: list[tuple[dict, np.ndarray]]) -> str:
+    """The primitive covering most truth step frames over ``(truth, t_ns)`` episodes."""
+    frames: dict[str, int] = {}
+    for truth, t_ns in episodes:
+        for a, b, p, _ in truth_ranges(truth, t_ns)[1]:
+            frames[p] = frames.get(p, 0) + b - a
+    return max(sorted(frames), key=lambda p: frames[p]) if frames else "other"
+
+
+def baseline_docs(sig, common_primitive: str) -> dict[str, Doc]:
+    """One document per baseline for an episode's ``annotate.signals.Signals``."""
+    from annotate.motion import gripper_actions
+    from annotate.signals import Params
+
+    n = sig.n
+    whole = (Span(0, n),)
+    cuts = sorted(
+        {0, n}
+        | {
+            x
+            for arm in sig.arms.values()
+            for g in gripper_actions(sig, arm, 0, n, Params())
+            for x in (g.start, g.end)
+        }
+    )
+    grip_steps = tuple(Span(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=False) if b > a)
+    sides = sorted(sig.arms)
+    act = np.stack([sig.arms[s].activity_mps for s in sides])
+    faster = np.asarray(sides, dtype=object)[np.argmax(act, axis=0)]
+    hand_steps, start = [], 0
+    for t in range(1, n + 1):
+        if t == n or faster[t] != faster[start]:
+            hand_steps.append(Span(start, t, hand=str(faster[start])))
+            start = t
+    return {
+        "clip_iou": Doc(whole, ()),
+        "boundary_f1": Doc(whole, grip_steps),
+        "primitive_acc": Doc(whole, (Span(0, n, primitive=common_primitive),)),
+        "hand_acc": Doc(whole, tuple(hand_steps)),
+    }
 
 
 # ---- near-duplicate detection on a labelled set of same-task groups ----
