@@ -70,10 +70,13 @@ def strokes(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> 
 
 
 def _trim(a: np.ndarray, s: int, e: int, params: Params) -> tuple[int, int] | None:
-    """``[s, e)`` cut to its movement: from where the speed starts its rise into the first hump
-    to where it ends its fall out of the last one, and above ``onset_frac`` of its peak; None for
-    drift. A drifting hand creeps at a few cm/s before and after it moves; that creep is flat or
-    wanders, while a movement's own speed rises and falls steadily, so the rise and fall bound it.
+    """``[s, e)`` cut to its movement; None for drift. A movement starts where the hand starts
+    to accelerate into its first speed hump and ends where it stops decelerating out of its last
+    one: walking out from each hump while the speed keeps falling away from it and stays above
+    ``onset_frac`` of the peak; below purposeful speed, only while the flank is still steep
+    (``onset_steep_frac`` of its steepest rate). A drifting hand creeps at a few cm/s before and
+    after it moves, with almost no acceleration, so its creep is not counted as part of the step
+    even where it blends into the movement's own onset.
     """
     if e - s < 2:
         return None
@@ -84,11 +87,19 @@ def _trim(a: np.ndarray, s: int, e: int, params: Params) -> tuple[int, int] | No
     humps = find_peaks(np.r_[0.0, seg, 0.0], height=0.5 * peak)[0] - 1
     first, last = (int(humps[0]), int(humps[-1])) if humps.size else (int(np.argmax(seg)),) * 2
     floor = params.onset_frac * peak
+    rise = np.diff(seg[: first + 1])  # rise[k]: seg[k + 1] - seg[k]
+    fall = -np.diff(seg[last:])  # fall[k]: seg[last + k] - seg[last + k + 1]
+    steep_rise = params.onset_steep_frac * float(rise.max()) if rise.size else 0.0
+    steep_fall = params.onset_steep_frac * float(fall.max()) if fall.size else 0.0
     i = first
-    while i > 0 and floor <= seg[i - 1] < seg[i]:
+    while i > 0 and seg[i - 1] >= floor and rise[i - 1] > 0:
+        if seg[i - 1] < params.purposeful_mps and rise[i - 1] < steep_rise:
+            break
         i -= 1
     j = last
-    while j < len(seg) - 1 and floor <= seg[j + 1] < seg[j]:
+    while j < len(seg) - 1 and seg[j + 1] >= floor and fall[j - last] > 0:
+        if seg[j + 1] < params.purposeful_mps and fall[j - last] < steep_fall:
+            break
         j += 1
     return (s + i, s + j + 1) if j + 1 - i >= 2 else None
 

@@ -40,6 +40,7 @@ class Params:
     moving_mps: float = 0.03  # activity above this: the arm moves
     purposeful_mps: float = 0.1  # a sub-movement peaking below this is drift or fidget, no step
     onset_frac: float = 0.05  # a movement starts / ends where it crosses this share of its peak
+    onset_steep_frac: float = 0.2  # ... or, below purposeful speed, where its flank flattens
     turn_rad: float = 1.0  # the twist's direction turning this much (~57 deg) starts a sub-move
     turn_window_s: float = 0.15  # ... compared over this long before and after
     dip_ratio: float = 0.4  # a speed minimum below this fraction of both neighbouring peaks splits

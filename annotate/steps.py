@@ -27,7 +27,7 @@ The steps tile the clip without gaps.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -51,6 +51,7 @@ AFFINITY = {
     "fold": DEFORMABLE,
 }
 BOTH_SHARE = 0.3
+OSC_MAX_SIZE_RATIO = 4.0
 _REGRASP = "(regrasp)"  # a placeholder label until the step around it is known
 
 
@@ -222,9 +223,18 @@ def _reaches(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, 
             keep.add(i)
             nxt_start = a.start
     # The hand's last movements, the last ending too close to the end of the recording (under a
-    # tracking gap's length) to see their contact, still are a reach, unless the hand already let
-    # go of something here (then it is going back to rest).
-    if reach and reach[-1] == len(atoms) - 1 and hi - atoms[-1].end < sig.frames(params.gap_s):
+    # tracking gap's length) to see their contact, still are a reach if they were seen to slow
+    # down (past their peak, below half of it: a goal was in sight), unless the hand already let
+    # go of something here (then it is going back to rest). A movement seen only speeding up says
+    # nothing of where it goes (a hand leaving as STOP is pressed).
+    last = atoms[-1] if atoms else None
+    if (
+        reach
+        and last is not None
+        and reach[-1] == len(atoms) - 1
+        and hi - last.end < sig.frames(params.gap_s)
+        and _slowed(arm, last)
+    ):
         if not any(b.kind == "open" for b in atoms):
             nxt_start = hi
             for i in range(len(atoms) - 1, -1, -1):
@@ -237,14 +247,22 @@ def _reaches(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, 
             atoms[i].label = ""
 
 
+def _slowed(arm: ArmSignals, a: _Atom) -> bool:
+    act = arm.activity_mps[a.start : a.end]
+    return act.size > 2 and float(act[-1]) < 0.5 * float(act.max())
+
+
 def _corrections(sig: Signals, atoms: list[_Atom], params: Params) -> None:
-    """A small stroke right after a larger one of the same hand is a corrective sub-movement of
-    the same aim (the primary movement overshoots or falls short and a short correction follows;
-    Meyer et al. 1988): it takes that step's label."""
+    """A small stroke right after a larger one of the same hand holding the same object is a
+    corrective sub-movement of the same aim (the primary movement overshoots or falls short of
+    where the object should go and a short correction follows; Meyer et al. 1988): it takes that
+    step's label. (A free hand's corrections on its way to a contact are part of its reach.)"""
     for i in range(1, len(atoms)):
         a, prev = atoms[i], atoms[i - 1]
         if (
             a.kind == prev.kind == "stroke"
+            and a.held
+            and prev.held
             and prev.label
             and a.group < 0
             and prev.group < 0
@@ -277,7 +295,11 @@ def _oscillations(sig: Signals, atoms: list[_Atom], params: Params, ctx: dict) -
             and _cos(atoms[j].disp, atoms[j + 1].disp) <= params.osc_reverse_cos
         ):
             j += 1
-        if j - i + 1 >= params.osc_min_strokes:
+        sizes = [float(np.linalg.norm(x.disp)) for x in atoms[i : j + 1]]
+        # Rhythmic movements repeat with a steady amplitude; a reversal between strokes of very
+        # different sizes (a lift, a small correction back, a long transport) is no rhythm.
+        steady = bool(sizes) and max(sizes) <= OSC_MAX_SIZE_RATIO * max(min(sizes), 1e-3)
+        if j - i + 1 >= params.osc_min_strokes and steady:
             group = atoms[i : j + 1]
             horiz = np.mean([np.linalg.norm(x.disp - (x.disp @ sig.up) * sig.up) for x in group])
             vert = np.mean([abs(x.disp @ sig.up) for x in group])
@@ -411,6 +433,25 @@ def arm_activity(sig: Signals, side: str, lo: int, hi: int, params: Params) -> A
     )
 
 
+def _incidental(a: _Atom, others: list[_Atom], params: Params) -> bool:
+    """A small stroke of one hand (under ``withdraw_m``, in no press or rhythm) made while the
+    other hand grasps, releases or moves at least twice as far: the coupled motion of a hand
+    that waits, steadies or adjusts its hold, not a step of its own. Which hand acts is read from
+    the hands' motion relative to each other, not from either speed alone."""
+    if a.kind != "stroke" or a.group >= 0 or a.rot_rad >= params.pour_rot_rad:
+        return False
+    size = float(np.linalg.norm(a.disp))
+    if size >= params.withdraw_m:
+        return False
+    for b in others:
+        overlap = min(a.end, b.end) - max(a.start, b.start)
+        if overlap < 0.5 * (a.end - a.start):
+            continue
+        if b.kind != "stroke" or float(np.linalg.norm(b.disp)) >= 2 * size:
+            return True
+    return False
+
+
 def find_steps(
     sig: Signals,
     lo: int,
@@ -421,7 +462,9 @@ def find_steps(
 ) -> list[StepSpan]:
     """Steps tiling the clip ``[lo, hi)``; ``objects``: the session's object list (may be empty)."""
     sides = [s for s, a in sig.arms.items() if a.valid[lo:hi].mean() >= 0.5] or list(sig.arms)
-    ctx = _context(sig, sides, objects, family, hi)
+    # Each arm's atoms are labelled over the whole episode, then cut to the clip: what a hand
+    # holds, or has just pressed, carries over from before the clip.
+    ctx = _context(sig, sides, objects, family, sig.n)
     n = hi - lo
     # Per frame and arm: the label of the arm's atom covering the frame ("core"), and of the
     # pause it claims ("tail": the step before it; "prep": the step after it).
@@ -429,13 +472,23 @@ def find_steps(
     grp = {s: np.full(n, -1) for s in sides}
     soft = {s: np.full(n, "", dtype=object) for s in sides}
     soft_prio = {s: np.zeros(n) for s in sides}
+    per_arm = {}
     for s in sides:
         arm = sig.arms[s]
-        atoms = [
-            a
-            for a in _label_arm(sig, arm, _atoms(sig, arm, lo, hi, params), params, ctx)
-            if a.label
+        labelled = _label_arm(sig, arm, _atoms(sig, arm, 0, sig.n, params), params, ctx)
+        per_arm[s] = [
+            replace(
+                a,
+                start=max(a.start, lo),
+                end=min(a.end, hi),
+                prep_start=None if a.prep_start is None else max(a.prep_start, lo),
+            )
+            for a in labelled
+            if a.label and a.end > lo and a.start < hi
         ]
+    for s in sides:
+        others = [a for o in sides if o != s for a in per_arm[o]]
+        atoms = [a for a in per_arm[s] if not _incidental(a, others, params)]
         for k, a in enumerate(atoms):
             core[s][a.start - lo : a.end - lo] = a.label
             grp[s][a.start - lo : a.end - lo] = a.group

@@ -1,14 +1,20 @@
 """Benchmark of ``annotate``: rule-based labels against simulated ground truth, and augmentation.
 
-Simulates and ingests one short session per (seed, task) below (none is the tests' seed 13 / A038),
-labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment) and scores
-it (``benchmarks/annotate_metrics.py``): ``clip_iou``, ``boundary_f1`` (+-5 frames),
-``primitive_acc``, ``hand_acc``; over every augmented label, ``min_variants_per_label`` (distinct
-rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs within a label, or with
-its sentence, that are exact or near duplicates by ``annotate.textsim``). ``--with-faults`` also
-labels sessions with injected faults and reports that nothing crashed (not scored).
+For each realism level (``--levels``; ``human`` first, the level the targets are for, then
+``clean``), simulates and ingests one short session per (seed, task) below (none is a test's seed),
+labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment, into a fresh
+folder) and scores it (``benchmarks/annotate_metrics.py``): ``levels.<level>.{clip_iou,
+boundary_f1 (+-5 frames), primitive_acc, hand_acc}``, and beside each the trivial baseline scored the
+same way on the same episodes, ``levels.<level>.baselines.<figure>`` (what each did is in
+``baselines_did``): the whole START..STOP episode as one clip; steps split only where a gripper
+starts or stops opening or closing; every frame the level's most common truth primitive; every frame
+the hand that moves faster. Over every augmented label (both levels): ``min_variants_per_label``
+(distinct rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs within a
+label, or with its sentence, that are exact or near duplicates by ``annotate.textsim``).
+``--with-faults`` also labels sessions with injected faults and reports that nothing crashed.
 
-Language (``--language-only`` runs just this part): near-duplicate detection on the labelled set
+Language (``--language-only`` runs just this part; ``--no-language`` skips it while developing):
+near-duplicate detection on the labelled set
 ``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
 task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
 semantic matcher, and the same on the held-out paraphrases written after the rules were fixed) and
@@ -22,8 +28,10 @@ is no variety, low is meaning drift), for the grammar and, with ``--llm`` (``UMI
     .venv/bin/python benchmarks/annotate.py --json out/annotate.json [--data DIR] [--with-faults]
     .venv/bin/python benchmarks/annotate.py --json out/lang.json --language-only [--llm]
 
-Targets: clip IoU, boundary F1, primitive accuracy >= 0.9; >= 19 variants per label; 0 duplicates;
-near-duplicate recall >= 0.9 at precision >= 0.95 with 0 merges across tasks.
+Targets at ``human``: clip IoU >= 0.85, boundary F1 >= 0.8, primitive and hand accuracy >= 0.85,
+each at least 0.1 above its trivial baseline; ``clean`` beside it, on the previous benchmark's
+sessions, should not regress much. >= 19 variants per label; 0 duplicates; near-duplicate recall
+>= 0.9 at precision >= 0.95 with 0 merges across tasks.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import argparse
 import importlib.util
 import itertools
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -53,19 +62,25 @@ from annotate.textsim import near_duplicate, normalize  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
 from schemas.labels import LabelsDocument, load_labels  # noqa: E402
 
+# One session per (seed, task). ``human`` has more seeds than before (its figures vary more);
+# ``clean`` keeps the previous benchmark's six sessions at its resolution, so its figures compare
+# one to one with the labeller's before this level existed.
 SESSIONS = [
     (31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012"),
     (51, "A038"), (53, "C021"), (54, "D007"), (57, "F010"),
 ]  # fmt: skip
-LEVELS = ("human", "clean")  # human first: the level the targets are for
+LEVELS = {  # level: (sessions, resolution); human first: the level the targets are for
+    "human": (SESSIONS, (320, 240)),
+    "clean": (SESSIONS[:6], (480, 360)),
+}
 FAULTY = [(41, "A038", ("tag_occlusion", "long_tracking_loss")), (42, "D007", ("universe_shift",))]
 MINUTES = 0.8
-RESOLUTION = (480, 360)
 TARGETS = {"clip_iou": 0.85, "boundary_f1": 0.8, "primitive_acc": 0.85, "hand_acc": 0.85}
 MARGIN = 0.1  # at human level each figure must beat its trivial baseline by this much
 
 
 def _session(data: Path, seed: int, task: str, level: str, faults=()) -> tuple[Path, Path]:
+    resolution = LEVELS[level][1]
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
@@ -75,7 +90,7 @@ def _session(data: Path, seed: int, task: str, level: str, faults=()) -> tuple[P
     if not (episodes / "episodes.parquet").exists():
         if not session.exists():
             cfg = SimConfig(
-                seed=seed, minutes=MINUTES, task_id=task, faults=faults, resolution=RESOLUTION
+                seed=seed, minutes=MINUTES, task_id=task, faults=faults, resolution=resolution
             )
             simulate(session, _with_realism(cfg, level))
         ingest_many([session], episodes, IngestOptions())
@@ -219,15 +234,17 @@ def _print_language(lang: dict) -> None:
 
 
 def _label_level(data: Path, level: str, stats: dict) -> dict:
-    """Simulate, ingest and label every session of ``SESSIONS`` at ``level``; score the labels and
+    """Simulate, ingest and label every session of ``LEVELS[level]``; score the labels and
     the trivial baselines on the same episodes."""
     from annotate.signals import compute_signals
 
     total, per_task, rows, t_label = Scorer(tol=5), {}, [], 0.0
     scored = []  # (truth, t_ns, signals) per episode, for the baselines
-    for seed, task in SESSIONS:
+    for seed, task in LEVELS[level][0]:
         session, episodes = _session(data, seed, task, level)
         out = data / f"labels_{level}_s{seed}_{task}"
+        # Fresh labels every run: sidecars left by an earlier run would keep their clips.
+        shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
         account = label_folder(episodes, out, seed=0)
         t_label += time.perf_counter() - t0
@@ -262,6 +279,8 @@ def _label_level(data: Path, level: str, stats: dict) -> dict:
     result["baselines"] = {k: base[k].result()[k] for k in _metrics.BASELINES}
     result["baselines_did"] = dict(_metrics.BASELINES, primitive_acc=f"every frame {common!r}")
     result.update(
+        resolution=list(LEVELS[level][1]),
+        minutes_per_session=MINUTES,
         episodes=len(scored),
         label_seconds=round(t_label, 2),
         sessions=rows,
@@ -312,6 +331,7 @@ def main() -> int:
         "--no-language", action="store_true", help="skip the language figures (development runs)"
     )
     ap.add_argument("--levels", default=",".join(LEVELS), help="realism levels, comma-separated")
+    ap.add_argument("--sessions", type=int, help="only the first N sessions of each level")
     ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
     args = ap.parse_args()
     lang = {} if args.no_language else _language(args.llm)
@@ -323,6 +343,9 @@ def main() -> int:
     data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
     data.mkdir(parents=True, exist_ok=True)
     stats = {"worst": 10**9, "dups": 0, "labels": 0}
+    if args.sessions:
+        for lv, (sessions, res) in LEVELS.items():
+            LEVELS[lv] = (sessions[: args.sessions], res)
     levels = {lv: _label_level(data, lv, stats) for lv in args.levels.split(",") if lv}
     result: dict = {
         "levels": levels,
@@ -330,15 +353,15 @@ def main() -> int:
         "min_variants_per_label": stats["worst"] if stats["labels"] else 0,
         "duplicate_variants": stats["dups"],
         "labels": stats["labels"],
-        "minutes_per_session": MINUTES,
-        "resolution": list(RESOLUTION),
         "language": lang,
     }
     if args.with_faults:
         faulty = []
         for seed, task, faults in FAULTY:
             _, episodes = _session(data, seed, task, next(iter(levels)), faults)
-            acc = label_folder(episodes, data / f"labels_s{seed}_{task}_faults", seed=0)
+            out = data / f"labels_s{seed}_{task}_faults"
+            shutil.rmtree(out, ignore_errors=True)
+            acc = label_folder(episodes, out, seed=0)
             faulty.append(
                 {
                     "seed": seed,

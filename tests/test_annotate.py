@@ -334,3 +334,54 @@ def test_cli_usage_errors(tmp_path):
     assert res.exit_code == 2 and "header" in res.output
     for cmd in ("tasks", "steps", "export", "import", "augment", "dedup"):
         assert runner.invoke(app, [cmd, "--help"]).exit_code == 0
+
+
+# ---- the `human` realism level: annotation that holds on a person's motion (issue 16) ----
+
+
+@pytest.fixture(scope="module")
+def human_labelled(tmp_path_factory):
+    """A short `human`-level session (co-articulated, paused and corrected moves, re-grasps,
+    drifting and helping idle hands, START/STOP away from the task, several clips per episode),
+    simulated, ingested and labelled through the real pipeline."""
+    from umi_ingest.run import ingest_many
+    from umi_ingest.session import IngestOptions
+    from umi_sim.session import SimConfig, simulate
+
+    root = tmp_path_factory.mktemp("human")
+    config = SimConfig(seed=15, minutes=0.5, task_id="F010", realism="human", resolution=(240, 180))
+    session = simulate(root / "session", config).session_dir
+    episodes = root / "episodes"
+    ingest_many([session], episodes, IngestOptions())
+    labels = root / "labels"
+    account = run_steps([episodes], labels)
+    return session, episodes, labels, account
+
+
+def test_rule_labels_hold_on_human_motion(human_labelled):
+    from annotate.signals import compute_signals
+    from schemas.episode_read import read_episode
+
+    session, episodes, labels, account = human_labelled
+    assert account.failed == [] and account.skipped == []
+    m = _metrics()
+    truth = m.load_truth(session)
+    ours = m.Scorer(tol=5)
+    base = {k: m.Scorer(tol=5) for k in m.BASELINES}
+    eps = [read_episode(p) for p in sorted(episodes.glob("*.mcap"))]
+    common = m.most_common_primitive([(truth, ep.t_ns) for ep in eps])
+    several = 0
+    for ep in eps:
+        doc = load_labels(labels / f"{ep.episode_id}.labels.json")
+        ours.add(truth, ep.t_ns, doc)
+        for k, d in m.baseline_docs(compute_signals(ep), common).items():
+            base[k].add(truth, ep.t_ns, d)
+        n_truth = len(m.truth_ranges(truth, ep.t_ns)[0])
+        several += n_truth > 1 and len(doc.clips) == n_truth
+    r = ours.result()
+    targets = {"clip_iou": 0.85, "boundary_f1": 0.8, "primitive_acc": 0.85, "hand_acc": 0.85}
+    for k, target in targets.items():
+        b = base[k].result()[k]
+        assert r[k] >= target and r[k] >= b + 0.1, (k, r[k], b, r)
+    # Episodes holding several tasks get as many clips, found from the motion alone.
+    assert several >= 1
