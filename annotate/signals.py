@@ -56,6 +56,7 @@ class Params:
     osc_reverse_cos: float = -0.5
     press_max_m: float = 0.08  # a press: a short vertical stroke down and back up
     press_max_pause_s: float = 0.6
+    press_width_m: float = 0.015  # fingers this close together hold nothing: they may press
     place_settle_s: float = 0.3  # holding still this long before opening is setting down
     tail_max_s: float = 0.2  # a step keeps at most this much of the pause after it (settling) ...
     # ... the rest of the pause prepares the arm's next step

@@ -1,28 +1,34 @@
-"""Stage 2, rule-based: fine-grained steps of a clip from gripper events and speed minima.
+"""Stage 2, rule-based: fine-grained steps of a clip from gripper events and sub-movements.
 
 Keyframes are where a gripper starts or stops closing or opening, and where an arm starts or stops
-a stroke (a movement from rest, or from a pronounced speed minimum, to the next). Each arm's strokes
-and gripper actions (*atoms*) are labelled on their own, with the arm's holding state:
+a sub-movement (``annotate.motion.strokes``: split at pronounced speed minima and at turns of the
+direction of motion). Each arm's strokes and gripper actions (*atoms*) are labelled on their own,
+over the whole episode (what a hand holds carries into the clip), with the arm's holding state:
 
 - closing -> ``grasp`` (now holding), opening -> ``release``; the retreat stroke right after an
-  opening, upwards, is part of the release;
-- a stroke while not holding -> ``reach``;
+  opening, upwards, is part of the release; an opening followed on the spot by a closing (a failed
+  grasp and its re-grasp, or a hand shifting its hold) is part of the step it interrupts;
+- a stroke while not holding -> ``reach``, but only a chain of strokes that heads for the hand's
+  next contact (grasp or press); any other free movement is idle (fidget, drift, steadying the
+  work, going back to rest) and makes no step;
 - a stroke while holding: turned by ``pour_rot_rad`` or more -> ``pour`` (with the stroke that
   brought it over the target); within ~30 deg of the vertical -> ``lift`` (up) or ``place`` (down);
   otherwise ``move``, or ``open`` / ``close`` for an articulated object (drawer, door, lid ...),
   pulled towards the operator (against the TCP's horizontal approach direction) or pushed away; in
-  a deformable-object task, every bimanual transport after the first lift is ``fold``;
-- ``osc_min_strokes`` or more short strokes that reverse direction -> ``wipe`` when horizontal,
-  ``shake`` otherwise (with the stroke that brought the tool down onto the surface);
+  a deformable-object task, every bimanual transport after the first lift is ``fold``; a small
+  stroke right after a held transport corrects it and takes its label;
+- ``osc_min_strokes`` or more short strokes of a steady size that reverse direction -> ``wipe``
+  when horizontal, ``shake`` otherwise (with the stroke that brought the tool onto the surface);
 - a short vertical stroke down and back up (<= ``press_max_m``) -> one ``press``, with the closing
-  of the fingers and the pause before it;
+  of the fingers and the pause before it (fingers closed to press hold nothing);
 - holding still for ``place_settle_s`` before an opening is ``place`` (setting the object down).
 
 A still period otherwise belongs to the step before it (a grasp ends when the lift begins). Arms'
-labels are then laid on one timeline: a frame takes the label of the arm acting in it; neighbouring
-runs with the same primitive merge, and the hand is ``both`` when each arm acts in at least
-``BOTH_SHARE`` of the run (known limit: "reach left, then reach right" reads as one "reach both").
-The steps tile the clip without gaps.
+labels are then laid on one timeline: a small stroke of one hand beside the other hand's work is
+incidental and dropped; a frame takes the label of the arm acting in it; neighbouring runs with
+the same primitive merge, and the hand is ``both`` when both arms do that primitive at the same time
+for a while, or each acts in at least ``BOTH_SHARE`` of the run (known limit: "reach left, then
+reach right" reads as one "reach both"). The steps tile the clip without gaps.
 """
 
 from __future__ import annotations
@@ -52,6 +58,7 @@ AFFINITY = {
 }
 BOTH_SHARE = 0.3
 OSC_MAX_SIZE_RATIO = 4.0
+TOGETHER_S = 0.15  # both arms sharing a step's label this long (or half of it) make it "both"
 _REGRASP = "(regrasp)"  # a placeholder label until the step around it is known
 
 
@@ -92,9 +99,10 @@ def _atoms(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> l
     atoms = [_Atom(g.start, g.end, "close" if g.closing else "open") for g in grips]
     moves: list[_Atom] = []
     for s, e in strokes(sig, arm, lo, hi, params):
-        # A stroke inside a gripper action is the hand's tremor while squeezing: skip it.
+        # A small stroke inside a gripper action is the hand's tremor while squeezing: skip it
+        # (a larger one is a movement the hand begins while its fingers still close).
         inside = [g for g in grips if min(e, g.end) - max(s, g.start) > 0.5 * (e - s)]
-        if inside:
+        if inside and np.linalg.norm(_disp(arm, s, e)) < params.correction_m:
             continue
         moves.append(_Atom(s, e, "stroke", _disp(arm, s, e), _rot(arm, s, e)))
     for m in moves:
@@ -130,6 +138,9 @@ def _label_arm(
             continue
         if a.kind == "close":
             a.label, held, just_released = "grasp", True, False
+        elif a.kind == "open" and float(arm.width_m[a.start]) <= params.press_width_m:
+            # Fingers opening from closed together let go of nothing (after pressing): idle.
+            a.label, held, just_released = "", False, False
         elif a.kind == "open":
             a.label, held, just_released = "release", False, True
         else:
@@ -149,7 +160,7 @@ def _label_arm(
                 a.label = "move"
             just_released = False
     _oscillations(sig, atoms, params, ctx)
-    _presses(sig, atoms, params, ctx)
+    _presses(sig, arm, atoms, params, ctx)
     _pours(atoms)
     if ctx["deformable"] and ctx["bimanual"]:
         _folds(atoms)
@@ -223,25 +234,27 @@ def _reaches(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, 
             keep.add(i)
             nxt_start = a.start
     # The hand's last movements, the last ending too close to the end of the recording (under a
-    # tracking gap's length) to see their contact, still are a reach if they were seen to slow
-    # down (past their peak, below half of it: a goal was in sight), unless the hand already let
-    # go of something here (then it is going back to rest). A movement seen only speeding up says
-    # nothing of where it goes (a hand leaving as STOP is pressed).
+    # tracking gap's length) to see their contact, still are a reach if one of them was seen to
+    # slow down (past its peak, below half of it: a goal was in sight), unless the hand already
+    # let go of something here (then it is going back to rest). A movement seen only speeding up
+    # says nothing of where it goes (a hand leaving as STOP is pressed).
     last = atoms[-1] if atoms else None
-    if (
+    cut_off = (
         reach
         and last is not None
         and reach[-1] == len(atoms) - 1
         and hi - last.end < sig.frames(params.gap_s)
-        and _slowed(arm, last)
-    ):
-        if not any(b.kind == "open" for b in atoms):
-            nxt_start = hi
-            for i in range(len(atoms) - 1, -1, -1):
-                if atoms[i].label != "reach" or nxt_start - atoms[i].end > pause:
-                    break
-                keep.add(i)
-                nxt_start = atoms[i].start
+        and not any(b.kind == "open" for b in atoms)
+    )
+    if cut_off:
+        chain, nxt_start = [], hi
+        for i in range(len(atoms) - 1, -1, -1):
+            if atoms[i].label != "reach" or nxt_start - atoms[i].end > pause:
+                break
+            chain.append(i)
+            nxt_start = atoms[i].start
+        if any(_slowed(arm, atoms[i]) for i in chain):
+            keep.update(chain)
     for i in reach:
         if i not in keep:
             atoms[i].label = ""
@@ -320,7 +333,9 @@ def _cos(a: np.ndarray, b: np.ndarray) -> float:
     return float(a @ b / (na * nb)) if na > 1e-9 and nb > 1e-9 else 0.0
 
 
-def _presses(sig: Signals, atoms: list[_Atom], params: Params, ctx: dict) -> None:
+def _presses(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, ctx: dict) -> None:
+    # People press with the fingers together; fingers held apart by an object are holding it,
+    # and a hand holding something moves it down and up (a shake, a place and lift), no press.
     pause = sig.frames(params.press_max_pause_s)
     i = 0
     while i + 1 < len(atoms):
@@ -335,6 +350,7 @@ def _presses(sig: Signals, atoms: list[_Atom], params: Params, ctx: dict) -> Non
             and da <= params.press_max_m
             and 0.5 * da <= db <= 1.5 * da
             and b.start - a.end <= pause
+            and float(arm.width_m[a.start]) <= params.press_width_m
         ):
             gid = ctx["next_group"] = ctx["next_group"] + 1
             a.label = b.label = "press"
@@ -363,17 +379,19 @@ def _pours(atoms: list[_Atom]) -> None:
 
 
 def _folds(atoms: list[_Atom]) -> None:
-    # Holding already where the range begins: the cloth was taken up before it (an episode that
-    # starts mid-fold), so its first transport is folding too.
-    lifted = bool(atoms) and atoms[0].held
+    """In a deformable-object task, both hands holding the cloth: the first upward stroke after
+    taking hold lifts it, every other transport folds it (there is nothing else to do with a
+    cloth held in both hands; an episode may also begin with the cloth already up)."""
+    lifted = False
     for a in atoms:
+        if a.kind == "open" and a.label == "release":
+            lifted = False
         if a.kind != "stroke" or not a.held:
-            lifted = False if a.kind == "open" and a.label == "release" else lifted
             continue
         if a.label == "lift" and not lifted:
             lifted = True
-        elif lifted and a.label in ("move", "place", "lift"):
-            a.label = "fold"
+        elif a.label in ("move", "place", "lift"):
+            a.label, lifted = "fold", True
 
 
 def _settles(sig: Signals, atoms: list[_Atom], params: Params) -> None:
@@ -525,10 +543,21 @@ def find_steps(
                 s = max(cands, key=lambda x: soft_prio[x][t])
                 labels[t], groups[t] = soft[s][t], grp[s][t]
                 hands[t, order[s]] = True
-    return _runs_to_steps(sig, lo, labels, hands, groups, objects, params)
+    together = _together(core, sides, n)
+    return _runs_to_steps(sig, lo, labels, hands, groups, objects, params, together)
 
 
-def _runs_to_steps(sig, lo, labels, hands, groups, objects, params) -> list[StepSpan]:
+def _together(core: dict, sides: list[str], n: int) -> np.ndarray:
+    """Per frame, the label both arms' atoms share there ("" where they do not)."""
+    out = np.full(n, "", dtype=object)
+    if len(sides) == 2:
+        a, b = core[sides[0]], core[sides[1]]
+        same = (a == b) & (a != "")
+        out[same] = a[same]
+    return out
+
+
+def _runs_to_steps(sig, lo, labels, hands, groups, objects, params, together) -> list[StepSpan]:
     n = len(labels)
     # Frames before the first label (the clip starts at the first activity) take the first label.
     filled = labels.copy()
@@ -574,7 +603,11 @@ def _runs_to_steps(sig, lo, labels, hands, groups, objects, params) -> list[Step
     steps = []
     for s, e, label, _ in out:
         share = hands[s:e].sum(axis=0) / max(1, hands[s:e].any(axis=1).sum())
-        if share.min() >= BOTH_SHARE:
+        # Both hands doing the same thing at the same time, for a while: a bimanual step, even
+        # when one of them starts late or fumbles (a failed grasp) and acts for less of it.
+        together_n = min(sig.frames(TOGETHER_S), max(1, (e - s) // 2))
+        jointly = int((together[s:e] == label).sum()) >= together_n
+        if share.min() >= BOTH_SHARE or jointly:
             hand = "both"
         else:
             hand = "right" if share[0] >= share[1] else "left"

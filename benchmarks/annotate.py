@@ -67,7 +67,7 @@ from schemas.labels import LabelsDocument, load_labels  # noqa: E402
 # one to one with the labeller's before this level existed.
 SESSIONS = [
     (31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012"),
-    (51, "A038"), (53, "C021"), (54, "D007"), (57, "F010"),
+    (56, "A038"), (53, "C021"), (54, "D007"), (57, "F010"),
 ]  # fmt: skip
 LEVELS = {  # level: (sessions, resolution); human first: the level the targets are for
     "human": (SESSIONS, (320, 240)),

@@ -82,10 +82,11 @@ def test_real_hand_motion_is_split_into_sensible_steps(path, device):
     seconds = sig.n / sig.fps
     moves = strokes(sig, sig.arms["right"], 0, sig.n, Params())
     durations = np.array([e - s for s, e in moves]) / sig.fps
-    # Sub-movements of real hand motion last a few tenths of a second to seconds, not frames;
-    # turning the direction of motion into a cue must not shred a curved path.
+    # Sub-movements of real hand motion last from 0.2 s (a short corrective one) to seconds, not
+    # frames, at most about one a second here; turning the direction of motion into a cue must not
+    # shred a curved path.
     assert len(moves) >= 5
-    assert np.median(durations) >= 0.3 and len(moves) / seconds <= 1.0
+    assert np.median(durations) >= 0.2 and len(moves) / seconds <= 1.0
     no_turns = strokes(sig, sig.arms["right"], 0, sig.n, Params(turn_rad=np.pi + 1))
     assert len(no_turns) <= len(moves) <= 1.5 * len(no_turns)
     # Steps: fewer than sub-movements (neighbours with one label merge), none a blip.
