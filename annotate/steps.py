@@ -350,7 +350,7 @@ def _presses(sig: Signals, arm: ArmSignals, atoms: list[_Atom], params: Params, 
             and da <= params.press_max_m
             and 0.5 * da <= db <= 1.5 * da
             and b.start - a.end <= pause
-            and float(arm.width_m[a.start]) <= params.press_width_m
+            and float(arm.width_m[a.start : b.end].min()) <= params.press_width_m
         ):
             gid = ctx["next_group"] = ctx["next_group"] + 1
             a.label = b.label = "press"
