@@ -15,7 +15,7 @@ over the whole episode (what a hand holds carries into the clip), with the arm's
   brought it over the target); within ~30 deg of the vertical -> ``lift`` (up) or ``place`` (down);
   otherwise ``move``, or ``open`` / ``close`` for an articulated object (drawer, door, lid ...),
   pulled towards the operator (against the TCP's horizontal approach direction) or pushed away; in
-  a deformable-object task, every bimanual transport after the first lift is ``fold``; a small
+  a deformable-object task, every bimanual transport but the first lift is ``fold``; a small
   stroke right after a held transport corrects it and takes its label;
 - ``osc_min_strokes`` or more short strokes of a steady size that reverse direction -> ``wipe``
   when horizontal, ``shake`` otherwise (with the stroke that brought the tool onto the surface);
@@ -97,17 +97,15 @@ def _rot(arm: ArmSignals, s: int, e: int) -> float:
 def _atoms(sig: Signals, arm: ArmSignals, lo: int, hi: int, params: Params) -> list[_Atom]:
     grips = gripper_actions(sig, arm, lo, hi, params)
     atoms = [_Atom(g.start, g.end, "close" if g.closing else "open") for g in grips]
-    moves: list[_Atom] = []
     for s, e in strokes(sig, arm, lo, hi, params):
         # A small stroke inside a gripper action is the hand's tremor while squeezing: skip it
         # (a larger one is a movement the hand begins while its fingers still close).
         inside = [g for g in grips if min(e, g.end) - max(s, g.start) > 0.5 * (e - s)]
         if inside and np.linalg.norm(_disp(arm, s, e)) < params.correction_m:
             continue
-        moves.append(_Atom(s, e, "stroke", _disp(arm, s, e), _rot(arm, s, e)))
-    for m in moves:
-        if np.linalg.norm(m.disp) >= params.act_path_m or m.rot_rad >= params.act_rot_rad:
-            atoms.append(m)
+        d, rot = _disp(arm, s, e), _rot(arm, s, e)
+        if np.linalg.norm(d) >= params.act_path_m or rot >= params.act_rot_rad:
+            atoms.append(_Atom(s, e, "stroke", d, rot))
     atoms.sort(key=lambda a: a.start)
     return atoms
 
