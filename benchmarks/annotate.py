@@ -311,10 +311,8 @@ def _print_level(level: str, r: dict) -> None:
     for k, target in TARGETS.items():
         v, b = r[k], r["baselines"][k]
         ok = v >= target and v - b >= MARGIN
-        print(
-            f"{k:>14} {v:7.3f} {b:9.3f} {v - b:+7.3f} {'>= ' + str(target):>7} "
-            f"{'ok' if ok else 'MISS'}"
-        )
+        verdict = ("ok" if ok else "MISS") if level == "human" else "(targets are for human)"
+        print(f"{k:>14} {v:7.3f} {b:9.3f} {v - b:+7.3f} {'>= ' + str(target):>7} {verdict}")
     print(
         f"{'':>14} boundary precision {r['boundary_precision']:.3f}, "
         f"recall {r['boundary_recall']:.3f}; {r['truth_clips']} truth clips"
