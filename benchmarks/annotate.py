@@ -1,14 +1,20 @@
 """Benchmark of ``annotate``: rule-based labels against simulated ground truth, and augmentation.
 
-Simulates and ingests one short session per (seed, task) below (none is the tests' seed 13 / A038),
-labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment) and scores
-it (``benchmarks/annotate_metrics.py``): ``clip_iou``, ``boundary_f1`` (+-5 frames),
-``primitive_acc``, ``hand_acc``; over every augmented label, ``min_variants_per_label`` (distinct
-rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs within a label, or with
-its sentence, that are exact or near duplicates by ``annotate.textsim``). ``--with-faults`` also
-labels sessions with injected faults and reports that nothing crashed (not scored).
+For each realism level (``--levels``; ``human`` first, the level the targets are for, then
+``clean``), simulates and ingests one short session per (seed, task) below (none is a test's seed),
+labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment, into a fresh
+folder) and scores it (``benchmarks/annotate_metrics.py``): ``levels.<level>.{clip_iou,
+boundary_f1 (+-5 frames), primitive_acc, hand_acc}``, and beside each the trivial baseline scored the
+same way on the same episodes, ``levels.<level>.baselines.<figure>`` (what each did is in
+``baselines_did``): the whole START..STOP episode as one clip; steps split only where a gripper
+starts or stops opening or closing; every frame the level's most common truth primitive; every frame
+the hand that moves faster. Over every augmented label (both levels): ``min_variants_per_label``
+(distinct rewrites + simplified of the worst label) and ``duplicate_variants`` (pairs within a
+label, or with its sentence, that are exact or near duplicates by ``annotate.textsim``).
+``--with-faults`` also labels sessions with injected faults and reports that nothing crashed.
 
-Language (``--language-only`` runs just this part): near-duplicate detection on the labelled set
+Language (``--language-only`` runs just this part; ``--no-language`` skips it while developing):
+near-duplicate detection on the labelled set
 ``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
 task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
 semantic matcher; the same on the first held-out paraphrases, examined while the word-similarity
@@ -23,8 +29,10 @@ is no variety, low is meaning drift), for the grammar and, with ``--llm`` (``UMI
     .venv/bin/python benchmarks/annotate.py --json out/annotate.json [--data DIR] [--with-faults]
     .venv/bin/python benchmarks/annotate.py --json out/lang.json --language-only [--llm]
 
-Targets: clip IoU, boundary F1, primitive accuracy >= 0.9; >= 19 variants per label; 0 duplicates;
-near-duplicate recall >= 0.9 at precision >= 0.95 with 0 merges across tasks.
+Targets at ``human``: clip IoU >= 0.85, boundary F1 >= 0.8, primitive and hand accuracy >= 0.85,
+each at least 0.1 above its trivial baseline; ``clean`` beside it, on the previous benchmark's
+sessions, should not regress much. >= 19 variants per label; 0 duplicates; near-duplicate recall
+>= 0.9 at precision >= 0.95 with 0 merges across tasks.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import argparse
 import importlib.util
 import itertools
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -54,24 +63,49 @@ from annotate.textsim import near_duplicate, normalize  # noqa: E402
 from schemas.episode_read import read_episode  # noqa: E402
 from schemas.labels import LabelsDocument, load_labels  # noqa: E402
 
-SESSIONS = [(31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012")]
+# One session per (seed, task). ``human`` has more seeds than before (its figures vary more);
+# ``clean`` keeps the previous benchmark's six sessions at its resolution, so its figures compare
+# one to one with the labeller's before this level existed.
+SESSIONS = [
+    (31, "A038"), (32, "B012"), (33, "C021"), (34, "D007"), (37, "F010"), (36, "B012"),
+    (56, "A038"), (53, "C021"), (54, "D007"), (57, "F010"),
+]  # fmt: skip
+LEVELS = {  # level: (sessions, resolution); human first: the level the targets are for
+    "human": (SESSIONS, (320, 240)),
+    "clean": (SESSIONS[:6], (480, 360)),
+}
 FAULTY = [(41, "A038", ("tag_occlusion", "long_tracking_loss")), (42, "D007", ("universe_shift",))]
 MINUTES = 0.8
-TARGETS = {"clip_iou": 0.9, "boundary_f1": 0.9, "primitive_acc": 0.9}
+TARGETS = {"clip_iou": 0.85, "boundary_f1": 0.8, "primitive_acc": 0.85, "hand_acc": 0.85}
+MARGIN = 0.1  # at human level each figure must beat its trivial baseline by this much
 
 
-def _session(data: Path, seed: int, task: str, faults=()) -> tuple[Path, Path]:
+def _session(data: Path, seed: int, task: str, level: str, faults=()) -> tuple[Path, Path]:
+    resolution = LEVELS[level][1]
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
     from umi_sim.session import SimConfig, simulate
 
-    name = f"s{seed}_{task}" + "".join(f"_{f}" for f in faults)
+    name = f"{level}_s{seed}_{task}" + "".join(f"_{f}" for f in faults)
     session, episodes = data / name / "session", data / name / "episodes"
     if not (episodes / "episodes.parquet").exists():
         if not session.exists():
-            simulate(session, SimConfig(seed=seed, minutes=MINUTES, task_id=task, faults=faults))
+            cfg = SimConfig(
+                seed=seed, minutes=MINUTES, task_id=task, faults=faults, resolution=resolution
+            )
+            simulate(session, _with_realism(cfg, level))
         ingest_many([session], episodes, IngestOptions())
     return session, episodes
+
+
+def _with_realism(cfg, level: str):
+    from dataclasses import fields, replace
+
+    if "realism" in {f.name for f in fields(cfg)}:
+        return replace(cfg, realism=level)
+    if level != "clean":
+        raise SystemExit("this umi_sim has no realism levels; run with --levels clean")
+    return cfg
 
 
 def _variant_stats(doc: LabelsDocument) -> tuple[int, int]:
@@ -210,28 +244,18 @@ def _print_language(lang: dict) -> None:
         print(f"{k}: {v}")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--json", type=Path, required=True, help="write the results here")
-    ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
-    ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
-    ap.add_argument("--language-only", action="store_true", help="only the language figures")
-    ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
-    args = ap.parse_args()
-    lang = _language(args.llm)
-    _print_language(lang)
-    if args.language_only:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"language": lang}, indent=2) + "\n")
-        return 0
-    data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
-    data.mkdir(parents=True, exist_ok=True)
-    total, per_task, rows = Scorer(tol=5), {}, []
-    worst, dups, labels_n = 10**9, 0, 0
-    t_label = 0.0
-    for seed, task in SESSIONS:
-        session, episodes = _session(data, seed, task)
-        out = data / f"labels_s{seed}_{task}"
+def _label_level(data: Path, level: str, stats: dict) -> dict:
+    """Simulate, ingest and label every session of ``LEVELS[level]``; score the labels and
+    the trivial baselines on the same episodes."""
+    from annotate.signals import compute_signals
+
+    total, per_task, rows, t_label = Scorer(tol=5), {}, [], 0.0
+    scored = []  # (truth, t_ns, signals) per episode, for the baselines
+    for seed, task in LEVELS[level][0]:
+        session, episodes = _session(data, seed, task, level)
+        out = data / f"labels_{level}_s{seed}_{task}"
+        # Fresh labels every run: sidecars left by an earlier run would keep their clips.
+        shutil.rmtree(out, ignore_errors=True)
         t0 = time.perf_counter()
         account = label_folder(episodes, out, seed=0)
         t_label += time.perf_counter() - t0
@@ -243,29 +267,110 @@ def main() -> int:
             doc = load_labels(out / f"{ep.episode_id}.labels.json")
             for s in (total, sc, one):
                 s.add(truth, ep.t_ns, doc)
+            scored.append((truth, ep.t_ns, compute_signals(ep)))
             if doc.steps:
                 w, d = _variant_stats(doc)
-                worst, dups = min(worst, w), dups + d
-                labels_n += len(doc.steps)
+                stats["worst"], stats["dups"] = min(stats["worst"], w), stats["dups"] + d
+                stats["labels"] += len(doc.steps)
         r = one.result()
-        rows.append({"seed": seed, "task": task, "episodes": account["episodes_in"], **r})
+        clips_per_episode = [
+            len(_metrics.truth_ranges(truth, read_episode(m).t_ns)[0])
+            for m in sorted(episodes.glob("*.mcap"))
+        ]
+        rows.append(
+            {"seed": seed, "task": task, "episodes": account["episodes_in"],
+             "truth_clips_per_episode": clips_per_episode, **r}
+        )  # fmt: skip
+    common = _metrics.most_common_primitive([(t, ts) for t, ts, _ in scored])
+    base = {k: Scorer(tol=5) for k in _metrics.BASELINES}
+    for truth, t_ns, sig in scored:
+        for k, doc in _metrics.baseline_docs(sig, common).items():
+            base[k].add(truth, t_ns, doc)
     result = total.result()
+    result["baselines"] = {k: base[k].result()[k] for k in _metrics.BASELINES}
+    result["baselines_did"] = dict(_metrics.BASELINES, primitive_acc=f"every frame {common!r}")
     result.update(
-        min_variants_per_label=worst if labels_n else 0,
-        duplicate_variants=dups,
-        labels=labels_n,
+        resolution=list(LEVELS[level][1]),
+        minutes_per_session=MINUTES,
+        episodes=len(scored),
         label_seconds=round(t_label, 2),
         sessions=rows,
         per_task={k: v.result() for k, v in per_task.items()},
-        minutes_per_session=MINUTES,
-        resolution=[480, 360],
-        language=lang,
+        confusion=total.confusion_table(),
     )
+    return result
+
+
+def _print_level(level: str, r: dict) -> None:
+    print(f"== level {level}: {len(r['sessions'])} sessions, {r['episodes']} episodes")
+    print(
+        f"{'seed':>4} {'task':>5} {'eps':>4} {'clips':>5} "
+        f"{'clip_iou':>9} {'bnd_f1':>7} {'prim':>6} {'hand':>6}"
+    )
+    for x in r["sessions"]:
+        if not x["episodes"]:
+            print(
+                f"{x['seed']:>4} {x['task']:>5}    0  no episodes (ingest quarantined the session)"
+            )
+            continue
+        print(
+            f"{x['seed']:>4} {x['task']:>5} {x['episodes']:>4} "
+            f"{sum(x['truth_clips_per_episode']):>5} {x['clip_iou']:9.3f} "
+            f"{x['boundary_f1']:7.3f} {x['primitive_acc']:6.3f} {x['hand_acc']:6.3f}"
+        )
+    print(f"{'figure':>14} {'value':>7} {'baseline':>9} {'margin':>7} {'target':>7}")
+    for k, target in TARGETS.items():
+        v, b = r[k], r["baselines"][k]
+        ok = v >= target and v - b >= MARGIN
+        verdict = ("ok" if ok else "MISS") if level == "human" else "(targets are for human)"
+        print(f"{k:>14} {v:7.3f} {b:9.3f} {v - b:+7.3f} {'>= ' + str(target):>7} {verdict}")
+    print(
+        f"{'':>14} boundary precision {r['boundary_precision']:.3f}, "
+        f"recall {r['boundary_recall']:.3f}; {r['truth_clips']} truth clips"
+    )
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, required=True, help="write the results here")
+    ap.add_argument("--data", type=Path, help="reuse simulated sessions in this folder")
+    ap.add_argument("--with-faults", action="store_true", help="also label faulty sessions")
+    ap.add_argument("--language-only", action="store_true", help="only the language figures")
+    ap.add_argument(
+        "--no-language", action="store_true", help="skip the language figures (development runs)"
+    )
+    ap.add_argument("--levels", default=",".join(LEVELS), help="realism levels, comma-separated")
+    ap.add_argument("--sessions", type=int, help="only the first N sessions of each level")
+    ap.add_argument("--llm", action="store_true", help="also measure the LLM backend's variants")
+    args = ap.parse_args()
+    lang = {} if args.no_language else _language(args.llm)
+    _print_language(lang)
+    if args.language_only:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"language": lang}, indent=2) + "\n")
+        return 0
+    data = args.data or Path(tempfile.mkdtemp(prefix="umi-annotate-bench-"))
+    data.mkdir(parents=True, exist_ok=True)
+    stats = {"worst": 10**9, "dups": 0, "labels": 0}
+    if args.sessions:
+        for lv, (sessions, res) in LEVELS.items():
+            LEVELS[lv] = (sessions[: args.sessions], res)
+    levels = {lv: _label_level(data, lv, stats) for lv in args.levels.split(",") if lv}
+    result: dict = {
+        "levels": levels,
+        "targets": {"at_level": "human", **TARGETS, "margin_over_baseline": MARGIN},
+        "min_variants_per_label": stats["worst"] if stats["labels"] else 0,
+        "duplicate_variants": stats["dups"],
+        "labels": stats["labels"],
+        "language": lang,
+    }
     if args.with_faults:
         faulty = []
         for seed, task, faults in FAULTY:
-            _, episodes = _session(data, seed, task, faults)
-            acc = label_folder(episodes, data / f"labels_s{seed}_{task}_faults", seed=0)
+            _, episodes = _session(data, seed, task, next(iter(levels)), faults)
+            out = data / f"labels_s{seed}_{task}_faults"
+            shutil.rmtree(out, ignore_errors=True)
+            acc = label_folder(episodes, out, seed=0)
             faulty.append(
                 {
                     "seed": seed,
@@ -280,31 +385,12 @@ def main() -> int:
                 }
             )
         result["faulty_sessions"] = faulty
-    print(
-        f"{'seed':>4} {'task':>5} {'eps':>4} {'clip_iou':>9} {'bnd_f1':>7} {'prim':>6} {'hand':>6}"
-    )
-    for r in rows:
-        if not r["episodes"]:
-            print(
-                f"{r['seed']:>4} {r['task']:>5}    0  no episodes (ingest quarantined the session)"
-            )
-            continue
-        print(
-            f"{r['seed']:>4} {r['task']:>5} {r['episodes']:>4} {r['clip_iou']:9.3f} "
-            f"{r['boundary_f1']:7.3f} {r['primitive_acc']:6.3f} {r['hand_acc']:6.3f}"
-        )
-    print(
-        f"{'all':>10} {'':>4} {result['clip_iou']:9.3f} {result['boundary_f1']:7.3f} "
-        f"{result['primitive_acc']:6.3f} {result['hand_acc']:6.3f}"
-    )
+    for lv, r in levels.items():
+        _print_level(lv, r)
     print(
         f"min_variants_per_label {result['min_variants_per_label']} (target >= 19), "
-        f"duplicate_variants {dups} (target 0), {labels_n} labels"
+        f"duplicate_variants {stats['dups']} (target 0), {stats['labels']} labels"
     )
-    for k, target in TARGETS.items():
-        print(
-            f"{k}: {result[k]:.3f} (target >= {target}) {'ok' if result[k] >= target else 'MISS'}"
-        )
     for f in result.get("faulty_sessions", []):
         print(
             f"faults {f['faults']}: {f['episodes_in']} in, {f['episodes_labelled']} labelled, "
