@@ -21,7 +21,7 @@ from schemas import mcap_format as M
 from schemas.poses import invert_T
 from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import H264Passthrough, encode_jpeg, nal_unit_types
-from umi_ingest.output.mcap_writer import EpisodeWriter, tmp_path_for
+from umi_ingest.output.mcap_writer import EpisodeWriter, orientations_xyzw, tmp_path_for
 from umi_sim.session import SimConfig, simulate
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -282,6 +282,27 @@ def test_the_writer_refuses_what_the_format_forbids(session, tmp_path):
             with EpisodeWriter(path, doc, "x_ep0000") as w:
                 act(w)
         assert not path.exists() and not tmp_path_for(path).exists(), message
+
+
+def test_fusion_decision_orientations_converted_once_match_each_frames_own(session, tmp_path):
+    """Ingest converts a session's raw poses to quaternions once and hands the writer each
+    frame's rows: they must be what the writer computes from the poses, NaN where none."""
+    truth = np.load(session / "ground_truth" / "right_camera.npz")
+    T = truth["T_world_tcp"][:12].copy()
+    T[3] = np.nan  # a sample without a pose
+    once = orientations_xyzw(T)
+    assert np.isnan(once[3]).all() and np.isfinite(np.delete(once, 3, axis=0)).all()
+    for k in (0, 5, 11):
+        assert np.array_equal(orientations_xyzw(T[k : k + 1]), once[k : k + 1])
+    doc = json.loads((session / "session.json").read_text())
+    path = tmp_path / "x_ep0000.mcap"
+    with pytest.raises(ValueError, match="orientations of shape"):
+        with EpisodeWriter(path, doc, "x_ep0000") as w:
+            w.add_fusion_decisions(
+                "right", 1, sample_t_ns=np.arange(3), reason=np.zeros(3, np.int64),
+                T_world_tracker=T[:3], T_universe_world=np.eye(4), orientation_xyzw=once[:2],
+            )  # fmt: skip
+    assert not path.exists() and not tmp_path_for(path).exists()
 
 
 def test_episode_starting_on_a_keyframe_has_no_lead_in(session):

@@ -14,7 +14,7 @@ from __future__ import annotations
 import heapq
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from functools import partial
+from functools import cached_property, partial
 from pathlib import Path
 
 import numpy as np
@@ -22,7 +22,7 @@ import numpy as np
 from schemas import mcap_format as M
 from schemas.poses import pos_quat_xyzw_from_T
 from umi_ingest.camera.video import H264Passthrough, encode_jpeg
-from umi_ingest.output.mcap_writer import EpisodeWriter, Pose
+from umi_ingest.output.mcap_writer import EpisodeWriter, Pose, orientations_xyzw
 
 Event = tuple[int, int, Callable[[EpisodeWriter], None]]
 
@@ -57,6 +57,12 @@ class FusionDecisions:
     T_world_tracker: np.ndarray  # (N, 4, 4) the raw poses in the world (NaN where none)
     T_universe_world: np.ndarray  # (M, 4, 4) per grid frame
     unsupported: np.ndarray  # (M,) bool per grid frame
+
+    @cached_property
+    def orientation_xyzw(self) -> np.ndarray:
+        """(N, 4) the raw poses' quaternions (x, y, z, w; NaN where no pose), converted once for
+        the session: one scipy call per frame's few samples cost 40 % of writing the messages."""
+        return orientations_xyzw(self.T_world_tracker)
 
     def since(self, t_prev_ns: int | None, t_ns: int) -> slice:
         """The samples in ``(t_prev_ns, t_ns]``; from ``t_ns - LEAD_IN_NS`` when no previous."""
@@ -177,6 +183,7 @@ def _frame_events(arms: dict[str, ArmTrack], grid_t, start, stop, intrinsics) ->
                         sample_t_ns=d.t_ns[sl],
                         reason=d.reason[sl],
                         T_world_tracker=d.T_world_tracker[sl],
+                        orientation_xyzw=d.orientation_xyzw[sl],
                         T_universe_world=d.T_universe_world[k],
                         unsupported=bool(d.unsupported[k]),
                     )

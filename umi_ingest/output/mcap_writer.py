@@ -47,7 +47,13 @@ from schemas.intrinsics import Intrinsics, metadata_key
 from schemas.versioning import EPISODE_MCAP, software_version
 from umi_ingest.camera.video import nal_unit_types
 
-__all__ = ["EpisodeWriter", "LOG_LEVELS", "best_compression", "tmp_path_for"]
+__all__ = [
+    "EpisodeWriter",
+    "LOG_LEVELS",
+    "best_compression",
+    "orientations_xyzw",
+    "tmp_path_for",
+]
 
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR}
 LOG_NAME = "umi.ingest"
@@ -102,6 +108,16 @@ def _set_pose(position, orientation, pose: Pose) -> None:
         p, q = T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
     position.x, position.y, position.z = p.tolist()
     orientation.x, orientation.y, orientation.z, orientation.w = q.tolist()
+
+
+def orientations_xyzw(T: np.ndarray) -> np.ndarray:
+    """(n, 4) quaternions (x, y, z, w) of ``(n, 4, 4)`` poses, NaN rows where a pose is not finite."""
+    T = np.asarray(T, dtype=np.float64).reshape(-1, 4, 4)
+    quat = np.full((len(T), 4), np.nan)
+    ok = np.isfinite(T).all(axis=(1, 2))
+    if ok.any():
+        quat[ok] = Rotation.from_matrix(T[ok, :3, :3]).as_quat()
+    return quat
 
 
 class EpisodeWriter:
@@ -370,20 +386,22 @@ class EpisodeWriter:
         T_world_tracker: np.ndarray,
         T_universe_world: np.ndarray,
         unsupported: bool = False,
+        orientation_xyzw: np.ndarray | None = None,
     ) -> None:
         """The fusion's decision on the raw samples since the previous frame (format 1.1):
         ``sample_t_ns`` ``(n,)``, ``reason`` ``(n,)`` Reject flags, ``T_world_tracker`` ``(n, 4, 4)``
-        the raw poses in the world (NaN where none), ``T_universe_world`` ``(4, 4)``."""
+        the raw poses in the world (NaN where none), ``T_universe_world`` ``(4, 4)``;
+        ``orientation_xyzw``: :func:`orientations_xyzw` of ``T_world_tracker`` when the caller
+        has it already (converted for many frames at once)."""
         msg = _stamp(M.FusionDecisions(frame_id=M.tracker_frame(side)), t_ns)
         T = np.asarray(T_world_tracker, dtype=np.float64).reshape(-1, 4, 4)
         msg.sample_time_ns.extend(np.asarray(sample_t_ns, dtype=np.int64).tolist())
         msg.reason.extend(np.asarray(reason, dtype=np.int64).tolist())
         msg.position.extend(T[:, :3, 3].ravel().tolist())
-        quat = np.full((len(T), 4), np.nan)
-        ok = np.isfinite(T).all(axis=(1, 2))
-        if ok.any():
-            quat[ok] = Rotation.from_matrix(T[ok, :3, :3]).as_quat()
-        msg.orientation.extend(quat.ravel().tolist())
+        quat = orientations_xyzw(T) if orientation_xyzw is None else orientation_xyzw
+        if quat.shape != (len(T), 4):
+            raise ValueError(f"{len(T)} poses, but orientations of shape {quat.shape}")
+        msg.orientation.extend(np.asarray(quat, dtype=np.float64).ravel().tolist())
         msg.universe_to_world.extend(
             np.asarray(T_universe_world, dtype=np.float64).ravel().tolist()
         )
