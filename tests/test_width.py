@@ -25,7 +25,7 @@ from umi_ingest.width.measure import (
     widths_from_distances,
     widths_from_encoder,
 )
-from umi_ingest.width.pattern import MarkerPattern
+from umi_ingest.width.pattern import MarkerPattern, all_match
 from umi_sim.session import SimConfig, simulate
 
 PHOTOS = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "aruco_photos"
@@ -399,6 +399,13 @@ def test_marker_pattern_reads_real_photos(name, tolerance_px):
         assert MarkerPattern(dictionary, i).matches(image, corners), i
         assert not MarkerPattern(dictionary, other).matches(image, corners), (i, other)
         assert not MarkerPattern(dictionary, i).matches(image, np.roll(corners, 1, axis=0)), i
+    # Several markers in one lookup: true only when every one of them reads as its own id.
+    pats = [MarkerPattern(dictionary, i) for i in ids]
+    corners = [found[i] for i in ids]
+    assert all_match(image, pats, corners)
+    for k in range(len(ids)):
+        wrong = [*corners[:k], np.roll(corners[k], 1, axis=0), *corners[k + 1 :]]
+        assert not all_match(image, pats, wrong), ids[k]
 
 
 @needs_photos

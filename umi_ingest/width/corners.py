@@ -9,6 +9,7 @@ most of the work, so a gripper's two finger tags cost about what one does.
 from __future__ import annotations
 
 import functools
+import math
 from collections.abc import Sequence
 
 import cv2
@@ -18,8 +19,17 @@ __all__ = ["refine_corners_by_edges", "refine_many_by_edges", "refine_with_statu
 
 
 def min_side(corners: np.ndarray) -> float:
-    d = corners[[1, 2, 3, 0]] - corners
-    return float(np.sqrt(np.einsum("ij,ij->i", d, d).min()))
+    """The shortest side of a ``(4, 2)`` quadrilateral, pixels."""
+    # Plain floats: on four points numpy's per-call costs were 5 % of measuring a frame.
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = np.asarray(corners, dtype=np.float64).tolist()
+    return math.sqrt(
+        min(
+            (x1 - x0) ** 2 + (y1 - y0) ** 2,
+            (x2 - x1) ** 2 + (y2 - y1) ** 2,
+            (x3 - x2) ** 2 + (y3 - y2) ** 2,
+            (x0 - x3) ** 2 + (y0 - y3) ** 2,
+        )
+    )
 
 
 def refine_corners_by_edges(

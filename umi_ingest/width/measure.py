@@ -37,7 +37,7 @@ from umi_ingest.width.corners import (
     refine_many_by_edges,
     refine_with_status,
 )
-from umi_ingest.width.pattern import MarkerPattern
+from umi_ingest.width.pattern import MarkerPattern, all_match
 
 __all__ = [
     "SOURCE_FINGER_TAGS",
@@ -78,6 +78,7 @@ REFINE_METHODS = ("edges", "subpix", "none")
 MIN_EDGE_CELL_PX = 4.0
 # A tag distance this far outside the calibrated range is a misdetection, not a width.
 DEFAULT_GATE_M = 0.01
+_NO_DISTORTION = np.zeros(5)  # corners are undistorted before the pose is solved
 
 
 class TagWidthMeter:
@@ -246,7 +247,7 @@ class TagWidthMeter:
         if not converged.all():
             return {}
         out = dict(zip(self.tag_ids, refined, strict=True))
-        if not all(self._patterns[t].matches(gray, c) for t, c in out.items()):
+        if not all_match(gray, [self._patterns[t] for t in out], list(out.values())):
             return {}
         return out
 
@@ -362,12 +363,19 @@ class TagWidthMeter:
         """(3,) centre of a tag in the camera frame (metres) from its (4, 2) pixel corners."""
         # Undistort first (to ideal pinhole pixels) and solve without distortion: the same path
         # for both models, and tighter than solvePnP's own few undistortion iterations.
-        img = self.intrinsics.undistort_points(corners).reshape(4, 1, 2)
-        K, D = self.K, np.zeros(5)
-        ok, _, tvec = cv2.solvePnP(self._object_points, img, K, D, flags=cv2.SOLVEPNP_IPPE_SQUARE)
-        if not ok or not np.isfinite(tvec).all() or tvec[2, 0] <= 0:
-            return None
-        return tvec.ravel()
+        return self._tag_centres([corners])[0]
+
+    def _tag_centres(self, corners: Sequence[np.ndarray]) -> list[np.ndarray | None]:
+        """:meth:`tag_centre` of several tags, their corners undistorted in one call."""
+        img = self.intrinsics.undistort_points(np.concatenate(corners)).reshape(-1, 4, 1, 2)
+        out: list[np.ndarray | None] = []
+        for pts in img:
+            ok, _, tvec = cv2.solvePnP(
+                self._object_points, pts, self.K, _NO_DISTORTION, flags=cv2.SOLVEPNP_IPPE_SQUARE
+            )
+            good = ok and np.isfinite(tvec).all() and tvec[2, 0] > 0
+            out.append(tvec.ravel() if good else None)
+        return out
 
     def measure(self, gray: np.ndarray) -> tuple[float, tuple[int, ...]]:
         """``(tag distance in metres or NaN, ids of all markers detected)`` for one frame.
@@ -380,7 +388,7 @@ class TagWidthMeter:
         if not all(t in found for t in self.tag_ids):
             return float("nan"), ids
         self.tag_side_px = min(min_side(found[t]) for t in self.tag_ids)
-        a, b = (self.tag_centre(found[t]) for t in self.tag_ids)
+        a, b = self._tag_centres([found[t] for t in self.tag_ids])
         if a is None or b is None:
             return float("nan"), ids
         distance = float(np.linalg.norm(b - a))

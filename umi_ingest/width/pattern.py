@@ -15,10 +15,12 @@ marker's own orientation (as the detector returned them); pixel centres at integ
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import cv2
 import numpy as np
 
-__all__ = ["MarkerPattern", "MIN_CONTRAST_GREY"]
+__all__ = ["MarkerPattern", "MIN_CONTRAST_GREY", "all_match"]
 
 # Mean white cell minus mean black cell, grey levels: far below any print a detector reads, so
 # it refuses only what is not a marker (a blank or washed-out patch), not a dim one.
@@ -46,16 +48,37 @@ class MarkerPattern:
 
     def matches(self, gray: np.ndarray, corners: np.ndarray) -> bool:
         """Whether ``gray`` shows this marker, in this orientation, inside ``corners``."""
+        return all_match(gray, [self], [corners])
+
+    def cell_points(self, corners: np.ndarray) -> np.ndarray:
+        """(cells*cells*9, 2) float32 image points sampling the cells inside ``corners``."""
         H = cv2.getPerspectiveTransform(self._square, np.asarray(corners, dtype=np.float32))
-        xy = cv2.perspectiveTransform(self._points, H)[0]  # corners are already centre-based
-        values = cv2.remap(
-            gray,
-            xy[:, 0].reshape(-1, 9),
-            xy[:, 1].reshape(-1, 9),
-            cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_CONSTANT,
-            borderValue=0,
-        )
-        cell = values.mean(axis=1, dtype=np.float64)
+        return cv2.perspectiveTransform(self._points, H)[0]  # corners are already centre-based
+
+    def shown(self, cell: np.ndarray) -> bool:
+        """Whether the mean grey levels of the cells (row-major) show this marker's pattern."""
         white, black = cell[self.white], cell[~self.white]
         return bool(white.min() > black.max() and white.mean() - black.mean() >= MIN_CONTRAST_GREY)
+
+
+def all_match(
+    gray: np.ndarray, patterns: Sequence[MarkerPattern], corners: Sequence[np.ndarray]
+) -> bool:
+    """:meth:`MarkerPattern.matches` for several markers, their cells sampled in one remap."""
+    xy = np.concatenate([p.cell_points(c) for p, c in zip(patterns, corners, strict=True)])
+    values = cv2.remap(
+        gray,
+        xy[:, 0].reshape(-1, 9),
+        xy[:, 1].reshape(-1, 9),
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    cell = values.mean(axis=1, dtype=np.float64)
+    start = 0
+    for p in patterns:
+        n = p.cells * p.cells
+        if not p.shown(cell[start : start + n]):
+            return False
+        start += n
+    return True
