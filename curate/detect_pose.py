@@ -5,10 +5,11 @@ Thresholds are physical, not fitted to the simulator:
   half an action chunk (24 steps, 0.8 s) without a trustworthy pose.
 - pose jump: in episodes that record fusion's decisions (format 1.1), the frames fusion found
   unsupported by its raw samples, as fusion decided them (no threshold here); and in every episode,
-  a step of the fused poses from one frame to the next that departs from the steps around it by
-  more than ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand's
-  acceleration does within one frame, less than every real VIVE glitch): a jump that survived
-  fusion, its message saying what fusion rejected there.
+  a step of the fused poses from one frame to the next that departs from the steps around it
+  (from the median step on either side, and from a smooth motion through them) by more than
+  ``schemas.qc.JUMP_M`` or ``FLIP_DEG`` (2 cm, 10 deg: more than twice what a real hand does
+  within one frame, less than every real VIVE glitch): a jump that survived fusion, its message
+  saying what fusion rejected there.
 - jitter: ``schemas.qc.jitter_per_frame`` over ``JITTER_MAX_MM`` (2 mm) for ``JITTER_MIN_S``
   (0.5 s): the definition ``umi ingest``'s ``jitter_mm`` is measured with, so ingest flags an
   episode exactly when this detector flags some span of it.
@@ -51,10 +52,11 @@ def tracking_loss(view: EpisodeView) -> list[Flag]:
 
 def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
     """Per step k (frame k -> k+1): how far its translation (m) and rotation (deg) depart from the
-    steps around it, as the smaller of the departures from the median step before and the median
-    step after. A hand that starts or stops moving abruptly continues one side's motion (a kink in
-    position, residual ~0); a glitch (a step in position, or a spike that comes back) matches
-    neither side.
+    steps around it, as the smallest of the departures from the median step before, the median
+    step after, and a smooth (cubic) motion through the two steps either side. A hand that starts
+    or stops moving abruptly continues one side's motion (a kink in position, residual ~0); a hand
+    that shakes follows the cubic; a glitch (a step in position, or a spike that comes back)
+    matches none.
 
     With ``t_ns``, each step is scaled to one median frame interval first: a frame the camera
     dropped doubles the step of a hand moving steadily, and is no jump."""
@@ -88,7 +90,19 @@ def _step_residuals(T: np.ndarray, valid: np.ndarray, half: int = 3, t_ns=None):
             warnings.simplefilter("ignore", RuntimeWarning)  # windows without a valid step
             dev = [np.linalg.norm(x - np.nanmedian(b, axis=2), axis=1) for b in (before, after)]
         enough = ok & (counts[0] >= 2) & (counts[1] >= 2)
-        return np.where(enough, np.minimum(dev[0], dev[1]), 0.0)
+        # A smooth motion through the two steps either side (cubic interpolation, weights
+        # -1/6, 2/3, 2/3, -1/6): what an oscillating hand does. A median step cannot follow a
+        # 5 Hz shake (its step turns by its full amplitude within a frame), but the cubic misses
+        # a sinusoid of phase step th by only 1 - (4 cos th - cos 2th) / 3 of its step: 17 % at
+        # 5 Hz and 30 Hz, so a +-2 cm shake departs 3.5 mm. A glitch departs by its own size
+        # from this as from the medians (a step: once; a spike that comes back: 5/3 of it).
+        xs = np.where(ok[:, None], x, np.nan)
+        pad2 = np.full((2, 3), np.nan)
+        xp = np.concatenate([pad2, xs, pad2])
+        smooth = (-xp[:-4] + 4 * xp[1:-3] + 4 * xp[3:-1] - xp[4:]) / 6
+        dev_smooth = np.linalg.norm(x - smooth, axis=1)
+        both = np.fmin(np.minimum(dev[0], dev[1]), dev_smooth)  # NaN smooth: the medians alone
+        return np.where(enough, both, 0.0)
 
     return departure(v), np.rad2deg(departure(w))
 

@@ -12,10 +12,12 @@ ingest's flags; :func:`canonical_flag` maps them on read.
 
 from __future__ import annotations
 
+import warnings
+
 import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import savgol_filter
+from scipy.signal import firwin
 
 __all__ = [
     "FLAG_NAMES",
@@ -25,7 +27,8 @@ __all__ = [
     "canonical_flags",
     "TAG_DETECTION_MIN",
     "JITTER_MAX_MM",
-    "JITTER_SMOOTH_S",
+    "JITTER_BAND_HZ",
+    "JITTER_FILTER_S",
     "JITTER_WINDOW_S",
     "JITTER_MIN_S",
     "CLOCK_CONFIDENCE_MIN",
@@ -102,16 +105,25 @@ def canonical_flags(names: list[str] | tuple[str, ...] | None) -> list[str] | No
 # -- Thresholds -----------------------------------------------------------------------------------
 # UMI warns under 90 % finger-tag detection over a video (share of frames, 0..1).
 TAG_DETECTION_MIN = 0.9
-# Jitter (:func:`jitter_per_frame`): what a 0.3 s quadratic fit leaves of the TCP path, robust
-# RMS over 1 s, flagged when over 2 mm for 0.5 s: a VIVE's noise is sub-millimetre, so more is
-# noise the fusion let through. The fit's span follows a hand (smooth at 6 Hz);
-# the window's median ignores the frame or two where a real motion starts or stops abruptly;
-# 0.5 s held is no single burst. The real tracks of fixtures/vive_libsurvive, fused at 30 Hz
-# (umi_ingest.fusion), hold (jitter_held_mm): 0.05 and 0.49 mm on the two still devices, 1.1 mm
-# on the handheld VIVE Tracker (nan_crash_windows T20, 1.6 m/s at p95); only the Index controller
-# swung at ~6 m/s (haagh KN1, far faster than a gripper moves) passes 2 mm (4.2 mm).
+# Jitter (:func:`jitter_per_frame`): the TCP path's broadband noise, measured where no hand
+# motion has power. Voluntary hand motion, shaking an object included, stays under ~7 Hz (the
+# fastest deliberate oscillation a hand holds is 5-7 Hz; physiological tremor above it is tens of
+# micrometres), while tracker noise the fusion let through is spread up to the frame rate's
+# Nyquist. So the path is high-passed above JITTER_BAND_HZ (a 0.5 s FIR: under 0.5 % gain at or
+# below 6 Hz, so a +-2 cm, 5 Hz shake leaves under 0.1 mm), and the power left is read as white noise
+# of the same power spread over the whole band (divided by the filter's noise gain): a 3-D RMS of
+# noise, robust over 1 s (the window's median ignores the frame or two where a motion starts or
+# stops abruptly, which is broadband too), flagged when over 2 mm for 0.5 s: a VIVE's noise is
+# sub-millimetre, so more is noise the fusion let through; 0.5 s held is no single burst. The
+# real tracks of fixtures/vive_libsurvive, fused at 30 Hz (umi_ingest.fusion), hold
+# (jitter_held_mm): 0.04 and 0.36 mm on the two still devices, 1.0 mm on the handheld VIVE
+# Tracker (nan_crash_windows T20, 1.6 m/s at p95); only the Index controller swung at ~6 m/s
+# (haagh KN1, far faster than a gripper moves) passes 2 mm (3.3 mm). A fit to the path (the
+# 0.3 s quadratic of before) cannot tell a 5 Hz shake, which it cannot follow, from noise; a band
+# above every hand motion can.
 JITTER_MAX_MM = 2.0
-JITTER_SMOOTH_S = 0.3
+JITTER_BAND_HZ = 10.0
+JITTER_FILTER_S = 0.5
 JITTER_WINDOW_S = 1.0
 JITTER_MIN_S = 0.5
 # Below this confidence (0..1) the camera clock offset is a guess, not a measurement.
@@ -140,6 +152,11 @@ MOVED_DEG = 0.3
 # which moves a pose off its straight path by at most 8 mm and 4.5 deg within one 30 Hz frame
 # (a * dt^2), less between 200 Hz samples; its real glitches are 5-37 cm and 10-68 deg. A jump is
 # more than 2 cm, a flip more than 10 deg: over twice what a hand can do, under every real glitch.
+# Measured against the steps around it (curate.detect_pose._step_residuals), a step departs from
+# the median step on either side by a * dt^2; a hand shaking an object (5 Hz, +-2 cm: 20 m/s^2)
+# turns its step by the whole 2 cm within a frame, but follows a smooth (cubic) motion through
+# the neighbouring steps to 3.5 mm, which a glitch does not: a step is a jump only when it departs
+# from both.
 JUMP_M = 0.02
 FLIP_DEG = 10.0
 
@@ -187,28 +204,50 @@ def frame_rate_hz(t_ns: npt.NDArray[np.int64]) -> float:
     return 1e9 / float(np.median(dt)) if dt.size else 30.0
 
 
+def _jitter_filter(fps: float) -> npt.NDArray[np.float64] | None:
+    """The high-pass FIR above :data:`JITTER_BAND_HZ` at ``fps`` (None where the frame rate's
+    Nyquist leaves no band above it to measure in)."""
+    if fps / 2 <= JITTER_BAND_HZ * 1.2:
+        return None
+    taps = max(5, int(round(JITTER_FILTER_S * fps)) | 1)
+    # One minus a low-pass of unit DC gain: exactly blind to where the path is (metres from the
+    # origin) and, being symmetric, to a steady velocity; firwin's own high-pass leaks ~0.3 %.
+    h = -np.asarray(firwin(taps, JITTER_BAND_HZ, fs=fps), np.float64)
+    h[taps // 2] += 1.0
+    return h
+
+
 def jitter_per_frame(
     T_world_tcp: npt.NDArray[np.float64], valid: npt.NDArray[np.bool_], fps: float
 ) -> npt.NDArray[np.float64]:
-    """Per frame, the robust RMS (mm) of what a local quadratic fit over :data:`JITTER_SMOOTH_S`
-    leaves of the TCP path, in windows of :data:`JITTER_WINDOW_S` centred on the frame; NaN
-    where the window lacks valid frames (runs of valid frames shorter than the fit are skipped).
+    """Per frame, the 3-D RMS (mm) of the white noise whose power above :data:`JITTER_BAND_HZ`
+    the TCP path holds, robust over a window of :data:`JITTER_WINDOW_S` centred on the frame;
+    NaN where the filter does not fit in a run of valid frames, and everywhere for a frame rate
+    with no band above :data:`JITTER_BAND_HZ`.
 
-    The window's median squared residual, scaled to an RMS for isotropic Gaussian noise
-    (3-D: mean / median of chi-square(3) = 3 / 2.366): noise is in every frame, while an abrupt
-    start or stop of a real motion leaves a residual at only a frame or two, which the median
-    ignores."""
+    The window's median squared high-passed position, scaled to a mean for Gaussian noise in
+    3-D (mean / median of chi-square(3) = 3 / 2.366) and by the filter's white-noise gain
+    (sum of its squared taps): noise is in every frame, while an abrupt start or stop of a real
+    motion leaves power at only a frame or two, which the median ignores."""
     n = len(T_world_tcp)
     out = np.full(n, np.nan)
-    win = max(5, int(round(JITTER_SMOOTH_S * fps)) | 1)
+    h = _jitter_filter(fps)
+    if h is None:
+        return out
+    k = len(h)
     half = max(1, int(round(JITTER_WINDOW_S * fps / 2)))
-    for s, e in runs(valid, win + 2):
+    for s, e in runs(valid, k + 2):
         p = T_world_tcp[s:e, :3, 3]
-        sq = np.sum((p - savgol_filter(p, win, 2, axis=0)) ** 2, axis=1)
+        hp = np.stack([np.convolve(p[:, i], h, mode="valid") for i in range(3)], axis=1)
+        sq = np.full(e - s, np.nan)
+        sq[k // 2 : k // 2 + len(hp)] = np.sum(hp**2, axis=1)
         # Each frame's window, cut at the run's ends (NaN padding, which the median skips).
         padded = np.concatenate([np.full(half, np.nan), sq, np.full(half, np.nan)])
         windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * half + 1)
-        out[s:e] = np.sqrt(np.nanmedian(windows, axis=1) * 3 / 2.366) * 1e3
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # windows of NaN only: unmeasured
+            med = np.nanmedian(windows, axis=1)
+        out[s:e] = np.sqrt(med * 3 / 2.366 / float(np.sum(h**2))) * 1e3
     return out
 
 

@@ -278,7 +278,10 @@ def test_ingest_and_curate_agree_on_jitter(episode_path, sigma_mm, frames):
     ingest = max(jitter_mm(x.T_world_tcp, x.pose_valid, fps) for x in v.episode.arms.values())
     assert (ingest > Q.JITTER_MAX_MM) == flagged
     if sigma_mm == 0.0:
-        assert not flagged and ingest < Q.JITTER_MAX_MM / 2  # abrupt starts and stops: no jitter
+        # Abrupt starts and stops: no jitter. These turn by up to 1.7 m/s within one frame (5 g,
+        # beyond a hand), which leaks power above JITTER_BAND_HZ (~1-1.5 mm read); the same
+        # reaches with 0.1 s ramps read 0.3-0.4 mm.
+        assert not flagged and ingest < Q.JITTER_MAX_MM
     if sigma_mm >= 4.0 and frames >= 2 * Q.jitter_min_frames(fps):
         assert flagged
 
@@ -501,3 +504,77 @@ def test_gripper_and_catalog_detectors_near_threshold(episode_path, x):
         for s, pts in twin["trace"].items()
     }
     assert bool(detect_duplicate.duplicates({"a": res.features, "b": twin})) == above
+
+
+def _shake(v: EpisodeView, noise_mm: float, seed: int = 5, size: float = 1.0) -> EpisodeView:
+    """Both hands shaking an object at 5 Hz, +-2 cm and +-10 deg (about 20 m/s^2 and 2000 deg/s^2,
+    a deliberate human motion), while carrying it at 0.3 m/s, under white tracker noise of 3-D
+    RMS ``noise_mm``; ``size`` scales the shake (0: still, the same noise)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(v.n) / v.fps
+    phase = 2 * np.pi * 5.0 * t
+    shake = size * np.sin(phase)
+    for arm in v.episode.arms.values():
+        p = np.zeros((v.n, 3))
+        p[:, 0] = 0.02 * shake
+        p[:, 1] = 0.3 * t
+        p[:, 2] = 0.01 * size * np.sin(phase + 1.0)
+        p += rng.normal(0, noise_mm * 1e-3 / np.sqrt(3), (v.n, 3))
+        rot = Rotation.from_rotvec(np.outer(np.deg2rad(10.0) * shake, [0.0, 1.0, 0.0]))
+        arm.T_world_tcp[:, :3, 3] = p
+        arm.T_world_tcp[:, :3, :3] = rot.as_matrix()
+        arm.pose_valid[:] = True
+        arm.fusion = None
+    return v
+
+
+@pytest.mark.parametrize("noise_mm", [0.5, 1.0])
+def test_a_shake_is_neither_jitter_nor_a_jump(episode_path, noise_mm):
+    """A 5 Hz, +-2 cm shake with real tracker noise (0.5 mm: the still Index controller of
+    vive_libsurvive; 1 mm: its handheld tracker) steps its full 2 cm off the median steps around
+    it and leaves 3 mm to a 0.3 s quadratic, yet it is smooth motion: neither detector flags it,
+    and ingest's jitter_mm reads the noise as on a hand held still."""
+    from umi_ingest.output.qc import jitter_mm
+
+    v = _shake(fresh(episode_path), noise_mm)
+    assert not detect_pose.jitter(v)
+    assert not detect_pose.pose_jump(v)
+    arm = v.episode.arms["right"]
+    still = _shake(fresh(episode_path), noise_mm, size=0.0).episode.arms["right"]
+    shaking_mm = jitter_mm(arm.T_world_tcp, arm.pose_valid, v.fps)
+    assert shaking_mm < jitter_mm(still.T_world_tcp, still.pose_valid, v.fps) + 0.1
+    # What the median steps alone would have called it: the case this guards.
+    steps = np.linalg.norm(np.diff(arm.T_world_tcp[:, :3, 3], 2, axis=0), axis=1)
+    assert steps.max() > Q.JUMP_M
+
+
+def test_jitter_and_jumps_on_a_shake_are_still_found(episode_path):
+    """Noise just over the bound (1.2x, 1.5 s) and a glitch of 1.5x JUMP_M are flagged on the
+    shaking hand as on a still one: the shake hides neither."""
+    base = _shake(fresh(episode_path), 0.5)
+    k = base.n // 3
+    v = copy.deepcopy(base)
+    rng = np.random.default_rng(9)
+    burst = int(1.5 * v.fps)
+    sigma = 1.2 * Q.JITTER_MAX_MM * 1e-3 / np.sqrt(3)
+    v.episode.arms["right"].T_world_tcp[k : k + burst, :3, 3] += rng.normal(0, sigma, (burst, 3))
+    found = spans(detect_pose.jitter(v), "jitter")
+    assert found and all(k - 1 <= a and b <= k + burst + 1 for a, b in found)
+    assert not detect_pose.pose_jump(v)
+    v = copy.deepcopy(base)
+    v.episode.arms["left"].T_world_tcp[k:, :3, 3] += np.array([0.0, 0.6, 0.8]) * 1.5 * Q.JUMP_M
+    assert overlaps(spans(detect_pose.pose_jump(v), "pose_jump"), k - 1, k + 1)
+    assert not detect_pose.jitter(v)
+
+
+def test_jitter_reads_white_noise_at_its_rms():
+    """On a slow real-like reach (0.5 Hz, 10 cm), white noise reads at its own 3-D RMS: the
+    measure is the noise's level, not a fit's residual, so the bound means what it says."""
+    rng = np.random.default_rng(2)
+    n, fps = 3000, 30.0
+    T = np.tile(np.eye(4), (n, 1, 1))
+    t = np.arange(n) / fps
+    T[:, :3, 3] = np.outer(0.1 * np.sin(2 * np.pi * 0.5 * t), [1.0, 0.5, 0.0]) + [2.0, -1.0, 1.0]
+    T[:, :3, 3] += rng.normal(0, 2e-3 / np.sqrt(3), (n, 3))
+    j = Q.jitter_per_frame(T, np.ones(n, bool), fps)
+    assert np.nanmedian(j) == pytest.approx(Q.JITTER_MAX_MM, rel=0.05)
