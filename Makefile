@@ -33,8 +33,12 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy
 
+# Two test processes (pytest-xdist); the modules that share a fixture's work stay in one
+# (tests/conftest.py). TEST_JOBS=0 runs them in this one.
+TEST_JOBS ?= 2
+
 test: lint typecheck
-	$(BIN)/pytest
+	$(BIN)/pytest -n $(TEST_JOBS) --dist loadgroup
 
 format: $(STAMP)
 	$(BIN)/ruff check --fix .

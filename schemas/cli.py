@@ -113,9 +113,10 @@ EXIT_FAILED = 1
 EXIT_USAGE = 2
 EXIT_BUG = 70
 
-# soft_wrap: a message and the paths in it stay on one line, whatever the terminal's width.
+# soft_wrap: a message or a result and the paths in it stay on one line, whatever the terminal's
+# width (a log or a grep must find a path whole); tables still fit the width.
 console = Console(stderr=True, soft_wrap=True)
-out = Console()
+out = Console(soft_wrap=True)
 
 # What a command raises on purpose: exits with a code, Ctrl-C, usage errors (typer.BadParameter and
 # the like derive from the ClickException of the click that typer runs on, its own copy today).

@@ -224,3 +224,24 @@ def sim_episodes(tmp_path_factory) -> tuple[Path, Path]:
     episodes = root / "episodes"
     ingest_many([session], episodes, IngestOptions())
     return session, episodes
+
+
+# Fixtures whose work one test process does once for every module that uses them.
+_SHARED_FIXTURES = frozenset({"sim_episodes", "labelled_episodes", "written_shards"})
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Groups for pytest-xdist's ``--dist loadgroup`` (``make test`` runs two processes): a
+    module stays in one process (its module fixtures are built once), and so do all the modules
+    that use a shared session fixture (built once per process, so each copy costs minutes). A
+    module's own ``xdist_group`` mark wins."""
+    by_module: dict[str, list] = {}
+    for item in items:
+        by_module.setdefault(item.nodeid.split("::")[0], []).append(item)
+    for module, its in by_module.items():
+        if any(item.get_closest_marker("xdist_group") for item in its):
+            continue
+        shared = any(_SHARED_FIXTURES & set(item.fixturenames) for item in its)
+        group = "sim_episodes" if shared else module
+        for item in its:
+            item.add_marker(pytest.mark.xdist_group(group))

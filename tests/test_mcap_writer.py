@@ -16,24 +16,19 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
+from test_width import simulated  # the session cache tests/test_width.py keeps
 
 from schemas import mcap_format as M
 from schemas.poses import invert_T
 from schemas.versioning import EPISODE_MCAP
 from umi_ingest.camera.video import H264Passthrough, encode_jpeg, nal_unit_types
 from umi_ingest.output.mcap_writer import EpisodeWriter, orientations_xyzw, tmp_path_for
-from umi_sim.session import SimConfig, simulate
+from umi_sim.session import SimConfig
 
 RERUN = Path(sys.executable).parent / "rerun"
 FIRST, LAST = 40, 200  # the episode's source frames (inclusive); keyframes every 30 frames
-
-
-def simulated(tmp_path_factory, name: str, config: SimConfig) -> Path:
-    """One simulated session per pytest run, shared by every test module that names it."""
-    root = tmp_path_factory.getbasetemp() / "sim-sessions" / name
-    if not (root / "session.json").exists():
-        simulate(root, config)
-    return root
+# Under pytest-xdist, the modules sharing simulated() sessions run in one process.
+pytestmark = pytest.mark.xdist_group("sim-sessions")
 
 
 @pytest.fixture(scope="module")

@@ -30,10 +30,13 @@ from umi_sim.session import SimConfig, simulate
 
 PHOTOS = Path(__file__).resolve().parents[1].parent / "shared" / "fixtures" / "aruco_photos"
 MM = 1e-3
+# Under pytest-xdist, the modules sharing simulated() sessions run in one process.
+pytestmark = pytest.mark.xdist_group("sim-sessions")
 
 
 def simulated(tmp_path_factory, name: str, config: SimConfig) -> Path:
-    """One simulated session per pytest run, shared by every test module that names it."""
+    """One simulated session per pytest run (per test process: ``xdist_group`` below keeps its
+    users on one), shared by every test module that names it."""
     root = tmp_path_factory.getbasetemp() / "sim-sessions" / name
     if not (root / "session.json").exists():
         simulate(root, config)
