@@ -1,7 +1,8 @@
 """Benchmark of ``annotate``: rule-based labels against simulated ground truth, and augmentation.
 
 For each realism level (``--levels``; ``human`` first, the level the targets are for, then
-``clean``), simulates and ingests one short session per (seed, task) below (none is a test's seed),
+``clean``), simulates (as ``umi simulate`` does: at ``human`` the extrinsics are what ``umi
+calibrate`` finds) and ingests one short session per (seed, task) below (none is a test's seed),
 labels every episode with ``annotate.pipeline.label_folder`` (tasks + steps + augment, into a fresh
 folder) and scores it (``benchmarks/annotate_metrics.py``): ``levels.<level>.{clip_iou,
 boundary_f1 (+-5 frames), primitive_acc, hand_acc}``, and beside each the trivial baseline scored the
@@ -84,7 +85,12 @@ def _session(data: Path, seed: int, task: str, level: str, faults=()) -> tuple[P
     resolution = LEVELS[level][1]
     from umi_ingest.run import ingest_many
     from umi_ingest.session import IngestOptions
-    from umi_sim.session import SimConfig, simulate
+    from umi_sim.session import SimConfig
+
+    try:  # at human, extrinsics from umi calibrate on the rig's calibration recording
+        from umi.wiring import simulate_session as simulate
+    except ImportError:  # a tree from before realism levels
+        from umi_sim.session import simulate
 
     name = f"{level}_s{seed}_{task}" + "".join(f"_{f}" for f in faults)
     session, episodes = data / name / "session", data / name / "episodes"
