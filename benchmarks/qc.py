@@ -7,7 +7,7 @@ jitter and jumps, the webcam photos' exposure and blur near the thresholds). The
 data (cached under ``--work``; seeds and tasks other than the tests'):
 
 - the clean population (``--realism``, ``human`` by default: human-like motion and sensor effects
-  of ``umi simulate --realism``): 2-minute sessions at 160x120 (``POP_*``) until at least
+  of ``umi simulate --realism``): 2-minute sessions at 320x240 (``POP_*``) until at least
   ``MIN_CLEAN`` episodes. ``fpr`` is the share of them a detector flags; ``clean_episodes`` their
   number;
 - ``sweeps``: every detector's fault injected in memory into each clean episode (the image faults
@@ -74,7 +74,10 @@ from schemas import catalog  # noqa: E402
 from schemas.atomic import open_atomic  # noqa: E402
 
 RESOLUTION = (320, 240)
-POP_RESOLUTION = (160, 120)
+# Not less: at 160x120 the finger tags of some human-level rigs are too small to read (157 clean
+# episodes: 14 flagged under 90 % tag detection while the truth saw the tags in every frame, and
+# the gaps split sessions into fragments, 19 episodes where 320x240 gives 10 with no such flag).
+POP_RESOLUTION = (320, 240)
 POP_MINUTES = 2.0
 POP_SEED0 = 1101
 MIN_CLEAN = 150
