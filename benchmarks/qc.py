@@ -63,6 +63,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import qc_real  # noqa: E402  (this script's folder)
 import qc_sweep  # noqa: E402
+from qc_sweep import overlaps  # noqa: E402
 
 from curate import detect_pose  # noqa: E402
 from curate.detect import DETECTOR_NAMES, catalog_flags, check_episode  # noqa: E402
@@ -115,7 +116,6 @@ DETECTOR_OF = {
     "under": "exposure",
     "freeze": "frozen_frames",
 }
-SLACK = 3
 # The swap detector's second flag (a camera no tracker explains) has no fault of its own here: it
 # is scored on the clean episodes only.
 SCORED = (*DETECTOR_NAMES, "camera_tracker_mismatch")
@@ -182,7 +182,9 @@ def sim_tag() -> str:
 
 
 def population_dir(work: Path, realism: str) -> Path:
-    return work / f"{realism}-{sim_tag()}"
+    # Keyed by what makes the sessions, so a change of size never reuses those of another.
+    w, h = POP_RESOLUTION
+    return work / f"{realism}-{w}x{h}-{POP_MINUTES:g}min-{sim_tag()}"
 
 
 def build_population(work: Path, realism: str, min_episodes: int) -> dict[str, Path]:
@@ -235,13 +237,6 @@ def episode_rows(eps: Path) -> list[dict]:
 def video_range(view: EpisodeView, camera: str) -> tuple[int, int] | None:
     raw = view.meta("umi.session").get(f"source_frames.{camera}")
     return tuple(json.loads(raw)) if raw else None
-
-
-def overlaps(flags, detector, s, e) -> bool:
-    return any(
-        f.detector == detector and f.frame_start < e + SLACK and f.frame_end > s - SLACK
-        for f in flags
-    )
 
 
 def moved_frames(T: np.ndarray) -> np.ndarray:
@@ -382,9 +377,7 @@ class Score:
                 continue
             self.flags[f.detector] += 1
             self.true_flags[f.detector] += any(
-                DETECTOR_OF[k] == f.detector
-                and f.frame_start < e + SLACK
-                and f.frame_end > s - SLACK
+                DETECTOR_OF[k] == f.detector and overlaps((f,), f.detector, s, e)
                 for k, s, e in truths
             )
 

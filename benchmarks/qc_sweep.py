@@ -114,7 +114,8 @@ class Sweeps:
         return out
 
 
-def _hit(flags, det: str, s: int, e: int) -> bool:
+def overlaps(flags, det: str, s: int, e: int) -> bool:
+    """A flag of detector ``det`` on frames ``s..e`` (within ``SLACK`` frames): the fault found."""
     return any(
         f.detector == det and f.frame_start < e + SLACK and f.frame_end > s - SLACK for f in flags
     )
@@ -157,7 +158,7 @@ def sweep_pose(view: EpisodeView, index: int, sweeps: Sweeps) -> None:
                 gap = v.episode.arms[side].width_gap_ms
                 missed = order[: int(round(x * (1 - Q.TAG_DETECTION_MIN) * n))]
                 gap[missed] = np.maximum(np.nan_to_num(gap[missed]), 1000.0 / fps)
-                sweeps.add(det, x, _hit(detect_gripper.tag_detection(v), det, 0, n))
+                sweeps.add(det, x, overlaps(detect_gripper.tag_detection(v), det, 0, n))
             continue
         length = {
             "tracking_loss": int(round(max(SEVERITIES) * detect_pose.LOSS_MIN_S * fps)),
@@ -203,7 +204,7 @@ def sweep_pose(view: EpisodeView, index: int, sweeps: Sweeps) -> None:
                 )
                 s, e = k, k + length
                 flags = detect_pose.yaw(v)
-            sweeps.add(det, x, _hit(flags, det, s, e))
+            sweeps.add(det, x, overlaps(flags, det, s, e))
 
 
 def sweep_catalog(session: list[EpisodeView], index: int, sweeps: Sweeps) -> None:
@@ -397,4 +398,4 @@ def sweep_images(view: EpisodeView, index: int, sweeps: Sweeps, frames: dict | N
                 "exposure": detect_image.exposure,
                 "frozen_frames": detect_image.frozen_frames,
             }[det]
-            sweeps.add(det, x, _hit(fn(v), det, s, e), kind if det == "exposure" else "")
+            sweeps.add(det, x, overlaps(fn(v), det, s, e), kind if det == "exposure" else "")
