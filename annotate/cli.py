@@ -22,7 +22,7 @@ from annotate.pipeline import Account, run_augment, run_steps, run_tasks
 from annotate.remote import with_storage
 from annotate.review import export_review, import_review
 from annotate.sidecar import episode_paths, labels_target
-from annotate.textsim import NEAR_THRESHOLD, SEMANTIC_THRESHOLD, get_matcher
+from annotate.textsim import FRAME_THRESHOLD, NEAR_THRESHOLD, SEMANTIC_THRESHOLD, get_matcher
 from annotate.vlm import config_from_env
 from schemas.atomic import writable_dir, writable_file, write_text_atomic
 from schemas.cli import EXIT_FAILED, EXIT_USAGE, console, fail, user_errors
@@ -289,7 +289,8 @@ def dedup_cmd(
     threshold: float | None = typer.Option(
         None,
         help=f"Near-duplicate similarity, 0..1 (default {NEAR_THRESHOLD} lexical, "
-        f"{SEMANTIC_THRESHOLD} semantic).",
+        f"{SEMANTIC_THRESHOLD} semantic; {FRAME_THRESHOLD} where the verb and object tables "
+        "alone make the sentences agree).",
     ),
     method: str = typer.Option(
         "auto",

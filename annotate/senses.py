@@ -4,9 +4,9 @@
 its tables. With a :class:`EmbeddingSense` it also compares, by all-MiniLM-L6-v2 embeddings
 (:mod:`annotate.embed`), what the tables do not list:
 
-- a verb outside the action table ("hit the button", "fire up the stove") may stand for an action
+- a verb outside the action table ("flick the switch", "fire up the stove") may stand for an action
   class of the other sentence when the sentence with one of that class's verbs in its place keeps
-  the meaning (cosine >= ``VERB_FIT``: "hit the button" / "press the button" 0.94) and is closer,
+  the meaning (cosine >= ``VERB_FIT``: "flick the switch" / "press the switch" 0.83) and is closer,
   by ``VERB_MARGIN``, than with a verb of the opposite class (``frames.OPPOSITE_ACTIONS``: the
   embedding puts "open" and "close the drawer" at 0.91, so only the comparison, never the level,
   separates them; "fire up the stove" is 0.862 to "turn on" and 0.819 to "turn off", margin

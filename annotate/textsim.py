@@ -26,33 +26,53 @@ Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match
   of their all-MiniLM-L6-v2 embeddings (``annotate.embed``, extra ``umi-pipeline[semantic]``) is at
   least ``SEMANTIC_THRESHOLD``.
 
-``SEMANTIC_THRESHOLD`` = 0.70 was chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
+Where the tables alone make the two sentences agree (no verb outside them, no noun compared by
+the model) the embedding gate is ``FRAME_THRESHOLD`` = 0.50, elsewhere ``SEMANTIC_THRESHOLD`` = 0.70:
+the frame is then a canonical form of both, and the embedding's cosine mostly measures wording
+("light the burner" / "switch on the stove" 0.60), so a low gate keeps a say for it only where the
+frame is blind. Both were chosen on the labelled set ``tests/data/instruction_paraphrases.tsv``
 (the 113 distinct LIBERO instructions of ``../shared/fixtures/instructions`` grouped by task, plus
 174 paraphrases written for it: 287 texts, 118 tasks; pairs within a task are near duplicates, pairs
-across tasks are not), as the highest threshold with recall >= 0.99 (the object/action check keeps
-precision at 1.0 for any threshold from 0.5 up; a high threshold keeps a say for the embedding where
-that check errs). There, on all 41,041 pairs (309 same-task): precision 1.000, recall 0.997, 0 pairs
-of different tasks matched (recall about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85). The lexical
-rule on the same pairs: recall 0.026.
-The verb table and object rules were written with that set in view, so it flatters them. The first
-held-out set (``instruction_paraphrases_heldout.tsv``, 107 same-task pairs) scored 0.729 recall with
-the tables alone and was then examined while the word-similarity rules of ``annotate.senses`` were
-made (1.000 / 1.000 now: examined, not held out). The second
-(``instruction_paraphrases_heldout2.tsv``: 227 crowd-style paraphrases and 40 hard negatives,
-written before those rules, scored once) is the held-out figure: precision 0.953, recall 0.797, 33
-merges across tasks at its one scoring (842 same-task pairs of 119,616); with two of its labels
-corrected after that (its header says which) 0.962 / 0.798 / 27 (848 pairs), where the tables alone,
-without annotate.senses, give 0.967 / 0.748 / 22 (the 5 more merges: the compound rule, 3, and "the
-stove top" read as the stove, 2). Both are under the targets (recall >= 0.9 at precision >= 0.95, 0
-merges). What it found: merges through count words ("the pair of moka pots" = "the moka pot"), "in"
-against "on top of" the cabinet (prepositions are not compared), a word dropped that names another
-object ("the white mug to the front of the yellow and white mug" reversed), a word outside the
-position list ("the lowest drawer" = "the drawer"), the compound rule for "X of Y" ("the shelf of
-the cabinet" = "the cabinet"), and two labels of the set itself (6 merges, corrected); misses
-through framing words ("for me", "go ahead and"), nouns the model puts apart ("section" /
-"compartment" 0.43, "coffee pot" / "moka pot"), "on" read as a state particle in "press on the
-button", short sentences under 0.70 ("light the burner"), and two verbs both outside the table
-("tap" / "hit").
+across tasks are not) and the first two held-out sets: ``SEMANTIC_THRESHOLD`` as the highest with
+recall >= 0.99 on the labelled set (recall about 0.97 at 0.75, 0.91 at 0.80, 0.86 at 0.85);
+``FRAME_THRESHOLD`` swept from 0.7 down to 0.3 with no merge at any (second held-out set recall
+0.920 at 0.7, 0.947 at 0.6, 0.953 at 0.5, 0.954 at 0.4 and 0.3). On the labelled set's 41,041 pairs
+(309 same-task): precision 1.000, recall 1.000, 0 merges; the lexical rule: recall 0.026.
+
+Five held-out sets, each written blind (by someone who read only the LIBERO instructions, never this
+code nor the failures of the sets before), scored once and then examined while the rules were
+reworked, except the last (precision / recall / merges across tasks at its one blind scoring, then
+with the rules of today; "negatives" are hard negatives, a group each):
+
+- ``instruction_paraphrases_heldout.tsv`` (107 same-task pairs): 0.729 recall with the tables alone
+  at its scoring; 1.000 / 1.000 / 0 today.
+- ``..._heldout2.tsv`` (227 paraphrases, 40 negatives): 0.953 / 0.797 / 33 (0.962 / 0.798 / 27 with
+  two labels corrected); today 1.000 / 0.959 / 0.
+- ``..._heldout3.tsv`` (224 paraphrases, 54 negatives): 0.948 / 0.808 / 44 (the code before it:
+  0.924 / 0.693 / 56); today 1.000 / 0.943 / 0.
+- ``..._heldout4.tsv`` (247 paraphrases, 56 negatives, four writing styles): 0.985 / 0.871 / 21 (the
+  code before the third set's rework: 0.906 / 0.643 / 103); today 1.000 / 0.908 / 0.
+- ``..._heldout5.tsv`` (282 paraphrases, 58 negatives), the held-out figure: precision 1.000,
+  recall 0.917, 0 merges across tasks over 2,307 same-task pairs of 361,382 (the code before the
+  third set's rework: 0.926 / 0.649 / 119). At its scoring it merged 6 pairs, all between its
+  negative "Close the middle layer of the drawer" and the earlier sets' negative "close the middle
+  drawer of the cabinet", which mean the same; its header joins them, nothing else changed. Two
+  earlier sets' negatives were joined in the same way (their headers say which).
+
+What the reworks added, each for a failure of a set before: possessives read as "of" ("the
+cabinet's top drawer"), count words with "of" ("both of the moka pots"), "-most" and "lowest"
+positions, "on (the) top of" and "in" kept apart for what has an inside (a cabinet, a drawer) and
+for shelves, a side or position before "of" as a place ("to the right of the plate" is not "the
+right plate", "the top of the cabinet" not its top layer), attributes compared per object, each
+object's verb ("close the bottom drawer and open the top one" is not the other way round),
+"stack" as placing, particles before "of" as prepositions ("pull the block out of the drawer"),
+"press on" as pressing, "the right one" / "the one on the left" resolved to an earlier object, a
+repeated object ("and close the drawer") read as "it", objects joined by "and" in any order, a
+terse placement without a verb ("bowl on stove"), framing words ("go ahead and", "for me"). What
+the held-out set still misses (0.083 of its pairs): nouns the model puts apart ("section" /
+"compartment", "layer" / "drawer", "drawer" / "cabinet" of one scene), "slide it under" read as
+pushing, wrappers ("the bottle of salad dressing"), "I'd like you to", two clauses swapped, a count
+on one side only ("put both bowls in the tray"), and "get the stove going".
 ``benchmarks/annotate.py --language-only`` prints all of these.
 """
 
@@ -73,6 +93,7 @@ __all__ = [
     "FILLERS",
     "NEAR_THRESHOLD",
     "SEMANTIC_THRESHOLD",
+    "FRAME_THRESHOLD",
     "normalize",
     "similarity",
     "near_duplicate",
@@ -87,6 +108,7 @@ __all__ = [
 FILLERS = frozenset({"the", "a", "an", "your", "please"})
 NEAR_THRESHOLD = 0.85
 SEMANTIC_THRESHOLD = 0.70
+FRAME_THRESHOLD = 0.50
 _NON_WORD = re.compile(r"[^\w\s]|_", re.UNICODE)
 
 
@@ -164,6 +186,7 @@ class SemanticMatcher:
         embedder: Embedder,
         threshold: float = SEMANTIC_THRESHOLD,
         lexical_threshold: float = NEAR_THRESHOLD,
+        frame_threshold: float | None = None,
     ) -> None:
         from annotate.frames import frame
         from annotate.senses import EmbeddingSense
@@ -172,6 +195,7 @@ class SemanticMatcher:
         self.sense = EmbeddingSense(embedder)
         self.threshold = threshold
         self.lexical_threshold = lexical_threshold
+        self.frame_threshold = FRAME_THRESHOLD if frame_threshold is None else frame_threshold
         self._frame = frame
         self._frames: dict[str, Frame] = {}
 
@@ -192,14 +216,16 @@ class SemanticMatcher:
 
         fa, fb = self._frame_of(a), self._frame_of(b)
         cos = self.cosine(a, b)
-        ok, why = agree(fa, fb, self.sense)
+        by_tables = agree(fa, fb)[0]
+        ok, why = (True, "") if by_tables else agree(fa, fb, self.sense)
         if not ok:
             return Match(False, cos, "", why)
         if near_duplicate(a, b, self.lexical_threshold):
             return Match(True, similarity(a, b), "lexical")
-        if cos >= self.threshold:
+        level = self.frame_threshold if by_tables else self.threshold
+        if cos >= level:
             return Match(True, cos, "semantic")
-        return Match(False, cos, "", f"embedding similarity {cos:.3f} < {self.threshold}")
+        return Match(False, cos, "", f"embedding similarity {cos:.3f} < {level}")
 
 
 def get_matcher(

@@ -18,8 +18,9 @@ Language (``--language-only`` runs just this part; ``--no-language`` skips it wh
 near-duplicate detection on the labelled set
 ``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
 task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
-semantic matcher; the same on the first held-out paraphrases, examined while the word-similarity
-rules were made, and on the second, written before them: the held-out figure) and
+semantic matcher; the same on the held-out paraphrase sets 1-4, each scored once blind and then
+examined while the rules were reworked, and on set 5, written blind after them: the held-out
+figure) and
 de-duplication with each group's texts split in halves (train / test); diversity of the variants
 over a grid of labels (every primitive x hand x 3 objects): ``distinct_1`` / ``distinct_2``
 (distinct word uni- / bigrams over all n-grams of a label's variants, averaged over labels) and
@@ -184,15 +185,12 @@ def _language(use_llm: bool) -> dict:
     out: dict = {}
     if LIBERO.exists():
         groups = _metrics.load_groups(LIBERO)
-        # The first held-out set was examined while the word-similarity rules (annotate.senses)
-        # were made; the second was written before them and is the held-out figure.
-        examined = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT)
-        every = _metrics.load_groups(
-            LIBERO, _metrics.PARAPHRASES, _metrics.HELDOUT, _metrics.HELDOUT2
-        )
+        *examined_sets, heldout_set = _metrics.HELDOUT_SETS
+        examined = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, *examined_sets)
+        every = _metrics.load_groups(LIBERO, _metrics.PARAPHRASES, *_metrics.HELDOUT_SETS)
 
-        def texts_of(path: Path) -> set[str]:
-            rows = [x.split("\t") for x in path.read_text("utf-8").splitlines()[1:]]
+        def texts_of(*paths: Path) -> set[str]:
+            rows = [x.split("\t") for p in paths for x in p.read_text("utf-8").splitlines()[1:]]
             return {r[1] for r in rows if len(r) == 3 and not r[0].startswith("#")}
 
         keep = ("precision", "recall", "positive_pairs", "negative_pairs", "merges_across_tasks")
@@ -201,8 +199,8 @@ def _language(use_llm: bool) -> dict:
             matchers["semantic"] = SemanticMatcher(emb)
         for name, m in matchers.items():
             r = _metrics.pair_scores(m, groups)
-            e = _metrics.pair_scores(m, examined, focus=texts_of(_metrics.HELDOUT))
-            h = _metrics.pair_scores(m, every, focus=texts_of(_metrics.HELDOUT2))
+            e = _metrics.pair_scores(m, examined, focus=texts_of(*examined_sets))
+            h = _metrics.pair_scores(m, every, focus=texts_of(heldout_set))
             sh = _metrics.split_halves(m, groups)
             out[f"pairs_{name}"] = {k: r[k] for k in ("texts", "groups", *keep)} | {
                 "merges": r["merges"]

@@ -184,8 +184,11 @@ def baseline_docs(sig, common_primitive: str) -> dict[str, Doc]:
 # ---- near-duplicate detection on a labelled set of same-task groups ----
 
 PARAPHRASES = Path(__file__).resolve().parents[1] / "tests" / "data" / "instruction_paraphrases.tsv"
-HELDOUT = PARAPHRASES.with_name("instruction_paraphrases_heldout.tsv")
-HELDOUT2 = PARAPHRASES.with_name("instruction_paraphrases_heldout2.tsv")
+# Held-out paraphrase sets in the order they were written; each was scored once blind and then
+# examined while the rules were reworked, except the last: the held-out figure.
+HELDOUT_SETS = tuple(
+    PARAPHRASES.with_name(f"instruction_paraphrases_heldout{k}.tsv") for k in ("", 2, 3, 4, 5)
+)
 
 
 def load_groups(libero_tsv: Path, *paraphrases: Path) -> list[tuple[str, str]]:

@@ -116,16 +116,49 @@ def test_frames_keep_actions_objects_and_hands_apart() -> None:
         assert not ok and why, (a, b)
 
 
+def test_frames_read_objects_as_meant() -> None:
+    """Per object: its verb, its attributes and its place; possessives, "one", "and", terse forms."""
+    same = [
+        ("open the cabinet's top drawer", "open the top drawer of the cabinet"),
+        ("close the bottom drawer, then pull open the top one", "shut the bottom drawer, open the top one"),
+        ("put the butter and the soup in the basket", "put the soup and the butter in the basket"),
+        ("stack the bowl on the right onto the one on the left", "stack the right bowl on the left bowl"),
+        ("put the jam in the top drawer and close the drawer", "put the jam in the top drawer, shut it"),
+        ("place the frontmost black bowl on the plate", "put the front black bowl on the plate"),
+        ("bowl on stove", "put the bowl on the stove"),
+        ("go ahead and shut the drawer for me", "close the drawer"),
+        ("set both of the moka pots on the stove", "put the two moka pots on the stove"),
+    ]  # fmt: skip
+    for a, b in same:
+        assert agree(frame(a), frame(b))[0], (a, b)
+    different = [
+        ("close the bottom drawer, open the top drawer", "open the bottom drawer, close the top drawer"),
+        ("put the black bowl in the cabinet", "put the black bowl on top of the cabinet"),
+        ("put the red mug on the right plate", "put the red mug to the right of the plate"),
+        ("put the cup in front of the red and white cup", "put the red and white cup in front of the cup"),
+        ("set both of the moka pots on the stove", "put the moka pot on the stove"),
+        ("put the right-hand moka pot on the stove", "put the moka pot on the stove"),
+        ("turn on the stove and put the moka pot next to it", "turn on the stove and put the moka pot on it"),
+        ("place the book on top of the shelf", "place the book on the shelf"),
+        ("open the lowest drawer", "open the drawer"),
+    ]  # fmt: skip
+    for a, b in different:
+        ok, why = agree(frame(a), frame(b))
+        assert not ok and why, (a, b)
+    assert frame("put the right-hand moka pot on the stove").hand is None
+    assert frame("grab the red cup with the right hand").hand == "right"
+
+
 def test_sense_places_words_outside_the_tables(embedder: embed.Embedder) -> None:
     """Verbs and nouns no table lists, compared by the model, with the opposites guard."""
     sense = EmbeddingSense(embedder)
     same = [
-        ("hit the button", "press the button"),
+        ("flick the switch", "press the switch"),
         ("fire up the stove", "turn on the stove"),
         ("grab the milk and toss it into the basket", "pick up the milk and put it in the basket"),
         ("yank the cup out of the drawer", "take the cup from the drawer"),
+        ("pull the red block out of the drawer", "take the red block out of the drawer"),
         ("open the microwave oven", "open the microwave"),
-        ("place the moka pot onto the stove top", "put the moka pot on the stove"),
         ("put the milk in the fridge", "put the milk in the refrigerator"),
     ]
     for a, b in same:
@@ -146,6 +179,10 @@ def test_sense_places_words_outside_the_tables(embedder: embed.Embedder) -> None
     for a, b in different:
         ok, why = agree(frame(a), frame(b), sense)
         assert not ok and why, (a, b)
+    # a place after its object is read by the tables: "on the stove top" is "on top of the stove"
+    assert agree(
+        frame("place the moka pot onto the stove top"), frame("put the moka pot on the stove")
+    )[0]
     # a particle decides without the model: "shut off" is "turn off", never "turn on"
     assert agree(frame("shut off the stove"), frame("turn the stove off"))[0]
     assert not agree(frame("shut off the stove"), frame("switch on the stove"), sense)[0]
