@@ -7,8 +7,9 @@ Labels are v1 sidecars (``schemas/labels_v1.md``); MCAPs are never rewritten. Mo
 with accounts), ``review`` (export / import), ``augment`` (grammar variants), ``paraphrase`` (LLM
 variants, checked and cached), ``chat`` (the OpenAI-compatible client of ``vlm`` and
 ``paraphrase``), ``textsim`` (normalisation, the lexical and semantic matchers), ``frames`` (a
-sentence's actions, objects and hand), ``embed`` (the packaged sentence-embedding model),
-``dedup``, ``cli`` (``umi annotate``).
+sentence's actions, objects and hand), ``agreement`` (whether two frames may be one instruction),
+``senses`` (word similarity where the tables end), ``embed`` (the packaged sentence-embedding
+model), ``dedup``, ``cli`` (``umi annotate``).
 
 For the demo: :func:`annotate.pipeline.label_folder` (tasks + steps + augment into a labels folder).
 """

@@ -1,58 +1,45 @@
-"""What an instruction does to what: its actions, its object words and its hand, for agreement checks.
+"""What an instruction does to what: its actions, its object words and its hand, as a :class:`Frame`.
 
 Embedding similarity alone cannot tell "open the drawer" from "close the drawer" (cosine 0.91 with
 all-MiniLM-L6-v2) or the red block from the blue one. :func:`frame` reads a sentence into
 
 - ``actions``: the set of action classes of its verbs (``ACTIONS``: synonyms map to one class,
   phrasal verbs by their particle, "turn the stove on" = "switch on the stove" = ``turn_on``; "pick X
-  and place it" counts as ``put`` alone, since putting implies taking);
+  and place it" counts as ``put`` alone, since putting implies taking); a verb outside the table
+  is kept as "?verb" (``Frame.unknown``) for ``annotate.agreement`` to place;
 - ``keys``: its object and location words in order, each by its class (``NOUN_SYNONYMS``: "mug" =
   "cup"; plurals singular), with attribute words (colours, sides, positions, "under", "between")
   marked as such;
-- ``hand``: "left" / "right" / "both" when a hand, gripper or arm is named.
+- ``phrases``: one :class:`Phrase` per object as the sentence means it (``_resolve``): its words,
+  its head noun, the verb it belongs to and the place a preposition gives it ("in", "on", "top");
+  "the right one" is the earlier object's noun, a repeated object is "it", objects joined by "and"
+  come in a fixed order, a possessive is "of" ("the cabinet's top drawer" = "the top drawer of the
+  cabinet"), a side or position before "of" is a place ("to the right of the plate", "-of"), one
+  after its noun too ("the table center" = "the center of the table");
+- ``hand``: "left" / "right" / "both" when a hand, gripper or arm is named ("the right-hand pot"
+  names a side, not a hand).
 
-:func:`agree` says whether two frames may be the same instruction: the same action classes, the
-same attribute words, hands that do not contradict, and object phrases that agree one by one:
-the same attributes, the same verb ("close the bottom drawer and open the top one" is not the
-reverse), no contradicting place (``_place_kind``: "in" the cabinet is not "on top of" it) and
-object words of which one sequence is a subsequence of the other (words may be dropped, "the
-bottom drawer of the cabinet" = "the bottom drawer", never replaced or reordered: "stack the left
-bowl on the right bowl" is not "stack the right bowl on the left bowl"). Phrases are read as meant
-(``_resolve``): "the right one" is the earlier object's noun, a repeated object is "it", objects
-joined by "and" come in a fixed order, a possessive is "of" ("the cabinet's top drawer").
-With a :class:`Sense` (``annotate.senses``, the embedding model),
-``agree`` also places what the tables lack: a verb outside ``ACTIONS`` (kept as "?verb") may stand
-for an action class of the other sentence, unless an explicit guard rules it out
-(``OPPOSITE_ACTIONS``; a particle: "shut off" is never "turn_on"; a goal or source preposition:
-"toss it into" is no "take"; a negating prefix: "unfold"); one noun may stand for another, and a compound
-for a shorter name ("the microwave oven" / "the microwave"). State particles give a class with any
-verb outside put/take ("shut off the stove", "flip the stove on"); a position word after its noun
-is a place by it ("the table center" = "the center of the table", "on the stove top" = "on top of
-the stove"). :func:`same_content` is stricter (object words equal) and
-:func:`simplifies` allows attributes and the hand to be dropped, for augmentation.
+State particles give a class with any verb outside put/take ("shut off the stove", "flip the stove
+on"); a sentence without a verb that puts an object somewhere is a placement ("bowl on stove").
+Whether two frames may be the same instruction is ``annotate.agreement``'s question.
 """
 
 from __future__ import annotations
 
-import itertools
 import re
 import unicodedata
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
-from typing import Protocol
 
 __all__ = [
     "ACTIONS",
     "NOUN_SYNONYMS",
-    "OPPOSITE_ACTIONS",
+    "PARTICLES",
     "Frame",
     "Phrase",
     "Verb",
-    "Sense",
     "frame",
-    "agree",
-    "same_content",
-    "simplifies",
+    "fold_actions",
 ]
 
 # Action classes: single verbs, and verb + particle (the particle within 4 words after the verb).
@@ -83,7 +70,7 @@ ACTIONS: dict[str, str] = {
     **dict.fromkeys("manipulate handle".split(), "other"),
 }
 # verb -> {particle: class}; the particle overrides the verb's own class.
-_PARTICLES: dict[str, dict[str, str]] = {
+PARTICLES: dict[str, dict[str, str]] = {
     "turn": {"on": "turn_on", "off": "turn_off"},
     "switch": {"on": "turn_on", "off": "turn_off"},
     "power": {"on": "turn_on", "off": "turn_off"},
@@ -93,7 +80,7 @@ _PARTICLES: dict[str, dict[str, str]] = {
     "swing": {"open": "open", "shut": "close", "closed": "close"},
     "let": {"go": "release"},
 }
-_PARTICLE_WORDS = {p for d in _PARTICLES.values() for p in d}
+_PARTICLE_WORDS = {p for d in PARTICLES.values() for p in d}
 # Particles and resultatives that name the state an action leaves behind, with any verb outside
 # the put/take classes (there "on"/"off" are prepositions: "take the pot off the stove"): "shut off
 # the stove", "flip the stove on", "kick the drawer shut".
@@ -107,32 +94,6 @@ _STATE_PARTICLES = {
 # Particles of a verb outside the table ("fire up the stove"): part of the verb. Not "in", "out",
 # "over": before a noun phrase they are prepositions as often ("the butter in the basket").
 _VERB_PARTICLES = {"up", "down", "away"}
-# The small explicit list of opposites the embedding cannot tell apart (it puts "open" and "close
-# the drawer" at 0.91): an action class and its opposite, and what a particle rules out.
-OPPOSITE_ACTIONS = {
-    "turn_on": "turn_off",
-    "turn_off": "turn_on",
-    "open": "close",
-    "close": "open",
-    "take": "put",
-    "put": "take",
-}
-_PARTICLE_RULES_OUT = {
-    "on": {"turn_off", "close"},
-    "up": {"turn_off", "close", "put"},
-    "off": {"turn_on", "open"},
-    "down": {"take", "turn_on"},
-    "out": {"close", "put"},
-    "in": {"take", "open"},
-    "open": {"close"},
-    "shut": {"open"},
-    "closed": {"open"},
-}
-_NEGATING_PREFIXES = ("un", "dis")
-# Where the object goes after a verb outside the table: a goal makes it a placement ("toss it into
-# the basket"), a source a removal ("yank it out of the drawer").
-_GOALS = {"into", "onto", "in", "on", "inside", "to", "toward", "towards", "atop", "upon"}
-_SOURCES = {"from", "off", "out"}
 NOUN_SYNONYMS: dict[str, str] = {
     "mug": "cup",
     "dish": "plate",
@@ -194,26 +155,11 @@ _BOUNDARY = set(
 # Words that only wrap an object: "the cream cheese box" = "the cream cheese", "the microwave door"
 # = "the microwave", "the right side of the plate" = "the right of the plate".
 _WRAPPERS = set("box carton door layer side package packet can jar container".split())
-# In a container or on it: "put the bowl in the cabinet" is not "on (top of) the cabinet". Only
-# for what has an inside apart from its top: "in the tray" is "on the tray", "on the rack" "in" it.
+# The place a preposition names: in a container or on a surface (``annotate.agreement`` says
+# where the two differ).
 _PLACES = dict.fromkeys(("in", "into", "inside", "within"), "in") | dict.fromkeys(
     ("on", "onto", "upon", "atop"), "on"
 )
-_ENCLOSURES = set(
-    "cabinet drawer microwave oven fridge refrigerator box closet dishwasher wardrobe".split()
-)
-# What has shelves: "on the shelf" is "in" it, "on top of the shelf" another place.
-_SHELVES = {"shelf", "rack", "bookshelf"}
-
-
-def _place_kind(head: str | None, place: str) -> str:
-    if head in _ENCLOSURES:
-        return "in" if place == "in" else "on"  # on (top of) the cabinet
-    if head in _SHELVES:
-        return "top" if place == "top" else "on"
-    return "on"  # "in the tray" is "on the tray"
-
-
 _COUNTS = {"both": "2", "two": "2", "three": "3", "pair": "2"}
 _HAND_NOUNS = {"hand", "hands", "gripper", "grippers", "arm", "arms"}
 # Words that carry neither action nor object: articles, pronouns, plain prepositions, adverbs,
@@ -245,7 +191,7 @@ _NOT_VERBS = (
 # Words after "left hand"/"right hand" that show it is the hand, not a side ("the right-hand pot").
 _NOT_OBJECTS = _IGNORE | _BOUNDARY | _HAND_NOUNS | {"and", "then"}
 # Words that end what a possessive names ("the cabinet's top drawer, then ...").
-_NOT_POSSESSED = _IGNORE | _BOUNDARY | set(ACTIONS) | set(_PARTICLES)
+_NOT_POSSESSED = _IGNORE | _BOUNDARY | set(ACTIONS) | set(PARTICLES)
 _TOKEN = re.compile(r"'s\b|[^\W_]+", re.UNICODE)
 
 
@@ -342,7 +288,8 @@ def frame(text: str) -> Frame:
                 skip |= {i - 1, i}
             else:
                 skip.add(i)
-    # "on (the) top of X" is "on X", a place "top" (``_place_kind``); "off the top of X" "off X".
+    # "on (the) top of X" is "on X", a place "top" (``annotate.agreement.place_kind``), and "off
+    # the top of X" "off X".
     on_top: set[int] = set()
     for i in range(len(words) - 2):
         if words[i] in ("on", "onto", "at", "off", "from"):
@@ -354,12 +301,12 @@ def frame(text: str) -> Frame:
     for i, w in enumerate(words):
         if i in skip:
             continue
-        if w in _PARTICLES:
+        if w in PARTICLES:
             for j in range(i + 1, min(len(words), i + 8)):
                 if words[j] in ("and", "then"):
                     break
-                if words[j] in _PARTICLES[w] and j not in skip and not _is_preposition(words, j):
-                    acts[i] = _PARTICLES[w][words[j]]
+                if words[j] in PARTICLES[w] and j not in skip and not _is_preposition(words, j):
+                    acts[i] = PARTICLES[w][words[j]]
                     skip |= {i, j}
                     break
             else:
@@ -378,7 +325,7 @@ def frame(text: str) -> Frame:
             skip |= {i} if sp is None else {i, sp}
     unknown = _unknown_verbs(words, skip, acts)
     actions = [c for _, c in sorted(acts.items())]
-    verbs = {i for i in skip if words[i] in ACTIONS or words[i] in _PARTICLES}
+    verbs = {i for i in skip if words[i] in ACTIONS or words[i] in PARTICLES}
     verbs |= {i for v in unknown for i in v.at}
     phrases: list[_Draft] = []
     cur = _Draft()
@@ -450,7 +397,7 @@ def frame(text: str) -> Frame:
         actions = ["put", *actions]  # a terse placement: "bowl on stove", "pudding into the drawer"
         for d in lead:
             d.action = "put"
-    folded = _fold(actions)
+    folded = fold_actions(actions)
 
     def of_phrase(c: str | None) -> str | None:
         # Take and put move an object alike ("pick up X and put it" = "put X"); the frame's
@@ -599,7 +546,7 @@ def _is_preposition(words: list[str], j: int) -> bool:
     return words[j] in ("out", "off") and j + 1 < len(words) and words[j + 1] == "of"
 
 
-def _fold(classes: Iterable[str]) -> frozenset[str]:
+def fold_actions(classes: Iterable[str]) -> frozenset[str]:
     acts = set(classes)
     if "put" in acts:
         acts.discard("take")
@@ -671,143 +618,3 @@ def _ends_phrase(words: list[str], i: int, verbs: set[int]) -> bool:
 def _is_verb_position(words: list[str], i: int) -> bool:
     """'open'/'close' as a verb: not right after an article ("the open drawer")."""
     return not (i and words[i - 1] in ("the", "a", "an", "is", "are", "be"))
-
-
-def _hands_agree(a: Frame, b: Frame) -> bool:
-    return a.hand is None or b.hand is None or a.hand == b.hand
-
-
-class Sense(Protocol):
-    """Word and phrase similarity for what the tables do not list (``annotate.senses``)."""
-
-    def verb_fits(self, f: Frame, verb: Verb, action: str, versus_opposite: bool) -> bool:
-        """``verb`` may stand for ``action`` in ``f`` (and, with ``versus_opposite``, not for the
-        opposite class: False where a guard has ruled the opposite out already)."""
-        ...
-
-    def same_noun(self, a: str, b: str) -> bool: ...
-
-    def same_phrase(self, short: tuple[str, ...], long: tuple[str, ...]) -> bool: ...
-
-
-def action_forms(action: str) -> list[str]:
-    """Every verb of the tables for an action class ("turn_on": "ignite", "turn on", ...)."""
-    forms = [w for w, c in ACTIONS.items() if c == action]
-    forms += [f"{v} {p}" for v, d in _PARTICLES.items() for p, c in d.items() if c == action]
-    return forms
-
-
-def _ruled_out(f: Frame, verb: Verb) -> set[str]:
-    """The explicit guards: the classes a particle rules out ("shut off" is never "turn_on"), put
-    or take by where the object goes, and every class for a negated known verb ("unfold")."""
-    first, *rest = verb.text.split()
-    if any(first.startswith(x) and first[len(x) :] in ACTIONS for x in _NEGATING_PREFIXES):
-        return set(ACTIONS.values())
-    out = {c for p in rest for c in _PARTICLE_RULES_OUT.get(p, ())}
-    for w in f.words[verb.at[-1] + 1 :]:
-        if w in ("and", "then"):
-            break
-        if w in _GOALS or w in _SOURCES:
-            out.add("take" if w in _GOALS else "put")
-            break
-    return out
-
-
-def _readings(f: Frame, other: Frame, sense: Sense) -> set[frozenset[str]]:
-    """The action sets ``f`` may have: each verb outside the table stays itself or takes a class
-    of ``other`` that it fits."""
-    targets = sorted({c for c in other.classes if not c.startswith("?")})
-    choices: list[list[str]] = []
-    for v in f.unknown:
-        no = _ruled_out(f, v)
-        fits = [
-            c
-            for c in targets
-            if c not in no and sense.verb_fits(f, v, c, OPPOSITE_ACTIONS.get(c) not in no)
-        ]
-        choices.append(["?" + v.text, *fits])
-    readings: set[frozenset[str]] = set()
-    for combo in itertools.product(*choices):
-        sub = dict(zip(("?" + v.text for v in f.unknown), combo, strict=True))
-        readings.add(_fold(sub.get(c, c) for c in f.classes))
-    return readings
-
-
-def _actions_agree(a: Frame, b: Frame, sense: Sense | None) -> bool:
-    if a.actions == b.actions:
-        return True
-    if sense is None or not (a.unknown or b.unknown):
-        return False
-    return bool(_readings(a, b, sense) & _readings(b, a, sense))
-
-
-def _phrases_agree(pa: Phrase, pb: Phrase, sense: Sense | None) -> bool:
-    # Attributes belong to their object: "the white mug in front of the yellow and white mug" is
-    # not "the yellow and white mug in front of the white mug".
-    if pa.words - set(pa.nouns) != pb.words - set(pb.nouns):
-        return False
-    if pa.place and pb.place and _place_kind(pa.head, pa.place) != _place_kind(pa.head, pb.place):
-        return False
-    if pa.action and pb.action and pa.action != pb.action:
-        return False  # "close the bottom drawer and open the top one" is not the other way round
-    if pa.head == pb.head and (pa.words <= pb.words or pb.words <= pa.words):
-        return True
-    na, nb = set(pa.nouns), set(pb.nouns)
-    if sense is None or not na or not nb:
-        return False
-    if na < nb or nb < na:  # a compound for a shorter name: "the microwave oven", "the stove top"
-        short, long = (pa, pb) if na < nb else (pb, pa)
-        if long.head_of and long.head not in short.nouns:
-            return False  # "the shelf of the cabinet" is a part, not the cabinet
-        return sense.same_phrase(short.nouns, long.nouns)
-    only_a, only_b = na - nb, nb - na
-    if len(only_a) == 1 == len(only_b):  # one noun for another: "the fridge", "the refrigerator"
-        return sense.same_noun(only_a.pop(), only_b.pop())
-    return False
-
-
-def agree(a: Frame, b: Frame, sense: Sense | None = None) -> tuple[bool, str]:
-    """(may be the same instruction, why not): for de-duplication. With ``sense``, verbs outside
-    the table and nouns that differ are compared by their embeddings (``annotate.senses``)."""
-    if not _actions_agree(a, b, sense):
-        return False, f"actions differ ({', '.join(sorted(a.actions)) or 'none'} vs " + (
-            f"{', '.join(sorted(b.actions)) or 'none'})"
-        )
-    if a.attributes != b.attributes:
-        return False, (
-            f"attributes differ ({' '.join(a.attributes) or 'none'} vs "
-            f"{' '.join(b.attributes) or 'none'})"
-        )
-    if not _hands_agree(a, b):
-        return False, f"hands differ ({a.hand} vs {b.hand})"
-    diff = f"objects differ ({' '.join(a.nouns) or 'none'} vs {' '.join(b.nouns) or 'none'})"
-    if len(a.phrases) != len(b.phrases):
-        return False, diff
-    for pa, pb in zip(a.phrases, b.phrases, strict=True):
-        if not _phrases_agree(pa, pb, sense):
-            return False, diff
-    return True, ""
-
-
-def same_content(original: Frame, variant: Frame) -> tuple[bool, str]:
-    """A rewrite: the same actions, object words (any order) and hand as the original."""
-    if original.actions != variant.actions:
-        return False, "action changed"
-    if sorted(original.keys) != sorted(variant.keys):
-        return False, "object changed"
-    if original.hand != variant.hand:
-        return False, "hand changed"
-    return True, ""
-
-
-def simplifies(original: Frame, variant: Frame) -> tuple[bool, str]:
-    """A simplified variant: the same actions and object head; attributes or the hand may go."""
-    if original.actions != variant.actions:
-        return False, "action changed"
-    if variant.hand is not None and variant.hand != original.hand:
-        return False, "hand changed"
-    if not set(variant.keys) <= set(original.keys):
-        return False, "object changed"
-    if original.nouns and (not variant.nouns or variant.nouns[-1] != original.nouns[-1]):
-        return False, "object dropped"
-    return True, ""

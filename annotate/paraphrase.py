@@ -10,8 +10,8 @@ details as RDT2's examples do ("Place the knife on the left."), as ``{"rewrites"
 - not an exact or near duplicate (``textsim``: normalised text, lexical rule) of the sentence, of
   another variant kept, or of the grammar's own sentence;
 - its meaning: a rewrite names the same action classes, object words and hand as the sentence
-  (``frames.same_content``); a simplified one the same actions and object head, attributes and
-  the hand optional (``frames.simplifies``).
+  (``agreement.same_content``); a simplified one the same actions and object head, attributes and
+  the hand optional (``agreement.simplifies``).
 
 A reply that is not JSON, or gives too few good variants, is asked again (``retries``, with the
 reasons); what is still missing is filled from the grammar (``annotate.augment``), so a step always
@@ -27,9 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from annotate.agreement import same_content, simplifies
 from annotate.augment import N_REWRITES, N_SIMPLIFIED, generate_variants
 from annotate.chat import ChatError, chat, parse_json_object
-from annotate.frames import frame, same_content, simplifies
+from annotate.frames import frame
 from annotate.textsim import near_duplicate, normalize
 from schemas.atomic import write_text_atomic
 

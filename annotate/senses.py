@@ -1,13 +1,13 @@
 """Word and phrase similarity from the packaged sentence model, for what the frame tables lack.
 
-:func:`annotate.frames.agree` compares the action classes and object words of two instructions by
+:func:`annotate.agreement.agree` compares the action classes and object words of two instructions by
 its tables. With a :class:`EmbeddingSense` it also compares, by all-MiniLM-L6-v2 embeddings
 (:mod:`annotate.embed`), what the tables do not list:
 
 - a verb outside the action table ("flick the switch", "fire up the stove") may stand for an action
   class of the other sentence when the sentence with one of that class's verbs in its place keeps
   the meaning (cosine >= ``VERB_FIT``: "flick the switch" / "press the switch" 0.83) and is closer,
-  by ``VERB_MARGIN``, than with a verb of the opposite class (``frames.OPPOSITE_ACTIONS``: the
+  by ``VERB_MARGIN``, than with a verb of the opposite class (``agreement.OPPOSITE_ACTIONS``: the
   embedding puts "open" and "close the drawer" at 0.91, so only the comparison, never the level,
   separates them; "fire up the stove" is 0.862 to "turn on" and 0.819 to "turn off", margin
   0.043, while "kill the stove" leans the wrong way by 0.012 and "douse the stove" by 0.023, so
@@ -36,7 +36,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from annotate.frames import OPPOSITE_ACTIONS, Frame, Verb, action_forms
+from annotate.agreement import OPPOSITE_ACTIONS, action_forms
+from annotate.frames import Frame, Verb
 
 if TYPE_CHECKING:
     from annotate.embed import Embedder
@@ -50,7 +51,7 @@ PHRASE_SAME = 0.82
 
 
 class EmbeddingSense:
-    """:class:`annotate.frames.Sense` by the embedder's cosines (memoised by the embedder)."""
+    """:class:`annotate.agreement.Sense` by the embedder's cosines (memoised by the embedder)."""
 
     def __init__(
         self,

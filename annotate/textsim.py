@@ -18,7 +18,7 @@ Two matchers behind one interface (:class:`Matcher`: ``prepare(texts)``, ``match
 
 - :class:`LexicalMatcher`: ``near_duplicate`` above; needs nothing installed (the fallback).
 - :class:`SemanticMatcher`: same meaning with the same object and action. The action classes,
-  attribute, object and hand words of both sentences must agree (``annotate.frames.agree``: a
+  attribute, object and hand words of both sentences must agree (``annotate.agreement.agree``: a
   verb-synonym table and the object words in order, so "open"/"close the drawer" or "the red"/"the
   blue block" never match; what the tables lack, verbs outside them, one noun for another and
   compounds, is compared by the model's word and phrase embeddings, ``annotate.senses``, behind
@@ -212,7 +212,7 @@ class SemanticMatcher:
         return self.embedder.cosine(a, b)
 
     def match(self, a: str, b: str) -> Match:
-        from annotate.frames import agree
+        from annotate.agreement import agree
 
         fa, fb = self._frame_of(a), self._frame_of(b)
         cos = self.cosine(a, b)

@@ -20,8 +20,9 @@ import pytest
 from typer.testing import CliRunner
 
 from annotate import embed
+from annotate.agreement import agree
 from annotate.cli import app
-from annotate.frames import agree, frame
+from annotate.frames import frame
 from annotate.paraphrase import LLMParaphraser, check_variants
 from annotate.senses import EmbeddingSense
 from annotate.textsim import (
