@@ -48,6 +48,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import multiprocessing
 import shutil
 import sys
 import time
@@ -78,6 +79,9 @@ RESOLUTION = (320, 240)
 # Not less: at 160x120 the finger tags of some human-level rigs are too small to read (157 clean
 # episodes: 14 flagged under 90 % tag detection while the truth saw the tags in every frame, and
 # the gaps split sessions into fragments, 19 episodes where 320x240 gives 10 with no such flag).
+# Workers start afresh: forked from a process whose decoder and OpenCV threads ran (building
+# the sessions), they could inherit a held lock and wait on it for ever.
+_SPAWN = multiprocessing.get_context("spawn")
 POP_RESOLUTION = (320, 240)
 POP_MINUTES = 2.0
 POP_SEED0 = 1101
@@ -561,7 +565,7 @@ def score_population(score: Score, sweeps, population: dict[str, Path], jobs: in
         first += len(episode_rows(eps))
     features: dict[str, dict] = {}
     flagged: dict[str, list] = {}
-    with ProcessPoolExecutor(jobs) as pool:
+    with ProcessPoolExecutor(jobs, mp_context=_SPAWN) as pool:
         for out in pool.map(score_session_cached, tasks):
             score.merge(out["score"])
             sweeps.merge(out["sweeps"])
@@ -688,7 +692,7 @@ def main() -> None:
     score = Score()
     sweeps = qc_sweep.Sweeps()
     n_clean = score_population(score, sweeps, population, args.jobs)
-    with ProcessPoolExecutor(args.jobs) as pool:
+    with ProcessPoolExecutor(args.jobs, mp_context=_SPAWN) as pool:
         for state in pool.map(score_fault_session, fault_tasks(folders, args.work)):
             score.merge(state)
     per = {}
