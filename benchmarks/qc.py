@@ -75,13 +75,14 @@ from curate.image_pass import image_stats  # noqa: E402
 from schemas import catalog  # noqa: E402
 from schemas.atomic import open_atomic  # noqa: E402
 
+# Workers start afresh: forked from a process whose decoder and OpenCV threads ran (building
+# the sessions), they could inherit a held lock and wait on it for ever.
+_SPAWN = multiprocessing.get_context("spawn")
+
 RESOLUTION = (320, 240)
 # Not less: at 160x120 the finger tags of some human-level rigs are too small to read (157 clean
 # episodes: 14 flagged under 90 % tag detection while the truth saw the tags in every frame, and
 # the gaps split sessions into fragments, 19 episodes where 320x240 gives 10 with no such flag).
-# Workers start afresh: forked from a process whose decoder and OpenCV threads ran (building
-# the sessions), they could inherit a held lock and wait on it for ever.
-_SPAWN = multiprocessing.get_context("spawn")
 POP_RESOLUTION = (320, 240)
 POP_MINUTES = 2.0
 POP_SEED0 = 1101
