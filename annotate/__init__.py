@@ -2,7 +2,8 @@
 
 Labels are v1 sidecars (``schemas/labels_v1.md``); MCAPs are never rewritten. Modules, one job each:
 ``signals`` (per-frame motion), ``motion`` (strokes, gripper actions), ``clips`` (stage 1),
-``steps`` (stage 2 rules), ``propose`` (labels documents), ``backends`` / ``vlm`` (labellers),
+``atoms`` (one arm's strokes and gripper actions, labelled), ``steps`` (stage 2: the arms on
+one timeline), ``propose`` (labels documents), ``backends`` / ``vlm`` (labellers),
 ``sidecar`` (paths, human edits, idempotent writes), ``pipeline`` (the stages over many episodes,
 with accounts), ``review`` (export / import), ``augment`` (grammar variants), ``paraphrase`` (LLM
 variants, checked and cached), ``chat`` (the OpenAI-compatible client of ``vlm`` and

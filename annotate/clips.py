@@ -4,7 +4,7 @@ An episode is one operator START..STOP span (or a piece of one, cut by ingest at
 but operators press START and STOP anywhere from a fraction of a second to seconds away from the
 task, and one recording may hold several tasks; so the operator events bound the clips but do not
 make them. A clip is a run of *acting*: the strokes and gripper actions the step labeller counts as
-work (``annotate.steps.arm_activity``: a free hand's movement counts only when it heads for a
+work (``annotate.atoms.arm_activity``: a free hand's movement counts only when it heads for a
 contact, so fidgeting, drift and going back to rest after the task do not):
 - a clip starts at the first acting of either hand and ends at the last one;
 - a pause of ``Params.idle_s`` or more in which neither hand acts separates two clips (people
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from annotate.atoms import arm_activity
 from annotate.motion import runs
 from annotate.signals import Params, Signals
-from annotate.steps import arm_activity
 
 __all__ = ["ClipSpan", "find_clips", "brief_instruction"]
 
