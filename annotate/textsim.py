@@ -39,10 +39,11 @@ recall >= 0.99 on the labelled set (recall about 0.97 at 0.75, 0.91 at 0.80, 0.8
 0.920 at 0.7, 0.947 at 0.6, 0.953 at 0.5, 0.954 at 0.4 and 0.3). On the labelled set's 41,041 pairs
 (309 same-task): precision 1.000, recall 1.000, 0 merges; the lexical rule: recall 0.026.
 
-Five held-out sets, each written blind (by someone who read only the LIBERO instructions, never this
-code nor the failures of the sets before), scored once and then examined while the rules were
-reworked, except the last (precision / recall / merges across tasks at its one blind scoring, then
-with the rules of today; "negatives" are hard negatives, a group each):
+Five held-out sets, each scored once before it was examined while the rules were reworked,
+except the last, which is the held-out figure. Sets 1 and 2 were written before the rules made for
+them; sets 3 to 5 blind, by someone who read only the LIBERO instructions (never this code nor the
+failures of the sets before). Precision / recall / merges across tasks at each set's one scoring,
+then with the rules of today ("negatives" are hard negatives, a group each):
 
 - ``instruction_paraphrases_heldout.tsv`` (107 same-task pairs): 0.729 recall with the tables alone
   at its scoring; 1.000 / 1.000 / 0 today.
