@@ -18,7 +18,7 @@ Language (``--language-only`` runs just this part; ``--no-language`` skips it wh
 near-duplicate detection on the labelled set
 ``tests/data/instruction_paraphrases.tsv`` (LIBERO instructions of ``../shared/fixtures`` grouped by
 task, plus written paraphrases; precision, recall, merges across tasks, for the lexical and the
-semantic matcher; the same on the held-out paraphrase sets 1-4, each scored once blind and then
+semantic matcher; the same on the held-out paraphrase sets 1-4, each scored once and then
 examined while the rules were reworked, and on set 5, written blind after them: the held-out
 figure) and
 de-duplication with each group's texts split in halves (train / test); diversity of the variants

@@ -184,7 +184,7 @@ def baseline_docs(sig, common_primitive: str) -> dict[str, Doc]:
 # ---- near-duplicate detection on a labelled set of same-task groups ----
 
 PARAPHRASES = Path(__file__).resolve().parents[1] / "tests" / "data" / "instruction_paraphrases.tsv"
-# Held-out paraphrase sets in the order they were written; each was scored once blind and then
+# Held-out paraphrase sets in the order they were written; each was scored once and then
 # examined while the rules were reworked, except the last: the held-out figure.
 HELDOUT_SETS = tuple(
     PARAPHRASES.with_name(f"instruction_paraphrases_heldout{k}.tsv") for k in ("", 2, 3, 4, 5)
