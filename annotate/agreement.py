@@ -150,7 +150,7 @@ def _actions_agree(a: Frame, b: Frame, sense: Sense | None) -> bool:
 def _phrases_agree(pa: Phrase, pb: Phrase, sense: Sense | None) -> bool:
     # Attributes belong to their object: "the white mug in front of the yellow and white mug" is
     # not "the yellow and white mug in front of the white mug".
-    if pa.words - set(pa.nouns) != pb.words - set(pb.nouns):
+    if pa.attributes != pb.attributes:
         return False
     if pa.place and pb.place and place_kind(pa.head, pa.place) != place_kind(pa.head, pb.place):
         return False
@@ -161,7 +161,7 @@ def _phrases_agree(pa: Phrase, pb: Phrase, sense: Sense | None) -> bool:
     na, nb = set(pa.nouns), set(pb.nouns)
     if sense is None or not na or not nb:
         return False
-    if na < nb or nb < na:  # a compound for a shorter name: "the microwave oven", "the stove top"
+    if na < nb or nb < na:  # a compound for a shorter name: "the microwave oven"
         short, long = (pa, pb) if na < nb else (pb, pa)
         if long.head_of and long.head not in short.nouns:
             return False  # "the shelf of the cabinet" is a part, not the cabinet

@@ -80,7 +80,6 @@ PARTICLES: dict[str, dict[str, str]] = {
     "swing": {"open": "open", "shut": "close", "closed": "close"},
     "let": {"go": "release"},
 }
-_PARTICLE_WORDS = {p for d in PARTICLES.values() for p in d}
 # Particles and resultatives that name the state an action leaves behind, with any verb outside
 # the put/take classes (there "on"/"off" are prepositions: "take the pot off the stove"): "shut off
 # the stove", "flip the stove on", "kick the drawer shut".
@@ -114,18 +113,15 @@ _IE_NOUNS = set("cookie brownie pie tie movie smoothie zombie".split())  # "cook
 _COLOURS = set(
     "red blue green yellow white black orange purple pink brown gray grey silver golden".split()
 )
-_SIDES = {"left": "left", "right": "right", "leftmost": "left", "rightmost": "right"}
+# "-most" forms ("leftmost", "topmost") are read as their stem (``_unmost``).
+_SIDES = {"left": "left", "right": "right"}
 _POSITIONS = {
     "top": "top",
     "upper": "top",
-    "uppermost": "top",
-    "topmost": "top",
     "highest": "top",
     "bottom": "bottom",
     "lower": "bottom",
     "lowest": "bottom",
-    "lowermost": "bottom",
-    "bottommost": "bottom",
     "middle": "middle",
     "center": "middle",
     "centre": "middle",
@@ -200,9 +196,13 @@ class Phrase:
     words: frozenset[str]  # object and attribute words
     head: str | None
     nouns: tuple[str, ...]  # object words in order
-    place: str | None = None  # "in" or "on" it (``_PLACES``), where a preposition says which
+    place: str | None = None  # "in", "on" (``_PLACES``) or "top" ("on top of"), where said
     head_of: bool = False  # the head named before "of" ("the shelf of the cabinet")
     action: str | None = None  # the class of the verb it belongs to (None: outside the table)
+
+    @property
+    def attributes(self) -> frozenset[str]:
+        return self.words - set(self.nouns)
 
 
 @dataclass(frozen=True)
@@ -413,7 +413,7 @@ def frame(text: str) -> Frame:
         tuple(
             Phrase(
                 frozenset([*d.nouns, *d.attrs]),
-                d.head or (d.nouns[-1] if d.nouns else None),
+                d.head_noun,
                 tuple(d.nouns),
                 d.place,
                 d.head is not None,
@@ -436,9 +436,14 @@ class _Draft:
     head: str | None = None
     after_verb: bool = False  # the object of a verb (not of a preposition)
     one: bool = False  # "the right one"
-    place: str | None = None  # "in" or "on" the object, by the preposition before it
+    place: str | None = None  # "in", "on" or "top", by the preposition before it
     action: str | None = None  # of the verb it follows
     conj: bool = False  # joined to the phrase before by "and" ("the soup and the butter")
+
+    @property
+    def head_noun(self) -> str | None:
+        """The noun before "of" ("the shelf of the cabinet"), else the last."""
+        return self.head or (self.nouns[-1] if self.nouns else None)
 
 
 def _of(words: list[str], i: int) -> str:
@@ -518,9 +523,8 @@ def _sort_coordinated(phrases: list[_Draft]) -> list[_Draft]:
 
 
 def _repeats(d: _Draft, ref: _Draft) -> bool:
-    head = d.head or d.nouns[-1]
     return (
-        head == (ref.head or ref.nouns[-1])
+        d.head_noun == ref.head_noun
         and set(d.attrs) <= set(ref.attrs)
         and (_is_subsequence(d.nouns, ref.nouns))
     )

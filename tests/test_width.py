@@ -35,7 +35,7 @@ pytestmark = pytest.mark.xdist_group("sim-sessions")
 
 
 def simulated(tmp_path_factory, name: str, config: SimConfig) -> Path:
-    """One simulated session per pytest run (per test process: ``xdist_group`` below keeps its
+    """One simulated session per pytest run (per test process: ``xdist_group`` above keeps its
     users on one), shared by every test module that names it."""
     root = tmp_path_factory.getbasetemp() / "sim-sessions" / name
     if not (root / "session.json").exists():
