@@ -91,7 +91,10 @@ _END = object()
 
 
 def in_thread(items: Iterable, depth: int = 8) -> Iterator:
-    """``items`` produced in a daemon thread, at most ``depth`` ahead; errors re-raised here."""
+    """``items`` produced in a daemon thread, at most ``depth`` ahead; errors re-raised here.
+
+    The thread starts at the call, as ``shard.prefetch``'s do: two streams made in turn decode
+    together from their first frame."""
     q: queue.Queue = queue.Queue(maxsize=depth)
 
     def produce() -> None:
@@ -104,6 +107,10 @@ def in_thread(items: Iterable, depth: int = 8) -> Iterator:
         q.put((None, _END))
 
     threading.Thread(target=produce, daemon=True).start()
+    return _consume(q)
+
+
+def _consume(q: queue.Queue) -> Iterator:
     while True:
         exc, x = q.get()
         if exc is not None:

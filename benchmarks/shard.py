@@ -9,9 +9,10 @@ other repeat, CPU time beside wall time):
 
 - ``write_floor_ratio``: samples/s of ``run_shard`` / samples/s of the floor: decoding the same
   frames (``iter_camera_frames``, both cameras, each in its own thread as ``run_shard`` decodes
-  them: ``shard/prefetch.py``; the floor's threads are written here, not taken from there),
-  resizing to 384 x 384 with ``INTER_AREA`` and JPEG-encoding them (``shard.episode.encode_image``,
-  in the main thread), nothing else (no episode read, actions, tar, hashing, stats);
+  them: ``shard/prefetch.py``, both starting at once; the floor's threads are written here, not
+  taken from there), resizing to 384 x 384 with ``INTER_AREA`` and JPEG-encoding them
+  (``shard.episode.encode_image``, in the main thread), nothing else (no episode read, actions,
+  tar, hashing, fsync, stats);
   ``write_floor_cpu_ratio`` the same with CPU seconds (every thread of the process) in place of
   wall seconds: what the writer costs beyond the floor whatever the machine's load;
   ``write_floor_ratio_sequential`` against the floor decoding the cameras one after the other in
@@ -308,6 +309,7 @@ def main() -> None:
             "loader_runs_cpu_ms_per_sample": lc,
             "floor_threads": {
                 "camera_threads": len(S.IMAGE_SIDE_ORDER),
+                "camera_threads_start": "together, when the episode's streams are made",
                 "h264_decoder": "iter_camera_frames: av.CodecContext h264, PyAV default threading",
                 "resize": "cv2.resize INTER_AREA to 384x384, in the main thread",
                 "jpeg": "shard.episode.encode_image, in the main thread",
@@ -320,10 +322,12 @@ def main() -> None:
             },
             "measured_threads": {
                 "camera_threads": len(S.IMAGE_SIDE_ORDER),
+                "camera_threads_start": "together, when the episode's streams are made (same)",
                 "h264_decoder": "iter_camera_frames (same)",
                 "resize": "cv2.resize INTER_AREA to 384x384, in each camera's thread",
                 "jpeg_threads": 1,
                 "plan_threads": 1,
+                "shard_close_threads": 1,
                 "jobs": options.jobs,
                 "cv2_threads": cv2.getNumThreads(),
                 **peak_of(x[2] for x in runs["write"]),

@@ -145,6 +145,25 @@ class Episode:
         return self.metadata.get(M.META_SESSION, {}).get("task_brief", "")
 
 
+def _time(row: tuple[Any, ...]) -> int:
+    return int(row[0])
+
+
+def _columns(rows: list[tuple[Any, ...]]) -> list[np.ndarray]:
+    """Rows ``(log_time, value, ...)`` as one array per field (times int64, the rest float64)."""
+    times, *values = zip(*rows, strict=True)
+    return [np.asarray(times, dtype=np.int64)] + [np.asarray(v, dtype=np.float64) for v in values]
+
+
+def _frame_indices(t_ns: np.ndarray, t: np.ndarray, path: Path, topic: str) -> np.ndarray:
+    """:func:`_frame_index` of many messages at once (the first that is no frame time raises)."""
+    k = np.searchsorted(t_ns, t)
+    bad = (k >= t_ns.size) | (t_ns[np.minimum(k, t_ns.size - 1)] != t)
+    if bad.any():
+        _frame_index(t_ns, int(t[np.argmax(bad)]), path, topic)
+    return k
+
+
 def _frame_index(t_ns: np.ndarray, log_time: int, path: Path, topic: str) -> int:
     k = int(np.searchsorted(t_ns, log_time))
     if k >= t_ns.size or t_ns[k] != log_time:
@@ -183,7 +202,10 @@ def read_episode(path: str | PathLike[str], *, video: bool = False) -> Episode:
     topics = [*pose_topics, *grip_topics, *qual_topics, *fusion_topics, M.LOG_TOPIC, *video_topics]
     with episode_damage(path), path.open("rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, channel, message, msg in reader.iter_decoded_messages(topics=topics):
+        # File order, then each topic sorted by time below (stably: ties stay in file order),
+        # which is the log-time order the reader's heap would give, at a fraction of its cost.
+        messages = reader.iter_decoded_messages(topics=topics, log_time_order=False)
+        for _, channel, message, msg in messages:
             t, topic = message.log_time, channel.topic
             if topic in pose_topics:
                 p, q = msg.pose.position, msg.pose.orientation
@@ -198,6 +220,10 @@ def read_episode(path: str | PathLike[str], *, video: bool = False) -> Episode:
                 fusions[fusion_topics[topic]].append((t, msg))
             else:
                 logs.append((t, msg.message))
+    for lists in (poses, grips, quals, videos, fusions):
+        for rows in lists.values():
+            rows.sort(key=_time)
+    logs.sort(key=_time)
     if not sides or not poses[sides[0]]:
         raise EpisodeReadError(f"{path}: no TCP pose messages (topics {sorted(pose_topics)})")
     t_ns = np.array([p[0] for p in poses[sides[0]]], dtype=np.int64)
@@ -210,16 +236,20 @@ def read_episode(path: str | PathLike[str], *, video: bool = False) -> Episode:
         pose_ok = np.zeros(n, bool)
         width_gap = np.full(n, np.nan)
         pose_gap = np.full(n, np.nan)
-        for t, pos, quat in poses[s]:
-            T[_frame_index(t_ns, t, path, M.topic(s, "tcp_pose"))] = T_from_pos_quat_xyzw(pos, quat)
-        for t, w, ok, gap in grips[s]:
-            k = _frame_index(t_ns, t, path, M.topic(s, "gripper"))
-            width_ok[k] = bool(ok) and np.isfinite(w)
-            width[k] = w if width_ok[k] else np.nan
+        if poses[s]:
+            at, pos, quat = _columns(poses[s])
+            k = _frame_indices(t_ns, at, path, M.topic(s, "tcp_pose"))
+            T[k] = T_from_pos_quat_xyzw(pos, quat)
+        if grips[s]:
+            at, w, ok, gap = _columns(grips[s])
+            k = _frame_indices(t_ns, at, path, M.topic(s, "gripper"))
+            width_ok[k] = ok.astype(bool) & np.isfinite(w)
+            width[k] = np.where(width_ok[k], w, np.nan)
             width_gap[k] = gap
-        for t, ok, gap in quals[s]:
-            k = _frame_index(t_ns, t, path, M.topic(s, "tracking"))
-            pose_ok[k] = bool(ok)
+        if quals[s]:
+            at, ok, gap = _columns(quals[s])
+            k = _frame_indices(t_ns, at, path, M.topic(s, "tracking"))
+            pose_ok[k] = ok.astype(bool)
             pose_gap[k] = gap
         pose_ok &= np.isfinite(T).all(axis=(1, 2))
         fusion = None

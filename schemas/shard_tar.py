@@ -24,13 +24,12 @@ raises :class:`ShardTarError` naming the shard, the member and the byte offset o
 
 from __future__ import annotations
 
-import io
 import os
 import tarfile
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from os import PathLike
-from typing import IO, Any, BinaryIO, Protocol
+from typing import IO, Any, BinaryIO, Literal, Protocol
 
 from schemas.errors import UserError
 
@@ -50,7 +49,11 @@ __all__ = [
     "iter_stream_samples",
 ]
 
-TAR_FORMAT = tarfile.PAX_FORMAT
+TAR_FORMAT: Literal[2] = tarfile.PAX_FORMAT
+BLOCK = tarfile.BLOCKSIZE  # 512
+END_BLOCKS = 2  # the end-of-archive marker: two zero blocks
+_ENCODING = tarfile.ENCODING  # what tarfile.open uses by default
+_ZEROS = bytes(BLOCK)
 MEMBER_MTIME = 0
 MEMBER_MODE = 0o644
 MEMBER_ORDER = ("image.jpg", "action.npy", "meta.json", "action_token.npy")  # tokens added last
@@ -88,27 +91,41 @@ class ShardTarWriter:
 
     ``bytes_written`` counts the tar bytes so far (headers and padding included, end records not),
     which is what a writer needs to cap a shard's size.
+
+    The bytes are ``tarfile``'s in ``TAR_FORMAT``: each header is ``tarfile.TarInfo.tobuf``'s, the
+    data follows padded to a block, and :meth:`close` ends the archive as ``TarFile.close`` does
+    (two zero blocks, then zeros to a whole record). A sample goes out in one ``write``: at a few
+    hundred samples a second, ``TarFile.addfile``'s three writes per member and its copy through
+    a file object were a fifth of a shard writer's own time.
     """
 
     def __init__(self, fileobj: BinaryIO | WritableFile):
-        # typeshed's tarfile wants read, seek and close too, which mode "w" never calls.
-        tar = tarfile.open(fileobj=fileobj, mode="w", format=TAR_FORMAT)  # type: ignore[call-overload]
-        self._tar: tarfile.TarFile = tar
+        self._file = fileobj
+        self._offset = 0
         self.samples = 0
 
     @property
     def bytes_written(self) -> int:
-        return self._tar.offset
+        return self._offset
 
     def write(self, sample: Mapping[str, object]) -> None:
         key = sample["__key__"]
+        parts: list[bytes | bytearray | memoryview] = []
         for ext in ordered_exts(k for k in sample if not k.startswith("__")):
-            data = bytes(_member(sample, ext))
-            self._tar.addfile(member_info(f"{key}.{ext}", len(data)), io.BytesIO(data))
+            data = _member(sample, ext)
+            size = len(data)
+            info = member_info(f"{key}.{ext}", size)
+            parts += (info.tobuf(TAR_FORMAT, _ENCODING, "surrogateescape"), data)
+            if size % BLOCK:
+                parts.append(_ZEROS[: BLOCK - size % BLOCK])
+        blob = b"".join(parts)
+        self._file.write(blob)
+        self._offset += len(blob)
         self.samples += 1
 
     def close(self) -> None:
-        self._tar.close()
+        end = self._offset + END_BLOCKS * BLOCK
+        self._file.write(bytes(END_BLOCKS * BLOCK + -end % tarfile.RECORDSIZE))
 
 
 def _member(sample: Mapping[str, object], ext: str) -> bytes | bytearray | memoryview:
@@ -130,10 +147,6 @@ def sample_tar_size(sample: Mapping[str, object]) -> int:
 class ShardTarError(UserError, ValueError):
     """A shard that is not a whole tar: cut short, a damaged header, not a tar at all. The message
     names the shard, and the member and byte offset where reading stopped."""
-
-
-BLOCK = 512
-END_BLOCKS = 2  # the end-of-archive marker: two zero blocks
 
 
 @dataclass(frozen=True)

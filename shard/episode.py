@@ -47,7 +47,7 @@ from schemas.labels import LabelsDocument, Step, load_labels
 from schemas.problems import ValidationError
 from schemas.shard_tar import ShardTarWriter
 from schemas.versioning import SHARD, SchemaVersionError
-from shard.prefetch import prefetched
+from shard.prefetch import Prefetched, prefetched
 
 __all__ = [
     "DROP_REASONS",
@@ -317,17 +317,21 @@ def _jpegs(plan: EpisodePlan, keep: np.ndarray) -> Iterator[bytes]:
     episode has no such camera)."""
     ep, transform = plan.episode, plan.job.image_transform
     streams = {s: prefetched(_frames(plan, s, keep)) for s in S.IMAGE_SIDE_ORDER if s in ep.cameras}
-    for t in keep.tolist():
-        halves: list[np.ndarray | None] = []
-        for s in S.IMAGE_SIDE_ORDER:
-            if s not in streams:
-                halves.append(None)
-                continue
-            got = next(streams[s], None)
-            if got is None or got[0] != t:
-                raise EpisodeReadError(f"{ep.path}: {s} camera has no image for frame {t}")
-            halves.append(got[1] if transform is None else resize_half(s, got[1], transform))
-        yield encode_halves(halves, plan.job.jpeg_quality)
+    try:
+        for t in keep.tolist():
+            halves: list[np.ndarray | None] = []
+            for s in S.IMAGE_SIDE_ORDER:
+                if s not in streams:
+                    halves.append(None)
+                    continue
+                got = next(streams[s], None)
+                if got is None or got[0] != t:
+                    raise EpisodeReadError(f"{ep.path}: {s} camera has no image for frame {t}")
+                halves.append(got[1] if transform is None else resize_half(s, got[1], transform))
+            yield encode_halves(halves, plan.job.jpeg_quality)
+    finally:
+        for stream in streams.values():
+            stream.close()
 
 
 def plan_samples(plan: EpisodePlan, skip: int = 0) -> Iterator[dict]:
@@ -337,17 +341,26 @@ def plan_samples(plan: EpisodePlan, skip: int = 0) -> Iterator[dict]:
     Three stages overlap (each of OpenCV's and PyAV's calls releases the GIL): every camera
     decodes (and resizes) in its own thread, one more thread JPEG-encodes the frames, and the
     caller builds and tars the samples; the bytes are the same as one thread doing it all in turn.
+    The threads start here, before the first sample is asked for (``shard.prefetch``).
     """
-    ep = plan.episode
     keep = plan.keep[skip:]
-    jpegs = prefetched(_jpegs(plan, keep))
-    for (j, t), jpeg in zip(enumerate(keep.tolist(), start=skip), jpegs, strict=True):
-        yield {
-            "__key__": S.sample_key(ep.episode_id, t),
-            S.IMAGE_EXT: jpeg,
-            S.ACTION_EXT: _npy(plan.chunks[j]),
-            S.META_EXT: json.dumps(plan.metas[j], sort_keys=True, separators=(",", ":")).encode(),
-        }
+    return _samples(plan, keep, skip, prefetched(_jpegs(plan, keep)))
+
+
+def _samples(plan: EpisodePlan, keep: np.ndarray, skip: int, jpegs: Prefetched) -> Iterator[dict]:
+    ep = plan.episode
+    try:
+        for (j, t), jpeg in zip(enumerate(keep.tolist(), start=skip), jpegs, strict=True):
+            yield {
+                "__key__": S.sample_key(ep.episode_id, t),
+                S.IMAGE_EXT: jpeg,
+                S.ACTION_EXT: _npy(plan.chunks[j]),
+                S.META_EXT: json.dumps(
+                    plan.metas[j], sort_keys=True, separators=(",", ":")
+                ).encode(),
+            }
+    finally:
+        jpegs.close()
 
 
 def save_account(plan: EpisodePlan | dict) -> dict:

@@ -386,13 +386,21 @@ class _Runner:
         """The episode's samples from the ``skip``-th: from its spool, else encoded right here."""
         tar_path = spool_paths(self.jobs[episode_id].spool, episode_id)[0]
         plan = self.plans.pop(episode_id, None)
-        self._plan_next(episode_id)
         if tar_path.exists():
+            self._plan_next(episode_id)
             yield from islice(iter_samples(tar_path), skip, None)
             return
         plan = plan if plan is not None else self._plan(episode_id)
-        if not isinstance(plan, dict):
-            yield from plan_samples(plan, skip)
+        if isinstance(plan, dict):
+            self._plan_next(episode_id)
+            return
+        # The next plan (a file read: Python, holding the GIL) starts once this episode's
+        # streams have their first frames, not while they start.
+        for i, sample in enumerate(plan_samples(plan, skip)):
+            yield sample
+            if i == 0:
+                self._plan_next(episode_id)
+        self._plan_next(episode_id)
 
     def forget(self, episode_id: str) -> None:
         self.plans.pop(episode_id, None)
@@ -416,8 +424,9 @@ def run_shard(
     """Write the shards of ``sources`` (episode files, folders, catalogs) into ``out_dir``.
 
     ``progress(name, done, total)`` for a progress bar; ``on_shard(split, entry)`` after each shard
-    is in place and journaled; ``after_write(out_dir)`` once everything is written (also when it
-    was already up to date): where ``umi shard --tokenizer`` adds the action tokens. Raises
+    is in place and journaled (from the writer's closing thread, ``shard.writer``, in order);
+    ``after_write(out_dir)`` once everything is written (also when it was already up to date):
+    where ``umi shard --tokenizer`` adds the action tokens. Raises
     :class:`InputError` for bad usage or input.
     """
     options.check()
@@ -563,6 +572,7 @@ def run_shard(
                     done += 1
                     progress("episodes", done, len(order))
                 sink.close_shard()
+                sink.shutdown()
             except BaseException:
                 sink.abandon()
                 raise

@@ -3,12 +3,19 @@
 A shard is written as ``shard-NNNNNN.tar.tmp`` and put in place by ``schemas.atomic``; it closes when it holds
 ``max_samples`` samples or the next sample would take it past ``max_bytes`` (a shard always holds at
 least one sample, so one huge sample still gets written).
+
+Putting a shard in place waits for the disk (the file and then its folder fsynced: tens of ms for
+a shard of 20 MB), so it happens in one closing thread, in shard order, while the next shard is
+written; ``on_close`` runs there too. Once a close fails, the shards closed after it are dropped
+(never renamed), and the error is raised by the next ``write``, ``close_shard`` or ``flush``.
 """
 
 from __future__ import annotations
 
 import hashlib
+from collections import deque
 from collections.abc import Callable, Mapping
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from pathlib import Path
 
 from schemas import shard_format as S
@@ -48,7 +55,8 @@ class RollingShards:
     """Write samples into numbered shards in ``folder``, starting at ``start_index``.
 
     ``on_close(info)`` runs after each shard is renamed into place, with ``{"name", "samples",
-    "bytes", "sha256"}`` (the manifest entry; ``name`` relative to ``folder``).
+    "bytes", "sha256"}`` (the manifest entry; ``name`` relative to ``folder``), in the closing
+    thread (module docstring), one shard at a time, in order. :meth:`flush` waits for them all.
     """
 
     def __init__(
@@ -66,11 +74,19 @@ class RollingShards:
         self.index = start_index
         self._file: _HashingFile | None = None
         self._tar: ShardTarWriter | None = None
+        self._closer: ThreadPoolExecutor | None = None
+        self._closing: deque[Future] = deque()
+        self._failed: BaseException | None = None
 
     def _path(self) -> Path:
         return self.folder / S.shard_name(self.index)
 
+    def _raise_failure(self) -> None:
+        if self._failed is not None:
+            raise self._failed
+
     def write(self, sample: Mapping[str, object]) -> None:
+        self._raise_failure()
         if self._tar is not None:
             full = self._tar.samples >= self.max_samples
             too_big = self._tar.bytes_written + sample_tar_size(sample) > self.max_bytes
@@ -82,19 +98,57 @@ class RollingShards:
         self._tar.write(sample)
 
     def close_shard(self) -> None:
+        """End the open shard (if any) and hand it to the closing thread."""
+        self._raise_failure()
         if self._tar is None:
             return
         samples = self._tar.samples
         self._tar.close()
         assert self._file is not None  # opened with the tar
-        size, digest = self._file.finish()
-        final = self._path()
+        file, final = self._file, self._path()
         self._tar = self._file = None
         self.index += 1
-        self.on_close({"name": final.name, "samples": samples, "bytes": size, "sha256": digest})
+        if self._closer is None:
+            self._closer = ThreadPoolExecutor(1, thread_name_prefix="shard-close")
+        self._closing.append(self._closer.submit(self._finish, file, final, samples))
+        while self._closing and self._closing[0].done():
+            self._closing.popleft()
+        self._raise_failure()
+
+    def _finish(self, file: _HashingFile, final: Path, samples: int) -> None:
+        if self._failed is not None:
+            file.abandon()
+            return
+        try:
+            size, digest = file.finish()
+            self.on_close({"name": final.name, "samples": samples, "bytes": size, "sha256": digest})
+        except BaseException as exc:  # noqa: BLE001 - raised in the writing thread
+            self._failed = exc
+
+    def flush(self) -> None:
+        """Wait until every closed shard is in place and its ``on_close`` has run."""
+        wait(self._closing)
+        self._closing.clear()
+        self._raise_failure()
 
     def abandon(self) -> None:
-        """Drop the open shard (after an error): its ``.tmp`` is removed, nothing is renamed."""
+        """Drop the open shard (after an error): its ``.tmp`` is removed, nothing is renamed.
+
+        Shards closed before it still go in place (a failed close drops the rest)."""
         if self._file is not None:
             self._file.abandon()
         self._tar = self._file = None
+        wait(self._closing)
+        self._closing.clear()
+        if self._closer is not None:
+            self._closer.shutdown()
+            self._closer = None
+
+    def shutdown(self) -> None:
+        """:meth:`flush`, then stop the closing thread."""
+        try:
+            self.flush()
+        finally:
+            if self._closer is not None:
+                self._closer.shutdown()
+                self._closer = None
