@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import sys
+import threading
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -171,10 +172,12 @@ def progress_bar(console: Console = console) -> Iterator[Callable[[str, int, int
         transient=False,
     ) as bar:
         tasks: dict[str, TaskID] = {}
+        lock = threading.Lock()  # stages report from their worker threads too
 
         def update(name: str, done: int, total: int) -> None:
-            if name not in tasks:
-                tasks[name] = bar.add_task(name, total=total or None)
-            bar.update(tasks[name], completed=done, total=total or None)
+            with lock:
+                if name not in tasks:
+                    tasks[name] = bar.add_task(name, total=total or None)
+                bar.update(tasks[name], completed=done, total=total or None)
 
         yield update
