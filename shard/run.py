@@ -386,21 +386,19 @@ class _Runner:
         """The episode's samples from the ``skip``-th: from its spool, else encoded right here."""
         tar_path = spool_paths(self.jobs[episode_id].spool, episode_id)[0]
         plan = self.plans.pop(episode_id, None)
+        samples: Iterator[dict]
         if tar_path.exists():
-            self._plan_next(episode_id)
-            yield from islice(iter_samples(tar_path), skip, None)
-            return
-        plan = plan if plan is not None else self._plan(episode_id)
-        if isinstance(plan, dict):
-            self._plan_next(episode_id)
-            return
-        # The next plan (a file read: Python, holding the GIL) starts once this episode's
-        # streams have their first frames, not while they start.
-        for i, sample in enumerate(plan_samples(plan, skip)):
-            yield sample
-            if i == 0:
-                self._plan_next(episode_id)
+            samples = islice(iter_samples(tar_path), skip, None)
+        else:
+            plan = plan if plan is not None else self._plan(episode_id)
+            samples = iter(()) if isinstance(plan, dict) else plan_samples(plan, skip)
+        # The next plan (a file read: Python, holding the GIL) starts once this episode's first
+        # sample is out, not while its camera streams start.
+        first = next(samples, None)
         self._plan_next(episode_id)
+        if first is not None:
+            yield first
+            yield from samples
 
     def forget(self, episode_id: str) -> None:
         self.plans.pop(episode_id, None)

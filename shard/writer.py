@@ -138,17 +138,18 @@ class RollingShards:
         if self._file is not None:
             self._file.abandon()
         self._tar = self._file = None
-        wait(self._closing)
-        self._closing.clear()
-        if self._closer is not None:
-            self._closer.shutdown()
-            self._closer = None
+        self._stop_closer()
 
     def shutdown(self) -> None:
         """:meth:`flush`, then stop the closing thread."""
         try:
             self.flush()
         finally:
-            if self._closer is not None:
-                self._closer.shutdown()
-                self._closer = None
+            self._stop_closer()
+
+    def _stop_closer(self) -> None:
+        # Waits for the shards handed over (an executor's shutdown runs what was submitted).
+        if self._closer is not None:
+            self._closer.shutdown()
+            self._closer = None
+        self._closing.clear()

@@ -20,7 +20,7 @@ import pytest
 from typer.testing import CliRunner
 
 from annotate import embed
-from annotate.agreement import agree
+from annotate.agreement import Sense, agree
 from annotate.cli import app
 from annotate.frames import frame
 from annotate.paraphrase import LLMParaphraser, check_variants
@@ -90,6 +90,17 @@ def test_missing_model_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
         embed.load_embedder.cache_clear()
 
 
+def _assert_agreement(
+    same: list[tuple[str, str]], different: list[tuple[str, str]], sense: Sense | None = None
+) -> None:
+    """Each ``same`` pair may be one instruction; each ``different`` pair not, with a reason."""
+    for a, b in same:
+        assert agree(frame(a), frame(b), sense)[0], (a, b)
+    for a, b in different:
+        ok, why = agree(frame(a), frame(b), sense)
+        assert not ok and why, (a, b)
+
+
 def test_frames_keep_actions_objects_and_hands_apart() -> None:
     same = [
         ("take the red block from the drawer", "grasp the red block from the drawer"),
@@ -99,8 +110,6 @@ def test_frames_keep_actions_objects_and_hands_apart() -> None:
         ("open the top drawer of the cabinet", "open the cabinet's top drawer"),
         ("Pick up the red cup using the right hand.", "With the right gripper, raise the red mug."),
     ]
-    for a, b in same:
-        assert agree(frame(a), frame(b))[0], (a, b)
     different = [
         ("open the drawer", "close the drawer"),
         ("turn on the stove", "turn off the stove"),
@@ -112,9 +121,7 @@ def test_frames_keep_actions_objects_and_hands_apart() -> None:
         ("Lift the cup using the left hand.", "Lift the cup using the right hand."),
         ("put the black bowl in the drawer", "put the black bowl in the drawer and close it"),
     ]
-    for a, b in different:
-        ok, why = agree(frame(a), frame(b))
-        assert not ok and why, (a, b)
+    _assert_agreement(same, different)
 
 
 def test_frames_read_objects_as_meant() -> None:
@@ -130,8 +137,6 @@ def test_frames_read_objects_as_meant() -> None:
         ("go ahead and shut the drawer for me", "close the drawer"),
         ("set both of the moka pots on the stove", "put the two moka pots on the stove"),
     ]  # fmt: skip
-    for a, b in same:
-        assert agree(frame(a), frame(b))[0], (a, b)
     different = [
         ("close the bottom drawer, open the top drawer", "open the bottom drawer, close the top drawer"),
         ("put the black bowl in the cabinet", "put the black bowl on top of the cabinet"),
@@ -143,9 +148,7 @@ def test_frames_read_objects_as_meant() -> None:
         ("place the book on top of the shelf", "place the book on the shelf"),
         ("open the lowest drawer", "open the drawer"),
     ]  # fmt: skip
-    for a, b in different:
-        ok, why = agree(frame(a), frame(b))
-        assert not ok and why, (a, b)
+    _assert_agreement(same, different)
     assert frame("put the right-hand moka pot on the stove").hand is None
     assert frame("grab the red cup with the right hand").hand == "right"
 
@@ -164,7 +167,6 @@ def test_sense_places_words_outside_the_tables(embedder: embed.Embedder) -> None
     ]
     for a, b in same:
         assert not agree(frame(a), frame(b))[0], (a, b)  # the tables alone do not know them
-        assert agree(frame(a), frame(b), sense)[0], (a, b)
     different = [
         ("fire up the stove", "turn off the stove"),
         ("kill the stove", "turn on the stove"),  # leans to "turn on" by 0.012: under the margin
@@ -177,9 +179,7 @@ def test_sense_places_words_outside_the_tables(embedder: embed.Embedder) -> None
         ("put the red mug on the plate", "put the red bowl on the plate"),
         ("put the red mug on the plate", "put the blue mug on the plate"),
     ]
-    for a, b in different:
-        ok, why = agree(frame(a), frame(b), sense)
-        assert not ok and why, (a, b)
+    _assert_agreement(same, different, sense)
     # a place after its object is read by the tables: "on the stove top" is "on top of the stove"
     assert agree(
         frame("place the moka pot onto the stove top"), frame("put the moka pot on the stove")
